@@ -1,0 +1,344 @@
+//! The batched forward pass and the hand-written adjoint (BPTT) recursion.
+//!
+//! Notation, for one chunk of `bc` sequences padded to `np` neurons:
+//! `X(s)` is the network input at step s (IO part: mixed input; context
+//! part: activations), `U(s)`/`Y(s)` the internal states and activations,
+//! `a = 1 - 1/tau`, `beta = 1/tau`.
+//!
+//! Forward, s = 1..=S:  `U(s) = a*U(s-1) + beta*(X(s-1) W^T + b)`,
+//! `Y(s) = sigmoid(U(s))`, loss `sum w_k (Y_io(s) - O(s))^2` while s < len.
+//!
+//! Backward, s = S..=1, with `G(s) = dL/dU(s)` and `D(s) = beta*G(s)`:
+//! `gX(s) = D(s+1) W`; `gY(s) = dloss/dY(s) + [r(s) gX_io(s), gX_ctx(s)]`;
+//! `G(s) = gY(s) Y(s)(1-Y(s)) + a G(s+1)`. Then `dW = sum_s D(s)^T X(s-1)`
+//! (one large GEMM after the loop), `db = sum_s D(s)`, and
+//! `dL/dU(0) = a G(1) + gX_ctx(0) Y(0)(1-Y(0))`.
+
+// Kernel-style code: indexed loops over several parallel slices read best.
+#![allow(clippy::needless_range_loop)]
+
+use crate::data::{ResolvedMix, Sequence};
+use crate::float::Float;
+use crate::model::{Generation, Mtrnn};
+
+/// Per-chunk storage of the forward trajectory and backward scratch,
+/// reused across epochs.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct Workspace<T> {
+    bc: usize,
+    steps: usize,
+    /// X(s), s = 0..S-1: `[S][bc][np]`.
+    x: Vec<T>,
+    /// Y(s), s = 0..=S: `[S+1][bc][np]`.
+    y: Vec<T>,
+    u_prev: Vec<T>,
+    u_cur: Vec<T>,
+    /// D(s), s = 1..=S: `[S][bc][np]`.
+    delta: Vec<T>,
+    gu: Vec<T>,
+    gu_next: Vec<T>,
+    gx: Vec<T>,
+}
+
+impl<T: Float> Workspace<T> {
+    pub(crate) fn new() -> Self {
+        Self {
+            bc: 0,
+            steps: 0,
+            x: Vec::new(),
+            y: Vec::new(),
+            u_prev: Vec::new(),
+            u_cur: Vec::new(),
+            delta: Vec::new(),
+            gu: Vec::new(),
+            gu_next: Vec::new(),
+            gx: Vec::new(),
+        }
+    }
+
+    fn prepare(&mut self, bc: usize, steps: usize, np: usize) {
+        self.bc = bc;
+        self.steps = steps;
+        let row = bc * np;
+        resize(&mut self.x, steps * row);
+        resize(&mut self.y, (steps + 1) * row);
+        resize(&mut self.u_prev, row);
+        resize(&mut self.u_cur, row);
+        resize(&mut self.gu, row);
+        resize(&mut self.gu_next, row);
+        resize(&mut self.gx, row);
+    }
+}
+
+fn resize<T: Float>(v: &mut Vec<T>, len: usize) {
+    if v.len() != len {
+        v.clear();
+        v.resize(len, T::ZERO);
+    }
+}
+
+/// Gradients of one chunk, in the padded layout.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct ChunkGrads<T> {
+    /// `dL/dW[i][j]` at `w[i * np + j]`, i < n.
+    pub w: Vec<T>,
+    /// `dL/db`, padded.
+    pub b: Vec<T>,
+    /// `dL/dU(0)` per sequence, `[bc][np]`.
+    pub u0: Vec<T>,
+    /// `dL/d observed value` (as input and as target), per sequence
+    /// `[len][n_io]` (when asked for).
+    pub input: Vec<Vec<T>>,
+}
+
+/// Stacks full-length u(0) vectors into a padded `[bc][np]` block.
+pub(crate) fn stack_u0<T: Float>(model: &Mtrnn<T>, rows: &[Vec<T>]) -> Vec<T> {
+    let np = model.dense.np;
+    let mut out = vec![T::ZERO; rows.len() * np];
+    for (b, r) in rows.iter().enumerate() {
+        out[b * np..b * np + r.len()].copy_from_slice(r);
+    }
+    out
+}
+
+/// Runs the chunk forward, storing the trajectory in `ws`. `noise`, when
+/// given, is added to the observed part of the input: element
+/// `(b, t, k)` at `noise[b][t * n_io + k]`. Returns the weighted sum of
+/// squared prediction errors (not normalised).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn forward<T: Float>(
+    model: &Mtrnn<T>,
+    ws: &mut Workspace<T>,
+    seqs: &[&Sequence<T>],
+    u0: &[T],
+    mix: &ResolvedMix<T>,
+    noise: Option<&[Vec<T>]>,
+    loss_w: Option<&[T]>,
+) -> f64 {
+    let (n, n_io) = (model.n, model.n_io);
+    let d = &model.dense;
+    let np = d.np;
+    let bc = seqs.len();
+    let max_len = seqs.iter().map(|s| s.len()).max().unwrap_or(1);
+    let steps = max_len - 1;
+    ws.prepare(bc, steps, np);
+    let row = bc * np;
+
+    // t = 0: U(0) = u0, Y(0) = sigmoid(U(0)), X(0) = [O(0) (+noise), Y_ctx(0)].
+    ws.u_prev.copy_from_slice(&u0[..row]);
+    ws.y[..row].copy_from_slice(&u0[..row]);
+    T::sigmoid_inplace(&mut ws.y[..row]);
+    if steps > 0 {
+        for (b, seq) in seqs.iter().enumerate() {
+            let xb = &mut ws.x[b * np..(b + 1) * np];
+            let o = seq.row(0);
+            xb[..n_io].copy_from_slice(o);
+            if let Some(nz) = noise {
+                for k in 0..n_io {
+                    xb[k] += nz[b][k];
+                }
+            }
+            xb[n_io..n].copy_from_slice(&ws.y[b * np + n_io..b * np + n]);
+        }
+    }
+
+    let mut sse = 0.0f64;
+    for s in 1..=steps {
+        // pre-activation = bias + X(s-1) W^T, into u_cur.
+        let (x_prev, _) = ws.x[(s - 1) * row..].split_at(row);
+        for b in 0..bc {
+            ws.u_cur[b * np..(b + 1) * np].copy_from_slice(&d.bias);
+        }
+        T::gemm_acc(bc, np, n, x_prev, np, 1, &d.wt, np, &mut ws.u_cur, np);
+        for b in 0..bc {
+            let (up, uc) = (
+                &ws.u_prev[b * np..(b + 1) * np],
+                &mut ws.u_cur[b * np..(b + 1) * np],
+            );
+            for k in 0..np {
+                uc[k] = d.a[k] * up[k] + d.beta[k] * uc[k];
+            }
+        }
+        let ys = &mut ws.y[s * row..(s + 1) * row];
+        ys.copy_from_slice(&ws.u_cur);
+        T::sigmoid_inplace(ys);
+        let r = mix.at(s);
+        for (b, seq) in seqs.iter().enumerate() {
+            let yb = &ws.y[s * row + b * np..s * row + (b + 1) * np];
+            let valid = s < seq.len();
+            if valid {
+                let o = seq.row(s);
+                for k in 0..n_io {
+                    let e = (yb[k] - o[k]).to_f64();
+                    let w = loss_w.map_or(1.0, |w| w[k].to_f64());
+                    sse += w * e * e;
+                }
+            }
+            if s < steps {
+                let xb = &mut ws.x[s * row + b * np..s * row + (b + 1) * np];
+                if valid {
+                    let o = seq.row(s);
+                    for k in 0..n_io {
+                        let mut obs = o[k];
+                        if let Some(nz) = noise {
+                            obs += nz[b][s * n_io + k];
+                        }
+                        xb[k] = r[k] * yb[k] + (T::ONE - r[k]) * obs;
+                    }
+                } else {
+                    xb[..n_io].copy_from_slice(&yb[..n_io]);
+                }
+                xb[n_io..n].copy_from_slice(&yb[n_io..n]);
+            }
+        }
+        std::mem::swap(&mut ws.u_prev, &mut ws.u_cur);
+    }
+    sse
+}
+
+/// The adjoint recursion over a trajectory stored by [`forward`] with the
+/// same arguments. Gradients are of `scale * sum w_k (y - o)^2`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn backward<T: Float>(
+    model: &Mtrnn<T>,
+    ws: &mut Workspace<T>,
+    seqs: &[&Sequence<T>],
+    mix: &ResolvedMix<T>,
+    loss_w: Option<&[T]>,
+    scale: T,
+    grads: &mut ChunkGrads<T>,
+    want_input: bool,
+) {
+    let (n, n_io) = (model.n, model.n_io);
+    let d = &model.dense;
+    let np = d.np;
+    let bc = ws.bc;
+    let steps = ws.steps;
+    let row = bc * np;
+    let two_scale = scale + scale;
+    resize(&mut grads.w, n * np);
+    resize(&mut grads.b, np);
+    resize(&mut grads.u0, row);
+    grads.w.iter_mut().for_each(|v| *v = T::ZERO);
+    grads.b.iter_mut().for_each(|v| *v = T::ZERO);
+    grads.input.clear();
+    if want_input {
+        grads.input = seqs.iter().map(|s| vec![T::ZERO; s.len() * n_io]).collect();
+    }
+    resize(&mut ws.delta, steps * row);
+    ws.gu_next.iter_mut().for_each(|v| *v = T::ZERO);
+
+    for s in (1..=steps).rev() {
+        if s < steps {
+            ws.gx.iter_mut().for_each(|v| *v = T::ZERO);
+            let dnext = &ws.delta[s * row..(s + 1) * row];
+            T::gemm_acc(bc, np, n, dnext, np, 1, &d.w, np, &mut ws.gx, np);
+        }
+        let r = mix.at(s);
+        for (b, seq) in seqs.iter().enumerate() {
+            let yb = &ws.y[s * row + b * np..s * row + (b + 1) * np];
+            let gxb = &ws.gx[b * np..(b + 1) * np];
+            let gun = &ws.gu_next[b * np..(b + 1) * np];
+            let gub = &mut ws.gu[b * np..(b + 1) * np];
+            let valid = s < seq.len();
+            let has_next = s < steps;
+            for k in 0..n_io {
+                // Loss term: y(s) is compared with o(s) while s < len.
+                let mut g_loss = T::ZERO;
+                if valid {
+                    let w = loss_w.map_or(T::ONE, |w| w[k]);
+                    g_loss = two_scale * w * (yb[k] - seq.row(s)[k]);
+                }
+                let mut g = g_loss;
+                if has_next {
+                    g += r[k] * gxb[k];
+                }
+                if want_input && valid {
+                    // o(s) is both the target at s and (a share 1-r of) the input at s.
+                    let g_in = if has_next {
+                        (T::ONE - r[k]) * gxb[k]
+                    } else {
+                        T::ZERO
+                    };
+                    grads.input[b][s * n_io + k] = g_in - g_loss;
+                }
+                gub[k] = g * yb[k] * (T::ONE - yb[k]) + d.a[k] * gun[k];
+            }
+            for k in n_io..np {
+                let g = if has_next && k < n { gxb[k] } else { T::ZERO };
+                gub[k] = g * yb[k] * (T::ONE - yb[k]) + d.a[k] * gun[k];
+            }
+            let db = &mut ws.delta[(s - 1) * row + b * np..(s - 1) * row + (b + 1) * np];
+            for k in 0..np {
+                db[k] = d.beta[k] * gub[k];
+            }
+        }
+        std::mem::swap(&mut ws.gu, &mut ws.gu_next);
+    }
+
+    // t = 0.
+    ws.gx.iter_mut().for_each(|v| *v = T::ZERO);
+    if steps > 0 {
+        T::gemm_acc(bc, np, n, &ws.delta[..row], np, 1, &d.w, np, &mut ws.gx, np);
+    }
+    for b in 0..bc {
+        let y0 = &ws.y[b * np..(b + 1) * np];
+        for k in 0..np {
+            let mut g = d.a[k] * ws.gu_next[b * np + k];
+            if (n_io..n).contains(&k) {
+                g += ws.gx[b * np + k] * y0[k] * (T::ONE - y0[k]);
+            }
+            grads.u0[b * np + k] = g;
+        }
+        if want_input {
+            for k in 0..n_io {
+                grads.input[b][k] = ws.gx[b * np + k];
+            }
+        }
+    }
+
+    // dW = sum_s D(s)^T X(s-1): one GEMM with k = S * bc; db = column sums.
+    if steps > 0 {
+        let rows = steps * bc;
+        T::gemm_acc(n, np, rows, &ws.delta, 1, np, &ws.x, np, &mut grads.w, np);
+        for p in 0..rows {
+            let dp = &ws.delta[p * np..(p + 1) * np];
+            for (g, &v) in grads.b.iter_mut().zip(dp) {
+                *g += v;
+            }
+        }
+    }
+}
+
+/// Copies a stored trajectory out as per-sequence [`Generation`]s.
+pub(crate) fn extract_generations<T: Float>(
+    model: &Mtrnn<T>,
+    ws: &Workspace<T>,
+    seqs: &[&Sequence<T>],
+) -> Vec<Generation<T>> {
+    let (n, n_io, np) = (model.n, model.n_io, model.dense.np);
+    let row = ws.bc * np;
+    seqs.iter()
+        .enumerate()
+        .map(|(b, seq)| {
+            let len = seq.len();
+            let mut activations = Vec::with_capacity(len * n);
+            let mut predictions = Vec::with_capacity((len - 1) * n_io);
+            for t in 0..len {
+                let yb = &ws.y[t * row + b * np..t * row + b * np + n];
+                activations.extend_from_slice(yb);
+                if t > 0 {
+                    predictions.extend_from_slice(&yb[..n_io]);
+                }
+            }
+            Generation {
+                predictions,
+                activations,
+                len,
+                n,
+                n_io,
+                layout: model.layout.clone(),
+            }
+        })
+        .collect()
+}

@@ -1,0 +1,559 @@
+//! The scalar types the network runs on (`f32` and `f64`) and the two
+//! numeric kernels everything else is built from: a small GEMM and a
+//! vectorisable sigmoid.
+//!
+//! The GEMM is specialised for the shapes a batched MTRNN produces: a few
+//! rows (the sequences of one chunk) times a square weight block of about a
+//! hundred neurons. On x86-64 with AVX-512 the `f32` path uses a register
+//! blocked micro-kernel (6 rows x 64 columns of accumulators); with AVX2+FMA
+//! it uses an auto-vectorised loop compiled for that target; otherwise a
+//! portable loop. The choice is made at run time, so one binary serves every
+//! machine. `f64` always takes the portable loop: it exists for gradient
+//! checking, not speed.
+
+use std::fmt::Debug;
+use std::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
+
+mod sealed {
+    pub trait Sealed {}
+    impl Sealed for f32 {}
+    impl Sealed for f64 {}
+}
+
+/// A floating-point type the MTRNN can run on: `f32` (fast path) or `f64`
+/// (reference precision for gradient checks). Sealed: it cannot be
+/// implemented outside this crate.
+pub trait Float:
+    Copy
+    + Send
+    + Sync
+    + Debug
+    + Default
+    + PartialOrd
+    + PartialEq
+    + 'static
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Div<Output = Self>
+    + Neg<Output = Self>
+    + AddAssign
+    + SubAssign
+    + MulAssign
+    + sealed::Sealed
+{
+    /// 0.
+    const ZERO: Self;
+    /// 1.
+    const ONE: Self;
+    /// The safetensors dtype of this type.
+    const DTYPE: safetensors::Dtype;
+    /// Short name (`"f32"` / `"f64"`).
+    const NAME: &'static str;
+
+    /// Converts from `f64` (rounding for `f32`).
+    fn from_f64(x: f64) -> Self;
+    /// Converts to `f64` (exact).
+    fn to_f64(self) -> f64;
+    /// Square root.
+    fn sqrt(self) -> Self;
+    /// Whether the value is neither NaN nor infinite.
+    fn is_finite(self) -> bool;
+    /// Little-endian bytes of a slice.
+    fn slice_to_le_bytes(xs: &[Self]) -> Vec<u8>;
+    /// Reads a slice from little-endian bytes; `None` if the length is not a
+    /// multiple of the element size.
+    fn slice_from_le_bytes(bytes: &[u8]) -> Option<Vec<Self>>;
+
+    /// In-place logistic sigmoid `x <- 1 / (1 + exp(-x))`.
+    fn sigmoid_inplace(xs: &mut [Self]);
+
+    /// `C[m x n] += A[m x k] * B[k x n]`.
+    ///
+    /// `A(i, p)` is `a[i * rsa + p * csa]`, row `p` of `B` starts at
+    /// `b[p * ldb]` and row `i` of `C` at `c[i * ldc]`; columns of `B` and `C`
+    /// are contiguous.
+    ///
+    /// # Panics
+    /// Panics if a slice is too short for the given dimensions (an internal
+    /// invariant; callers inside this crate size their buffers).
+    #[allow(clippy::too_many_arguments)]
+    fn gemm_acc(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[Self],
+        rsa: usize,
+        csa: usize,
+        b: &[Self],
+        ldb: usize,
+        c: &mut [Self],
+        ldc: usize,
+    );
+}
+
+#[allow(clippy::too_many_arguments)]
+fn check_gemm_bounds<T>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[T],
+    rsa: usize,
+    csa: usize,
+    b: &[T],
+    ldb: usize,
+    c: &[T],
+    ldc: usize,
+) {
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    assert!((m - 1) * rsa + (k - 1) * csa < a.len(), "gemm: A too short");
+    assert!((k - 1) * ldb + n <= b.len(), "gemm: B too short");
+    assert!((m - 1) * ldc + n <= c.len(), "gemm: C too short");
+}
+
+/// Portable GEMM loop: row `i` of C accumulates `A(i,p) * B[p, :]`. The
+/// inner loop is a contiguous axpy, which compilers vectorise.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn gemm_portable<T: Float>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[T],
+    rsa: usize,
+    csa: usize,
+    b: &[T],
+    ldb: usize,
+    c: &mut [T],
+    ldc: usize,
+) {
+    for i in 0..m {
+        let crow = &mut c[i * ldc..i * ldc + n];
+        for p in 0..k {
+            let aip = a[i * rsa + p * csa];
+            let brow = &b[p * ldb..p * ldb + n];
+            for (cv, &bv) in crow.iter_mut().zip(brow) {
+                *cv += aip * bv;
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::gemm_portable;
+    use std::arch::x86_64::*;
+
+    /// The portable loop compiled with AVX2 and FMA enabled.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn gemm_avx2(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[f32],
+        rsa: usize,
+        csa: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+    ) {
+        gemm_portable(m, n, k, a, rsa, csa, b, ldb, c, ldc)
+    }
+
+    /// Register-blocked micro-kernel: `R` rows of C by `V` vectors of 16
+    /// columns, all held in zmm registers across the whole `k` loop.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn micro<const R: usize, const V: usize>(
+        k: usize,
+        a: *const f32,
+        rsa: usize,
+        csa: usize,
+        b: *const f32,
+        ldb: usize,
+        c: *mut f32,
+        ldc: usize,
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); V]; R];
+        for p in 0..k {
+            let brow = b.add(p * ldb);
+            let mut bv = [_mm512_setzero_ps(); V];
+            for (q, v) in bv.iter_mut().enumerate() {
+                *v = _mm512_loadu_ps(brow.add(16 * q));
+            }
+            let ap = a.add(p * csa);
+            for (r, accr) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_ps(*ap.add(r * rsa));
+                for q in 0..V {
+                    accr[q] = _mm512_fmadd_ps(av, bv[q], accr[q]);
+                }
+            }
+        }
+        for (r, accr) in acc.iter().enumerate() {
+            let crow = c.add(r * ldc);
+            for (q, v) in accr.iter().enumerate() {
+                let dst = crow.add(16 * q);
+                _mm512_storeu_ps(dst, _mm512_add_ps(_mm512_loadu_ps(dst), *v));
+            }
+        }
+    }
+
+    /// AVX-512 GEMM for `n % 16 == 0`. Bounds are checked by the caller.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn gemm_avx512(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[f32],
+        rsa: usize,
+        csa: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+    ) {
+        debug_assert!(n.is_multiple_of(16));
+        // The k dimension is cut into panels of KC rows of B so that a panel
+        // (and the matching columns of A) stays in L2 while every block of C
+        // sweeps over it; this matters for the weight gradient, where k is
+        // thousands of stored steps.
+        const KC: usize = 256;
+        let (ap, bp, cp) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+        let mut p0 = 0;
+        while p0 < k {
+            let kc = (k - p0).min(KC);
+            let mut i = 0;
+            while i < m {
+                let mr = (m - i).min(6);
+                let mut j = 0;
+                while j < n {
+                    let wide = n - j >= 64;
+                    let a0 = ap.add(i * rsa + p0 * csa);
+                    let b0 = bp.add(p0 * ldb + j);
+                    let c0 = cp.add(i * ldc + j);
+                    macro_rules! call {
+                        ($r:literal) => {
+                            if wide {
+                                micro::<$r, 4>(kc, a0, rsa, csa, b0, ldb, c0, ldc)
+                            } else {
+                                micro::<$r, 1>(kc, a0, rsa, csa, b0, ldb, c0, ldc)
+                            }
+                        };
+                    }
+                    match mr {
+                        6 => call!(6),
+                        5 => call!(5),
+                        4 => call!(4),
+                        3 => call!(3),
+                        2 => call!(2),
+                        _ => call!(1),
+                    }
+                    j += if wide { 64 } else { 16 };
+                }
+                i += mr;
+            }
+            p0 += kc;
+        }
+    }
+
+    /// The vectorisable sigmoid compiled for AVX-512.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn sigmoid_avx512(xs: &mut [f32]) {
+        super::sigmoid_f32_portable(xs)
+    }
+
+    /// The vectorisable sigmoid compiled for AVX2+FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn sigmoid_avx2(xs: &mut [f32]) {
+        super::sigmoid_f32_portable(xs)
+    }
+}
+
+/// Which f32 kernel set this CPU runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KernelKind {
+    /// AVX-512 register-blocked micro-kernel.
+    Avx512,
+    /// Auto-vectorised loop compiled for AVX2 + FMA.
+    Avx2,
+    /// Portable loop (whatever the baseline target vectorises to).
+    Portable,
+}
+
+/// The f32 kernel set chosen at run time on this machine.
+pub fn kernel_kind() -> KernelKind {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return KernelKind::Avx512;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            return KernelKind::Avx2;
+        }
+    }
+    KernelKind::Portable
+}
+
+/// `exp(x)` for f32, written so that a loop over it vectorises: range
+/// reduction `x = n ln2 + r` with `|r| <= ln2/2`, then the degree-7 Taylor
+/// polynomial of `e^r` (truncation error below 5e-9 relative, under f32
+/// precision), then scaling by `2^n` through the exponent bits.
+#[inline(always)]
+fn exp_f32(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // Rounds to the nearest integer for |v| < 2^22.
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0 / 5040.0;
+    let p = p * r + 1.0 / 720.0;
+    let p = p * r + 1.0 / 120.0;
+    let p = p * r + 1.0 / 24.0;
+    let p = p * r + 1.0 / 6.0;
+    let p = p * r + 0.5;
+    let p = p * r + 1.0;
+    let p = p * r + 1.0;
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    p * scale
+}
+
+#[inline(always)]
+fn sigmoid_f32_portable(xs: &mut [f32]) {
+    for x in xs.iter_mut() {
+        *x = 1.0 / (1.0 + exp_f32(-*x));
+    }
+}
+
+impl Float for f32 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    const DTYPE: safetensors::Dtype = safetensors::Dtype::F32;
+    const NAME: &'static str = "f32";
+
+    #[inline]
+    fn from_f64(x: f64) -> Self {
+        x as f32
+    }
+    #[inline]
+    fn to_f64(self) -> f64 {
+        self as f64
+    }
+    #[inline]
+    fn sqrt(self) -> Self {
+        f32::sqrt(self)
+    }
+    #[inline]
+    fn is_finite(self) -> bool {
+        f32::is_finite(self)
+    }
+    fn slice_to_le_bytes(xs: &[Self]) -> Vec<u8> {
+        xs.iter().flat_map(|x| x.to_le_bytes()).collect()
+    }
+    fn slice_from_le_bytes(bytes: &[u8]) -> Option<Vec<Self>> {
+        if !bytes.len().is_multiple_of(4) {
+            return None;
+        }
+        Some(
+            bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+        )
+    }
+
+    fn sigmoid_inplace(xs: &mut [Self]) {
+        #[cfg(target_arch = "x86_64")]
+        match kernel_kind() {
+            // SAFETY: the CPU feature was detected at run time.
+            KernelKind::Avx512 => return unsafe { x86::sigmoid_avx512(xs) },
+            // SAFETY: as above.
+            KernelKind::Avx2 => return unsafe { x86::sigmoid_avx2(xs) },
+            KernelKind::Portable => {}
+        }
+        sigmoid_f32_portable(xs)
+    }
+
+    fn gemm_acc(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[Self],
+        rsa: usize,
+        csa: usize,
+        b: &[Self],
+        ldb: usize,
+        c: &mut [Self],
+        ldc: usize,
+    ) {
+        check_gemm_bounds(m, n, k, a, rsa, csa, b, ldb, c, ldc);
+        if m == 0 || n == 0 || k == 0 {
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        match kernel_kind() {
+            KernelKind::Avx512 if n.is_multiple_of(16) => {
+                // SAFETY: avx512f detected; bounds checked above.
+                return unsafe { x86::gemm_avx512(m, n, k, a, rsa, csa, b, ldb, c, ldc) };
+            }
+            KernelKind::Avx512 | KernelKind::Avx2 => {
+                // SAFETY: avx2+fma are implied by avx512f or detected.
+                return unsafe { x86::gemm_avx2(m, n, k, a, rsa, csa, b, ldb, c, ldc) };
+            }
+            KernelKind::Portable => {}
+        }
+        gemm_portable(m, n, k, a, rsa, csa, b, ldb, c, ldc)
+    }
+}
+
+impl Float for f64 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    const DTYPE: safetensors::Dtype = safetensors::Dtype::F64;
+    const NAME: &'static str = "f64";
+
+    #[inline]
+    fn from_f64(x: f64) -> Self {
+        x
+    }
+    #[inline]
+    fn to_f64(self) -> f64 {
+        self
+    }
+    #[inline]
+    fn sqrt(self) -> Self {
+        f64::sqrt(self)
+    }
+    #[inline]
+    fn is_finite(self) -> bool {
+        f64::is_finite(self)
+    }
+    fn slice_to_le_bytes(xs: &[Self]) -> Vec<u8> {
+        xs.iter().flat_map(|x| x.to_le_bytes()).collect()
+    }
+    fn slice_from_le_bytes(bytes: &[u8]) -> Option<Vec<Self>> {
+        if !bytes.len().is_multiple_of(8) {
+            return None;
+        }
+        Some(
+            bytes
+                .chunks_exact(8)
+                .map(|c| {
+                    let mut b = [0u8; 8];
+                    b.copy_from_slice(c);
+                    f64::from_le_bytes(b)
+                })
+                .collect(),
+        )
+    }
+    fn sigmoid_inplace(xs: &mut [Self]) {
+        for x in xs.iter_mut() {
+            *x = 1.0 / (1.0 + (-*x).exp());
+        }
+    }
+    fn gemm_acc(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[Self],
+        rsa: usize,
+        csa: usize,
+        b: &[Self],
+        ldb: usize,
+        c: &mut [Self],
+        ldc: usize,
+    ) {
+        check_gemm_bounds(m, n, k, a, rsa, csa, b, ldb, c, ldc);
+        gemm_portable(m, n, k, a, rsa, csa, b, ldb, c, ldc)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive(m: usize, n: usize, k: usize, a: &[f64], b: &[f64]) -> Vec<f64> {
+        let mut c = vec![0.0; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                for p in 0..k {
+                    c[i * n + j] += a[i * k + p] * b[p * n + j];
+                }
+            }
+        }
+        c
+    }
+
+    #[test]
+    fn gemm_f32_matches_naive_on_awkward_shapes() {
+        for &(m, n, k) in &[
+            (1, 16, 1),
+            (7, 80, 13),
+            (13, 128, 127),
+            (6, 64, 5),
+            (3, 20, 9),
+        ] {
+            let a: Vec<f32> = (0..m * k)
+                .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
+                .collect();
+            let b: Vec<f32> = (0..k * n)
+                .map(|i| ((i * 53 % 97) as f32) / 48.0 - 1.0)
+                .collect();
+            let mut c = vec![0.5f32; m * n];
+            f32::gemm_acc(m, n, k, &a, k, 1, &b, n, &mut c, n);
+            let a64: Vec<f64> = a.iter().map(|&x| x as f64).collect();
+            let b64: Vec<f64> = b.iter().map(|&x| x as f64).collect();
+            let want = naive(m, n, k, &a64, &b64);
+            for (got, want) in c.iter().zip(&want) {
+                assert!(
+                    (*got as f64 - 0.5 - want).abs() < 1e-4,
+                    "{m}x{n}x{k}: {got} vs {want}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn gemm_transposed_a_access() {
+        // A(i,p) = at[p * m + i]: C = At^T * B.
+        let (m, n, k) = (10, 32, 17);
+        let at: Vec<f32> = (0..k * m).map(|i| (i % 7) as f32 - 3.0).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 - 2.0).collect();
+        let mut c = vec![0.0f32; m * n];
+        f32::gemm_acc(m, n, k, &at, 1, m, &b, n, &mut c, n);
+        for i in 0..m {
+            for j in 0..n {
+                let want: f32 = (0..k).map(|p| at[p * m + i] * b[p * n + j]).sum();
+                assert_eq!(c[i * n + j], want);
+            }
+        }
+    }
+
+    #[test]
+    fn fast_sigmoid_is_accurate() {
+        let mut xs: Vec<f32> = (-2000..=2000).map(|i| i as f32 * 0.05).collect();
+        let want: Vec<f64> = xs
+            .iter()
+            .map(|&x| 1.0 / (1.0 + (-(x as f64)).exp()))
+            .collect();
+        f32::sigmoid_inplace(&mut xs);
+        for (got, want) in xs.iter().zip(&want) {
+            let err = (*got as f64 - want).abs();
+            assert!(err <= 5e-7 * want.max(1e-30) + 1e-37, "{got} vs {want}");
+        }
+        let mut extreme = [f32::MAX, -f32::MAX, 1e30, -1e30, 0.0];
+        f32::sigmoid_inplace(&mut extreme);
+        assert_eq!(extreme[0], 1.0);
+        assert!(extreme[1] >= 0.0 && extreme[1] < 1e-37);
+        assert_eq!(extreme[4], 0.5);
+    }
+}

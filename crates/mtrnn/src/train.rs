@@ -1,0 +1,1001 @@
+//! The BPTT trainer: mini-batches, Adam or SGD, clipping, noise, per-group
+//! loss weights, early stopping, checkpoints that resume exactly, a
+//! progress bar and a CSV loss log.
+//!
+//! # Speed choices
+//! - Each mini-batch is split into `chunks` contiguous parts that run on
+//!   their own threads; every step of a part is one small GEMM
+//!   (`chunk x N` times `N x N`) forward and one backward. The parts share
+//!   nothing until their gradients are summed, in chunk order, so results do
+//!   not depend on the thread count.
+//! - The weight gradient is not accumulated step by step: the backward
+//!   stores every step's deltas and one large GEMM `D^T X` per part forms it
+//!   at the end.
+//! - Noise is drawn per (seed, epoch, sequence), so it too is independent of
+//!   batching and threads, and a resumed run draws the same noise.
+
+use std::fs::OpenOptions;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+
+use crate::config::InitMode;
+use crate::data::{MixSchedule, ResolvedMix, Sequence};
+use crate::engine::{self, ChunkGrads, Workspace};
+use crate::error::{MtrnnError, Result};
+use crate::float::Float;
+use crate::io::{read_bytes, write_tensors, Loaded, OutTensor};
+use crate::model::{InitialState, Mtrnn};
+
+/// The optimizer.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Optimizer {
+    /// Adam (Kingma and Ba) with bias correction and no weight decay.
+    Adam {
+        /// Learning rate.
+        lr: f64,
+        /// First-moment decay.
+        beta1: f64,
+        /// Second-moment decay.
+        beta2: f64,
+        /// Denominator epsilon.
+        eps: f64,
+    },
+    /// Plain stochastic gradient descent with optional momentum.
+    Sgd {
+        /// Learning rate.
+        lr: f64,
+        /// Momentum (0 for none).
+        momentum: f64,
+    },
+}
+
+impl Optimizer {
+    /// Adam with the usual betas (0.9, 0.999) and eps 1e-8.
+    pub fn adam(lr: f64) -> Self {
+        Self::Adam {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
+    }
+
+    /// SGD without momentum.
+    pub fn sgd(lr: f64) -> Self {
+        Self::Sgd { lr, momentum: 0.0 }
+    }
+}
+
+/// Early stopping on the monitored loss (validation loss when a validation
+/// set is given, training loss otherwise).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EarlyStopping {
+    /// Epochs without an improvement larger than `min_delta` before
+    /// training stops.
+    pub patience: usize,
+    /// The smallest decrease that counts as an improvement.
+    pub min_delta: f64,
+}
+
+/// Training settings. `Default` gives Adam (lr 1e-3), full-batch BPTT,
+/// teacher forcing, no noise, 1000 epochs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Total epochs (a resumed run continues up to this count).
+    pub epochs: usize,
+    /// Sequences per mini-batch; `None` means all.
+    pub batch_size: Option<usize>,
+    /// The optimizer.
+    pub optimizer: Optimizer,
+    /// Clip the global gradient norm to this value.
+    pub clip_grad_norm: Option<f64>,
+    /// Standard deviation of Gaussian noise added to the observed inputs.
+    pub input_noise_std: f64,
+    /// Channel groups that receive noise; empty means all.
+    pub noise_groups: Vec<String>,
+    /// Loss weight per channel group (groups not listed weigh 1).
+    pub loss_weights: Vec<(String, f64)>,
+    /// How predictions are mixed into the inputs during training.
+    pub mix: MixSchedule,
+    /// Early stopping, if any.
+    pub early_stopping: Option<EarlyStopping>,
+    /// At the end, put back the parameters of the best monitored epoch.
+    pub restore_best: bool,
+    /// Seed for shuffling and noise.
+    pub seed: u64,
+    /// Parallel parts per mini-batch (results depend on this, not on the
+    /// thread count).
+    pub chunks: usize,
+    /// Worker threads; 0 means one per available core, at most `chunks`.
+    pub threads: usize,
+    /// Show a progress bar.
+    pub progress: bool,
+    /// Append one CSV line per epoch to this file.
+    pub log_csv: Option<PathBuf>,
+    /// Save a checkpoint here every `checkpoint_every` epochs and at the end.
+    pub checkpoint: Option<PathBuf>,
+    /// Checkpoint period in epochs.
+    pub checkpoint_every: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            epochs: 1000,
+            batch_size: None,
+            optimizer: Optimizer::adam(1e-3),
+            clip_grad_norm: None,
+            input_noise_std: 0.0,
+            noise_groups: Vec::new(),
+            loss_weights: Vec::new(),
+            mix: MixSchedule::teacher_forcing(),
+            early_stopping: None,
+            restore_best: false,
+            seed: 0,
+            chunks: 2,
+            threads: 0,
+            progress: false,
+            log_csv: None,
+            checkpoint: None,
+            checkpoint_every: 100,
+        }
+    }
+}
+
+/// What one epoch did.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochStats {
+    /// Epoch index (0-based).
+    pub epoch: usize,
+    /// Mean weighted squared error over the epoch's mini-batches.
+    pub train_loss: f64,
+    /// Validation loss, when a validation set was given.
+    pub val_loss: Option<f64>,
+    /// Global gradient norm of the last mini-batch (before clipping).
+    pub grad_norm: f64,
+}
+
+/// What [`Trainer::fit`] did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainReport {
+    /// Epochs completed in total (including those before a resume).
+    pub epochs_completed: usize,
+    /// Whether early stopping ended the run.
+    pub stopped_early: bool,
+    /// The best monitored loss and its epoch.
+    pub best: Option<(f64, usize)>,
+    /// Per-epoch statistics of this call.
+    pub history: Vec<EpochStats>,
+    /// Wall time of this call, in seconds.
+    pub seconds: f64,
+}
+
+/// Full gradients in model layout.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Gradients<T> {
+    /// `dL/dW`, `N x N`, zero outside the mask.
+    pub weights: Vec<T>,
+    /// `dL/db`.
+    pub bias: Vec<T>,
+    /// `dL/du(0)`, `init_rows x N`, zero outside learnable entries.
+    pub init_u: Vec<T>,
+    /// `dL/d(observed value)` per sequence, `[len][io]`: the total
+    /// derivative through both roles of an observation, input and target.
+    pub inputs: Vec<Vec<T>>,
+    /// The loss: weighted mean squared error.
+    pub loss: f64,
+}
+
+#[derive(Clone, Debug, Default)]
+struct OptState<T> {
+    step: u64,
+    m: [Vec<T>; 3],
+    v: [Vec<T>; 3],
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct TrainerState {
+    epoch: usize,
+    opt_step: u64,
+    best_loss_bits: Option<u64>,
+    best_epoch: usize,
+    bad_epochs: usize,
+    stopped: bool,
+}
+
+/// Trains an [`Mtrnn`] by backpropagation through time.
+///
+/// ```
+/// use mtrnn::{Mtrnn, MtrnnConfig, Sequence, TrainConfig, Trainer, Optimizer};
+/// let cfg = MtrnnConfig::three_level(2, 8, 3, 1.0, 3.0, 12.0);
+/// let model = Mtrnn::<f32>::new(cfg, 1).unwrap();
+/// let seq = Sequence::new(
+///     (0..40).flat_map(|t| {
+///         let p = t as f32 * 0.3;
+///         [0.5 + 0.3 * p.sin(), 0.5 + 0.3 * p.cos()]
+///     }).collect(),
+///     2,
+/// ).unwrap();
+/// let mut trainer = Trainer::new(model, TrainConfig {
+///     epochs: 200, optimizer: Optimizer::adam(0.01), ..Default::default()
+/// }).unwrap();
+/// let report = trainer.fit(&[seq], None).unwrap();
+/// assert!(report.history.last().unwrap().train_loss < report.history[0].train_loss);
+/// ```
+pub struct Trainer<T: Float = f32> {
+    model: Mtrnn<T>,
+    cfg: TrainConfig,
+    opt: OptState<T>,
+    state: TrainerState,
+    best_params: Option<[Vec<T>; 3]>,
+    workspaces: Vec<Workspace<T>>,
+    grads: Vec<ChunkGrads<T>>,
+}
+
+fn splitmix(mut x: u64) -> u64 {
+    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = x;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn derive_seed(seed: u64, a: u64, b: u64) -> u64 {
+    splitmix(splitmix(splitmix(seed) ^ a) ^ b.wrapping_mul(0xD6E8_FEB8_6659_FD93))
+}
+
+/// Per-channel vectors resolved from a config.
+struct Resolved<T> {
+    mix: ResolvedMix<T>,
+    loss_w: Option<Vec<T>>,
+    noise_mask: Vec<bool>,
+}
+
+impl<T: Float> Trainer<T> {
+    /// A trainer for `model`, with fresh optimizer state.
+    pub fn new(model: Mtrnn<T>, cfg: TrainConfig) -> Result<Self> {
+        let mut t = Self {
+            model,
+            cfg,
+            opt: OptState::default(),
+            state: TrainerState {
+                epoch: 0,
+                opt_step: 0,
+                best_loss_bits: None,
+                best_epoch: 0,
+                bad_epochs: 0,
+                stopped: false,
+            },
+            best_params: None,
+            workspaces: Vec::new(),
+            grads: Vec::new(),
+        };
+        t.check_config()?;
+        t.reset_optimizer();
+        Ok(t)
+    }
+
+    fn check_config(&self) -> Result<()> {
+        let c = &self.cfg;
+        let bad = |m: String| Err(MtrnnError::Invalid(m));
+        if c.chunks == 0 {
+            return bad("chunks must be at least 1".into());
+        }
+        if c.batch_size == Some(0) {
+            return bad("batch_size must be at least 1".into());
+        }
+        if !(c.input_noise_std.is_finite() && c.input_noise_std >= 0.0) {
+            return bad(format!("input_noise_std {} is invalid", c.input_noise_std));
+        }
+        if let Some(g) = c.clip_grad_norm {
+            if !(g.is_finite() && g > 0.0) {
+                return bad(format!("clip_grad_norm {g} must be positive"));
+            }
+        }
+        let lr = match c.optimizer {
+            Optimizer::Adam { lr, .. } | Optimizer::Sgd { lr, .. } => lr,
+        };
+        if !(lr.is_finite() && lr > 0.0) {
+            return bad(format!("learning rate {lr} must be positive"));
+        }
+        self.resolve().map(|_| ())
+    }
+
+    fn resolve(&self) -> Result<Resolved<T>> {
+        let cfg = &self.model.config;
+        let mix = self.cfg.mix.resolve::<T>(cfg)?;
+        let n_io = cfg.io_size();
+        let loss_w = if self.cfg.loss_weights.is_empty() {
+            None
+        } else {
+            let mut w = vec![T::ONE; n_io];
+            for (g, v) in &self.cfg.loss_weights {
+                if !(v.is_finite() && *v >= 0.0) {
+                    return Err(MtrnnError::Invalid(format!(
+                        "loss weight {v} for `{g}` is invalid"
+                    )));
+                }
+                for c in cfg.channel_range(g)? {
+                    w[c] = T::from_f64(*v);
+                }
+            }
+            Some(w)
+        };
+        let mut noise_mask = vec![self.cfg.noise_groups.is_empty(); n_io];
+        for g in &self.cfg.noise_groups {
+            for c in cfg.channel_range(g)? {
+                noise_mask[c] = true;
+            }
+        }
+        Ok(Resolved {
+            mix,
+            loss_w,
+            noise_mask,
+        })
+    }
+
+    fn reset_optimizer(&mut self) {
+        let sizes = [
+            self.model.w.len(),
+            self.model.bias.len(),
+            self.model.u0.len(),
+        ];
+        self.opt = OptState {
+            step: 0,
+            m: sizes.map(|s| vec![T::ZERO; s]),
+            v: sizes.map(|s| vec![T::ZERO; s]),
+        };
+    }
+
+    /// The model being trained.
+    pub fn model(&self) -> &Mtrnn<T> {
+        &self.model
+    }
+
+    /// Takes the trained model out.
+    pub fn into_model(self) -> Mtrnn<T> {
+        self.model
+    }
+
+    /// The training settings.
+    pub fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
+    /// Replaces the settings (for example to extend `epochs` after a resume).
+    pub fn set_config(&mut self, cfg: TrainConfig) -> Result<()> {
+        let old = std::mem::replace(&mut self.cfg, cfg);
+        if let Err(e) = self.check_config() {
+            self.cfg = old;
+            return Err(e);
+        }
+        Ok(())
+    }
+
+    /// Epochs completed so far.
+    pub fn epochs_completed(&self) -> usize {
+        self.state.epoch
+    }
+
+    fn check_data(&self, data: &[Sequence<T>], what: &str) -> Result<()> {
+        if data.is_empty() {
+            return Err(MtrnnError::Invalid(format!("the {what} set is empty")));
+        }
+        let n_io = self.model.n_io;
+        for (i, s) in data.iter().enumerate() {
+            if s.width() != n_io {
+                return Err(MtrnnError::Shape {
+                    what: format!("{what} sequence {i}"),
+                    expected: format!("{n_io} channels"),
+                    got: format!("{} channels", s.width()),
+                });
+            }
+            if s.len() < 2 {
+                return Err(MtrnnError::Invalid(format!(
+                    "{what} sequence {i} has {} step(s); at least 2 are needed",
+                    s.len()
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    fn init_row(&self, seq_id: usize) -> usize {
+        match self.model.config.init_mode {
+            InitMode::Shared => 0,
+            InitMode::PerSequence(_) => seq_id,
+        }
+    }
+
+    /// Loss and full gradients over `data` (one batch, no noise, current
+    /// parameters): the quantity the trainer descends. Sequence `i` uses
+    /// learned initial state `i` in a per-sequence model.
+    pub fn gradients(&mut self, data: &[Sequence<T>]) -> Result<Gradients<T>> {
+        self.check_data(data, "training")?;
+        self.check_init_rows(data.len())?;
+        let res = self.resolve()?;
+        let ids: Vec<usize> = (0..data.len()).collect();
+        let (loss, _) = self.batch_gradients(data, &ids, &res, None, true)?;
+        let mut g = self.assemble(&ids);
+        let inputs = self
+            .grads
+            .iter_mut()
+            .flat_map(|c| std::mem::take(&mut c.input))
+            .collect();
+        g.inputs = inputs;
+        g.loss = loss;
+        Ok(g)
+    }
+
+    fn check_init_rows(&self, count: usize) -> Result<()> {
+        if let InitMode::PerSequence(rows) = self.model.config.init_mode {
+            if rows != count {
+                return Err(MtrnnError::Invalid(format!(
+                    "the model has {rows} per-sequence initial states but the training set has {count} sequences"
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Forward and backward over the sequences `ids` of `data`; leaves the
+    /// chunk gradients in `self.grads` and returns (mean loss, chunk count).
+    fn batch_gradients(
+        &mut self,
+        data: &[Sequence<T>],
+        ids: &[usize],
+        res: &Resolved<T>,
+        epoch: Option<usize>,
+        want_input: bool,
+    ) -> Result<(f64, usize)> {
+        let chunks = self.cfg.chunks.min(ids.len()).max(1);
+        let per = ids.len().div_ceil(chunks);
+        let parts: Vec<&[usize]> = ids.chunks(per).collect();
+        let count: usize = ids
+            .iter()
+            .map(|&i| (data[i].len() - 1) * self.model.n_io)
+            .sum();
+        let scale = T::from_f64(1.0 / count as f64);
+        while self.workspaces.len() < parts.len() {
+            self.workspaces.push(Workspace::new());
+            self.grads.push(ChunkGrads::default());
+        }
+        let noise_std = self.cfg.input_noise_std;
+        let seed = self.cfg.seed;
+        let model = &self.model;
+        let u0_rows: Vec<Vec<Vec<T>>> = parts
+            .iter()
+            .map(|p| {
+                p.iter()
+                    .map(|&i| {
+                        let r = self.init_row(i);
+                        model.u0[r * model.n..(r + 1) * model.n].to_vec()
+                    })
+                    .collect()
+            })
+            .collect();
+        let work = |part: &[usize], u0: &[Vec<T>], ws: &mut Workspace<T>, g: &mut ChunkGrads<T>| {
+            let seqs: Vec<&Sequence<T>> = part.iter().map(|&i| &data[i]).collect();
+            let noise: Option<Vec<Vec<T>>> = match epoch {
+                Some(e) if noise_std > 0.0 => Some(
+                    part.iter()
+                        .map(|&i| {
+                            let mut rng =
+                                ChaCha8Rng::seed_from_u64(derive_seed(seed, e as u64, i as u64));
+                            let normal = Normal::new(0.0, noise_std).expect("valid std");
+                            let n_io = model.n_io;
+                            (0..data[i].len() * n_io)
+                                .map(|k| {
+                                    let z: f64 = normal.sample(&mut rng);
+                                    if res.noise_mask[k % n_io] {
+                                        T::from_f64(z)
+                                    } else {
+                                        T::ZERO
+                                    }
+                                })
+                                .collect()
+                        })
+                        .collect(),
+                ),
+                _ => None,
+            };
+            let u0 = engine::stack_u0(model, u0);
+            let sse = engine::forward(
+                model,
+                ws,
+                &seqs,
+                &u0,
+                &res.mix,
+                noise.as_deref(),
+                res.loss_w.as_deref(),
+            );
+            engine::backward(
+                model,
+                ws,
+                &seqs,
+                &res.mix,
+                res.loss_w.as_deref(),
+                scale,
+                g,
+                want_input,
+            );
+            sse
+        };
+        let threads = match self.cfg.threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            t => t,
+        }
+        .min(parts.len())
+        .max(1);
+        let mut sses = vec![0.0; parts.len()];
+        let slots: Vec<(&mut Workspace<T>, &mut ChunkGrads<T>)> = self
+            .workspaces
+            .iter_mut()
+            .zip(self.grads.iter_mut())
+            .collect();
+        if threads == 1 {
+            for (k, (ws, g)) in slots.into_iter().take(parts.len()).enumerate() {
+                sses[k] = work(parts[k], &u0_rows[k], ws, g);
+            }
+        } else {
+            // Deal the parts out round-robin to `threads` workers.
+            type Slot<'a, T> = (usize, &'a mut Workspace<T>, &'a mut ChunkGrads<T>);
+            let mut buckets: Vec<Vec<Slot<'_, T>>> = (0..threads).map(|_| Vec::new()).collect();
+            for (k, (ws, g)) in slots.into_iter().take(parts.len()).enumerate() {
+                buckets[k % threads].push((k, ws, g));
+            }
+            let work = &work;
+            let parts = &parts;
+            let u0_rows = &u0_rows;
+            let results: Vec<Vec<(usize, f64)>> = std::thread::scope(|s| {
+                let mut iter = buckets.into_iter();
+                let first = iter.next().unwrap_or_default();
+                let handles: Vec<_> = iter
+                    .map(|bucket| {
+                        s.spawn(move || {
+                            bucket
+                                .into_iter()
+                                .map(|(k, ws, g)| (k, work(parts[k], &u0_rows[k], ws, g)))
+                                .collect::<Vec<_>>()
+                        })
+                    })
+                    .collect();
+                let mut out = vec![first
+                    .into_iter()
+                    .map(|(k, ws, g)| (k, work(parts[k], &u0_rows[k], ws, g)))
+                    .collect::<Vec<_>>()];
+                for h in handles {
+                    out.push(h.join().expect("training worker panicked"));
+                }
+                out
+            });
+            for (k, sse) in results.into_iter().flatten() {
+                sses[k] = sse;
+            }
+        }
+        let total: f64 = sses.iter().sum();
+        Ok((total / count as f64, parts.len()))
+    }
+
+    /// Sums chunk gradients (in chunk order) into model layout.
+    fn assemble(&self, ids: &[usize]) -> Gradients<T> {
+        let m = &self.model;
+        let (n, np) = (m.n, m.dense.np);
+        let chunks = self.cfg.chunks.min(ids.len()).max(1);
+        let per = ids.len().div_ceil(chunks);
+        let parts: Vec<&[usize]> = ids.chunks(per).collect();
+        let mut gw = vec![T::ZERO; n * n];
+        let mut gb = vec![T::ZERO; n];
+        let mut gu = vec![T::ZERO; m.u0.len()];
+        for (part, g) in parts.iter().zip(&self.grads) {
+            for i in 0..n {
+                for j in 0..n {
+                    gw[i * n + j] += g.w[i * np + j];
+                }
+                gb[i] += g.b[i];
+            }
+            for (b, &seq) in part.iter().enumerate() {
+                let r = self.init_row(seq);
+                for k in 0..n {
+                    if m.init_mask[k] {
+                        gu[r * n + k] += g.u0[b * np + k];
+                    }
+                }
+            }
+        }
+        for (g, &mk) in gw.iter_mut().zip(&m.mask) {
+            if !mk {
+                *g = T::ZERO;
+            }
+        }
+        Gradients {
+            weights: gw,
+            bias: gb,
+            init_u: gu,
+            inputs: Vec::new(),
+            loss: 0.0,
+        }
+    }
+
+    fn apply(&mut self, mut g: Gradients<T>) -> f64 {
+        let norm = g
+            .weights
+            .iter()
+            .chain(&g.bias)
+            .chain(&g.init_u)
+            .map(|x| {
+                let v = x.to_f64();
+                v * v
+            })
+            .sum::<f64>()
+            .sqrt();
+        if let Some(max) = self.cfg.clip_grad_norm {
+            if norm > max {
+                let s = T::from_f64(max / norm);
+                for x in g.weights.iter_mut().chain(&mut g.bias).chain(&mut g.init_u) {
+                    *x *= s;
+                }
+            }
+        }
+        self.opt.step += 1;
+        let step = self.opt.step;
+        let model = &mut self.model;
+        let params: [&mut Vec<T>; 3] = [&mut model.w, &mut model.bias, &mut model.u0];
+        let grads = [&g.weights, &g.bias, &g.init_u];
+        for (k, (p, gr)) in params.into_iter().zip(grads).enumerate() {
+            let (m, v) = (&mut self.opt.m[k], &mut self.opt.v[k]);
+            match self.cfg.optimizer {
+                Optimizer::Adam {
+                    lr,
+                    beta1,
+                    beta2,
+                    eps,
+                } => {
+                    let (b1, b2) = (T::from_f64(beta1), T::from_f64(beta2));
+                    let c1 = T::from_f64(1.0 / (1.0 - beta1.powi(step as i32)));
+                    let c2 = T::from_f64(1.0 / (1.0 - beta2.powi(step as i32)));
+                    let (lr, eps) = (T::from_f64(lr), T::from_f64(eps));
+                    for i in 0..p.len() {
+                        let gi = gr[i];
+                        m[i] = b1 * m[i] + (T::ONE - b1) * gi;
+                        v[i] = b2 * v[i] + (T::ONE - b2) * gi * gi;
+                        let mh = m[i] * c1;
+                        let vh = v[i] * c2;
+                        p[i] -= lr * mh / (vh.sqrt() + eps);
+                    }
+                }
+                Optimizer::Sgd { lr, momentum } => {
+                    let (lr, mu) = (T::from_f64(lr), T::from_f64(momentum));
+                    for i in 0..p.len() {
+                        m[i] = mu * m[i] + gr[i];
+                        p[i] -= lr * m[i];
+                    }
+                }
+            }
+        }
+        // Entries outside the mask / learnable set have zero gradient and
+        // zero moments, so they stay exactly where they were.
+        model.rebuild();
+        norm
+    }
+
+    /// Runs one epoch (all mini-batches, one optimizer step each) and
+    /// returns its statistics. [`Trainer::fit`] calls this in a loop.
+    pub fn train_epoch(&mut self, data: &[Sequence<T>]) -> Result<EpochStats> {
+        self.check_data(data, "training")?;
+        self.check_init_rows(data.len())?;
+        let res = self.resolve()?;
+        let epoch = self.state.epoch;
+        let mut ids: Vec<usize> = (0..data.len()).collect();
+        let bs = self.cfg.batch_size.unwrap_or(data.len()).min(data.len());
+        if bs < data.len() {
+            let mut rng =
+                ChaCha8Rng::seed_from_u64(derive_seed(self.cfg.seed, epoch as u64, u64::MAX));
+            ids.shuffle(&mut rng);
+        }
+        let mut loss_sum = 0.0;
+        let mut batches = 0;
+        let mut grad_norm = 0.0;
+        for batch in ids.chunks(bs) {
+            let (loss, _) = self.batch_gradients(data, batch, &res, Some(epoch), false)?;
+            let g = self.assemble(batch);
+            grad_norm = self.apply(g);
+            loss_sum += loss;
+            batches += 1;
+        }
+        self.state.epoch += 1;
+        self.state.opt_step = self.opt.step;
+        let stats = EpochStats {
+            epoch,
+            train_loss: loss_sum / batches as f64,
+            val_loss: None,
+            grad_norm,
+        };
+        if !(stats.train_loss.is_finite() && grad_norm.is_finite()) {
+            return Err(MtrnnError::Invalid(format!(
+                "training diverged at epoch {epoch}: loss {}, gradient norm {grad_norm}",
+                stats.train_loss
+            )));
+        }
+        Ok(stats)
+    }
+
+    /// Weighted mean squared error over `data` under the training mix,
+    /// without noise. Sequence `i` of a per-sequence model uses the mean
+    /// initial state (validation sequences have no learned state of their
+    /// own).
+    pub fn evaluate(&self, data: &[Sequence<T>]) -> Result<f64> {
+        self.check_data(data, "evaluation")?;
+        let res = self.resolve()?;
+        let init = match self.model.config.init_mode {
+            InitMode::Shared => InitialState::Learned(0),
+            InitMode::PerSequence(_) => InitialState::Mean,
+        };
+        let u0 = self.model.initial_u(&init)?;
+        let refs: Vec<&Sequence<T>> = data.iter().collect();
+        let mut ws = Workspace::new();
+        let stacked = engine::stack_u0(&self.model, &vec![u0; refs.len()]);
+        let sse = engine::forward(
+            &self.model,
+            &mut ws,
+            &refs,
+            &stacked,
+            &res.mix,
+            None,
+            res.loss_w.as_deref(),
+        );
+        let count: usize = data.iter().map(|s| (s.len() - 1) * self.model.n_io).sum();
+        Ok(sse / count as f64)
+    }
+
+    /// Trains until `epochs` is reached or early stopping ends the run.
+    /// `val`, when given, is the monitored set for early stopping and
+    /// `restore_best`.
+    pub fn fit(
+        &mut self,
+        train: &[Sequence<T>],
+        val: Option<&[Sequence<T>]>,
+    ) -> Result<TrainReport> {
+        let start = Instant::now();
+        self.check_data(train, "training")?;
+        if let Some(v) = val {
+            self.check_data(v, "validation")?;
+        }
+        let bar = if self.cfg.progress {
+            let b = indicatif::ProgressBar::new(self.cfg.epochs as u64);
+            b.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "mtrnn {bar:30} {pos}/{len} epochs {msg} [{elapsed_precise}<{eta_precise}]",
+                )
+                .expect("valid template"),
+            );
+            b.set_position(self.state.epoch as u64);
+            b
+        } else {
+            indicatif::ProgressBar::hidden()
+        };
+        let mut history = Vec::new();
+        let mut log = match &self.cfg.log_csv {
+            Some(p) => Some(CsvLog::open(p)?),
+            None => None,
+        };
+        while self.state.epoch < self.cfg.epochs && !self.state.stopped {
+            let mut stats = self.train_epoch(train)?;
+            if let Some(v) = val {
+                stats.val_loss = Some(self.evaluate(v)?);
+            }
+            let monitored = stats.val_loss.unwrap_or(stats.train_loss);
+            let min_delta = self
+                .cfg
+                .early_stopping
+                .as_ref()
+                .map_or(0.0, |e| e.min_delta);
+            let improved = match self.state.best_loss_bits {
+                None => true,
+                Some(b) => monitored < f64::from_bits(b) - min_delta,
+            };
+            if improved {
+                self.state.best_loss_bits = Some(monitored.to_bits());
+                self.state.best_epoch = stats.epoch;
+                self.state.bad_epochs = 0;
+                if self.cfg.restore_best {
+                    self.best_params = Some([
+                        self.model.w.clone(),
+                        self.model.bias.clone(),
+                        self.model.u0.clone(),
+                    ]);
+                }
+            } else {
+                self.state.bad_epochs += 1;
+            }
+            if let Some(es) = &self.cfg.early_stopping {
+                if self.state.bad_epochs >= es.patience.max(1) {
+                    self.state.stopped = true;
+                }
+            }
+            if let Some(l) = log.as_mut() {
+                l.write(&stats, start.elapsed().as_secs_f64())?;
+            }
+            bar.set_position(self.state.epoch as u64);
+            bar.set_message(format!(
+                "loss {:.3e}{}",
+                stats.train_loss,
+                stats
+                    .val_loss
+                    .map_or(String::new(), |v| format!(" val {v:.3e}"))
+            ));
+            history.push(stats);
+            if let Some(p) = self.cfg.checkpoint.clone() {
+                let every = self.cfg.checkpoint_every.max(1);
+                if self.state.epoch.is_multiple_of(every) {
+                    self.save_checkpoint(&p)?;
+                }
+            }
+        }
+        bar.finish_and_clear();
+        let stopped_early = self.state.stopped;
+        if let Some(p) = self.cfg.checkpoint.clone() {
+            self.save_checkpoint(&p)?;
+        }
+        if self.cfg.restore_best {
+            if let Some([w, b, u]) = self.best_params.clone() {
+                self.model.w = w;
+                self.model.bias = b;
+                self.model.u0 = u;
+                self.model.rebuild();
+            }
+        }
+        Ok(TrainReport {
+            epochs_completed: self.state.epoch,
+            stopped_early,
+            best: self
+                .state
+                .best_loss_bits
+                .map(|b| (f64::from_bits(b), self.state.best_epoch)),
+            history,
+            seconds: start.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Saves model, optimizer state, counters and settings, atomically, so
+    /// that [`Trainer::resume`] continues bit for bit.
+    pub fn save_checkpoint(&self, path: impl AsRef<Path>) -> Result<()> {
+        let n = self.model.n;
+        let rows = self.model.config.init_rows();
+        let shapes = [vec![n, n], vec![n], vec![rows, n]];
+        let names = ["weights", "bias", "init_u"];
+        let mut tensors = self.model.model_tensors();
+        for k in 0..3 {
+            tensors.push(OutTensor::float(
+                format!("opt.m.{}", names[k]),
+                shapes[k].clone(),
+                &self.opt.m[k],
+            ));
+            tensors.push(OutTensor::float(
+                format!("opt.v.{}", names[k]),
+                shapes[k].clone(),
+                &self.opt.v[k],
+            ));
+        }
+        if let Some(best) = &self.best_params {
+            for k in 0..3 {
+                tensors.push(OutTensor::float(
+                    format!("best.{}", names[k]),
+                    shapes[k].clone(),
+                    &best[k],
+                ));
+            }
+        }
+        let mut meta = self.model.model_metadata("mtrnn-checkpoint/1");
+        let mut state = self.state.clone();
+        state.opt_step = self.opt.step;
+        meta.insert(
+            "trainer_state".into(),
+            serde_json::to_string(&state).expect("state serialises"),
+        );
+        meta.insert(
+            "train_config".into(),
+            serde_json::to_string(&self.cfg).expect("config serialises"),
+        );
+        write_tensors(path.as_ref(), &tensors, meta)
+    }
+
+    /// Restores a trainer from [`Trainer::save_checkpoint`]. `cfg` replaces
+    /// the stored settings (pass the same ones, with a larger `epochs` if
+    /// wanted, to continue exactly); `None` keeps the stored ones.
+    pub fn resume(path: impl AsRef<Path>, cfg: Option<TrainConfig>) -> Result<Self> {
+        let path = path.as_ref();
+        let bytes = read_bytes(path)?;
+        let file = Loaded::parse(path, &bytes)?;
+        if file.meta("format")? != "mtrnn-checkpoint/1" {
+            return Err(file.err("not an MTRNN checkpoint (format is not mtrnn-checkpoint/1)"));
+        }
+        let model = Mtrnn::<T>::from_loaded(&file, "")?;
+        let state: TrainerState = serde_json::from_str(file.meta("trainer_state")?)
+            .map_err(|e| file.err(format!("metadata `trainer_state` is invalid: {e}")))?;
+        let stored: TrainConfig = serde_json::from_str(file.meta("train_config")?)
+            .map_err(|e| file.err(format!("metadata `train_config` is invalid: {e}")))?;
+        let n = model.n;
+        let rows = model.config.init_rows();
+        let shapes = [vec![n, n], vec![n], vec![rows, n]];
+        let names = ["weights", "bias", "init_u"];
+        let mut opt = OptState {
+            step: state.opt_step,
+            ..Default::default()
+        };
+        for k in 0..3 {
+            opt.m[k] = file.float::<T>(&format!("opt.m.{}", names[k]), &shapes[k])?;
+            opt.v[k] = file.float::<T>(&format!("opt.v.{}", names[k]), &shapes[k])?;
+        }
+        let best_params = if file.has("best.weights") {
+            Some([
+                file.float::<T>("best.weights", &shapes[0])?,
+                file.float::<T>("best.bias", &shapes[1])?,
+                file.float::<T>("best.init_u", &shapes[2])?,
+            ])
+        } else {
+            None
+        };
+        let t = Self {
+            model,
+            cfg: cfg.unwrap_or(stored),
+            opt,
+            state,
+            best_params,
+            workspaces: Vec::new(),
+            grads: Vec::new(),
+        };
+        t.check_config()?;
+        Ok(t)
+    }
+}
+
+struct CsvLog {
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl CsvLog {
+    fn open(path: &Path) -> Result<Self> {
+        let io = |source| MtrnnError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let exists = path.metadata().map(|m| m.len() > 0).unwrap_or(false);
+        let mut file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(io)?;
+        if !exists {
+            writeln!(file, "epoch,train_loss,val_loss,grad_norm,elapsed_s").map_err(io)?;
+        }
+        Ok(Self {
+            file,
+            path: path.to_path_buf(),
+        })
+    }
+
+    fn write(&mut self, s: &EpochStats, elapsed: f64) -> Result<()> {
+        writeln!(
+            self.file,
+            "{},{:e},{},{:e},{:.3}",
+            s.epoch,
+            s.train_loss,
+            s.val_loss.map_or(String::new(), |v| format!("{v:e}")),
+            s.grad_norm,
+            elapsed
+        )
+        .map_err(|source| MtrnnError::Io {
+            path: self.path.clone(),
+            source,
+        })
+    }
+}
