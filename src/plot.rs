@@ -1,0 +1,98 @@
+//! Figures for the examples: plotters on an in-memory bitmap, labelled with
+//! the DejaVu Sans font that ships in `fixtures/fonts/` (so no system fonts
+//! are needed), written to PNG atomically.
+//!
+//! plotters was chosen because it is pure Rust, draws to a pixel buffer
+//! without a windowing system, and encodes PNG through the `image` crate.
+
+use std::path::Path;
+use std::sync::Once;
+
+use anyhow::{Context, Result};
+use plotters::prelude::*;
+
+/// The font family name registered for the figures.
+pub const FONT: &str = "sans-serif";
+
+static FONT_BYTES: &[u8] = include_bytes!("../fixtures/fonts/DejaVuSans.ttf");
+
+/// Registers the bundled font with plotters (idempotent).
+pub fn init() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        plotters::style::register_font(FONT, FontStyle::Normal, FONT_BYTES)
+            .unwrap_or_else(|_| panic!("the bundled DejaVu Sans font is a valid TrueType file"));
+    });
+}
+
+/// A qualitative palette (Tableau 10) for series.
+pub fn color(i: usize) -> RGBColor {
+    const P: [(u8, u8, u8); 10] = [
+        (31, 119, 180),
+        (255, 127, 14),
+        (44, 160, 44),
+        (214, 39, 40),
+        (148, 103, 189),
+        (140, 86, 75),
+        (227, 119, 194),
+        (127, 127, 127),
+        (188, 189, 34),
+        (23, 190, 207),
+    ];
+    let (r, g, b) = P[i % P.len()];
+    RGBColor(r, g, b)
+}
+
+/// Draws into a `width x height` RGB buffer with `draw`, then writes it as a
+/// PNG at `path` (through a temporary file and a rename).
+pub fn png(
+    path: &Path,
+    width: u32,
+    height: u32,
+    draw: impl FnOnce(DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> Result<()>,
+) -> Result<()> {
+    init();
+    let mut buf = vec![255u8; (width * height * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
+        draw(root.clone())?;
+        root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
+    write_png(path, width, height, &buf)
+}
+
+/// Writes an RGB8 buffer as a PNG, atomically.
+pub fn write_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<()> {
+    let img = image::RgbImage::from_raw(width, height, rgb.to_vec())
+        .context("buffer size does not match the image size")?;
+    let mut bytes = Vec::new();
+    img.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )
+    .context("encoding PNG")?;
+    atomic_write(path, &bytes)
+}
+
+/// Writes bytes atomically (temporary file in the same directory, then
+/// rename).
+pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut tmp = tempfile::NamedTempFile::new_in(dir)
+        .with_context(|| format!("temporary file in {}", dir.display()))?;
+    std::io::Write::write_all(&mut tmp, bytes)?;
+    tmp.as_file().sync_all()?;
+    tmp.persist(path)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+/// Converts a plotters drawing error into `anyhow`.
+pub fn err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow::anyhow!("drawing failed: {e:?}")
+}
