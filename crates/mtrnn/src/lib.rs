@@ -92,6 +92,7 @@
 
 #![deny(missing_docs)]
 
+pub mod analysis;
 mod config;
 mod data;
 mod engine;

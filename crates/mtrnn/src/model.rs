@@ -360,6 +360,36 @@ impl<T: Float> Mtrnn<T> {
     /// updates every neuron's internal state, and returns the new IO
     /// activations y(t+1), the prediction of the next observation.
     pub fn step<'s>(&self, state: &'s mut State<T>, input: &[T]) -> Result<&'s [T]> {
+        self.check_state(state)?;
+        check_vec(input, self.n_io, "step input")?;
+        state.x[..self.n_io].copy_from_slice(input);
+        Ok(self.advance(state))
+    }
+
+    /// Like [`Mtrnn::step`], mixing the input itself:
+    /// `x = r * y(t) + (1 - r) * observed` per channel, where `y(t)` is the
+    /// state's current IO output (the observation alone at t = 0). Does not
+    /// allocate.
+    pub fn step_mixed<'s>(
+        &self,
+        state: &'s mut State<T>,
+        observed: &[T],
+        r: &[T],
+    ) -> Result<&'s [T]> {
+        self.check_state(state)?;
+        check_vec(observed, self.n_io, "observed input")?;
+        check_vec(r, self.n_io, "mix ratios")?;
+        for k in 0..self.n_io {
+            state.x[k] = if state.t > 0 {
+                r[k] * state.y[k] + (T::ONE - r[k]) * observed[k]
+            } else {
+                observed[k]
+            };
+        }
+        Ok(self.advance(state))
+    }
+
+    fn check_state(&self, state: &State<T>) -> Result<()> {
         if state.n != self.n {
             return Err(MtrnnError::Shape {
                 what: "state".into(),
@@ -367,9 +397,12 @@ impl<T: Float> Mtrnn<T> {
                 got: format!("{} neurons", state.n),
             });
         }
-        check_vec(input, self.n_io, "step input")?;
+        Ok(())
+    }
+
+    /// Eq. 1 for one step, with the IO input already in `state.x`.
+    fn advance<'s>(&self, state: &'s mut State<T>) -> &'s [T] {
         let (n, n_io, np) = (self.n, self.n_io, self.dense.np);
-        state.x[..n_io].copy_from_slice(input);
         state.x[n_io..n].copy_from_slice(&state.y[n_io..n]);
         state.pre.copy_from_slice(&self.dense.bias);
         T::gemm_acc(
@@ -391,27 +424,7 @@ impl<T: Float> Mtrnn<T> {
         state.y.copy_from_slice(&state.u);
         T::sigmoid_inplace(&mut state.y);
         state.t += 1;
-        Ok(&state.y[..n_io])
-    }
-
-    /// Like [`Mtrnn::step`], mixing the input itself:
-    /// `x = r * y(t) + (1 - r) * observed` per channel, where `y(t)` is the
-    /// state's current IO output (the observation alone at t = 0).
-    pub fn step_mixed<'s>(
-        &self,
-        state: &'s mut State<T>,
-        observed: &[T],
-        r: &[T],
-    ) -> Result<&'s [T]> {
-        check_vec(observed, self.n_io, "observed input")?;
-        check_vec(r, self.n_io, "mix ratios")?;
-        let mut x = observed.to_vec();
-        if state.t > 0 {
-            for k in 0..self.n_io {
-                x[k] = r[k] * state.y[k] + (T::ONE - r[k]) * observed[k];
-            }
-        }
-        self.step(state, &x)
+        &state.y[..n_io]
     }
 
     /// Runs the network over `observed` (length `T`) from `init`, mixing
