@@ -413,6 +413,9 @@ pub struct Nextage {
     model_index: [usize; 15],
 }
 
+/// The text of `fixtures/nextage/nextage_open.urdf`, embedded at compile time.
+pub const BUNDLED_URDF: &str = include_str!("../../../fixtures/nextage/nextage_open.urdf");
+
 impl Nextage {
     /// The project fixture, `fixtures/nextage/nextage_open.urdf`, at its
     /// place in this source tree (found from this crate's manifest
@@ -420,9 +423,10 @@ impl Nextage {
     pub fn bundled_urdf_path() -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/nextage/nextage_open.urdf")
     }
-    /// Loads [`Nextage::bundled_urdf_path`].
+    /// The project's model, compiled into the binary from
+    /// [`Nextage::bundled_urdf_path`], so programs need no files at run time.
     pub fn bundled() -> Result<Nextage> {
-        Nextage::from_urdf_file(Nextage::bundled_urdf_path())
+        Nextage::from_urdf_str(BUNDLED_URDF)
     }
     /// Loads a Nextage URDF file.
     pub fn from_urdf_file(path: impl AsRef<Path>) -> Result<Nextage> {
