@@ -19,4 +19,5 @@
 
 pub use mtrnn;
 
+pub mod dynamics;
 pub mod plot;
