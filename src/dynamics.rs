@@ -31,6 +31,8 @@ pub struct Segment {
     pub instruction: usize,
     /// First step of the instruction phase.
     pub start: usize,
+    /// Step at which the instruction turns on.
+    pub onset: usize,
     /// First step of the behaviour phase (end of the instruction phase).
     pub behaviour: usize,
     /// One past the last step.
@@ -214,6 +216,7 @@ mod tests {
                         subtask: name.to_string(),
                         instruction: *instr,
                         start,
+                        onset: start + 2,
                         behaviour: start + 10,
                         end: start + 30,
                     });

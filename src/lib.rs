@@ -20,4 +20,5 @@
 pub use mtrnn;
 
 pub mod dynamics;
+pub mod figures;
 pub mod plot;
