@@ -1,0 +1,81 @@
+//! The simulated cell in the robot and camera roles.
+
+use controller::sim::SimCell;
+use controller::{Camera, Command, CommandError, Robot};
+use foldsim::{home_joints, training_positions, Subtask, World, WorldConfig};
+
+fn world() -> World {
+    World::new(WorldConfig::default(), &training_positions()[0]).unwrap()
+}
+
+fn cmd(joints: &[f64], grippers: &[f64]) -> Command {
+    Command {
+        joints: joints.to_vec(),
+        grippers: grippers.to_vec(),
+    }
+}
+
+#[test]
+fn the_world_is_a_robot_and_a_camera() {
+    let mut w = world();
+    let s = Robot::read(&mut w).unwrap();
+    assert_eq!(s.joints, home_joints().to_vec());
+    assert_eq!(s.grippers, vec![0.0, 0.0]);
+    let f = w.capture().unwrap().unwrap();
+    assert_eq!((f.width, f.height), (112, 112));
+    assert_eq!(f.data, w.render().into_data());
+}
+
+#[test]
+fn a_shared_cell_folds_through_the_roles() {
+    let w = world();
+    let demo = w
+        .demonstrator()
+        .plan(Subtask::B, w.cloth(), Some(3))
+        .unwrap();
+    let cell = SimCell::new(w);
+    let before = cell.with(|w| w.cloth().clone()).unwrap();
+    let (mut robot, mut camera) = (cell.robot(), cell.camera());
+    let mut frames = Vec::new();
+    for (q, g) in demo.joints.iter().zip(&demo.grippers) {
+        robot.command(&cmd(q, g)).unwrap();
+        frames.push(camera.capture().unwrap().unwrap());
+    }
+    let after = cell.with(|w| w.cloth().clone()).unwrap();
+    assert!(
+        after.max_displacement(&before).unwrap() > 0.05,
+        "the sleeve was folded"
+    );
+    assert_ne!(frames[0], frames[131], "the camera sees the fold");
+    assert_eq!(robot.read().unwrap().joints, home_joints().to_vec());
+}
+
+#[test]
+fn refused_and_malformed_commands() {
+    let cell = SimCell::new(world());
+    let mut robot = cell.robot();
+    let home = home_joints();
+    let mut bad = home;
+    bad[8] = 3.0; // LARM_JOINT2 only goes to 0.
+    let e = robot.command(&cmd(&bad, &[0.0, 0.0])).unwrap_err();
+    assert!(
+        matches!(&e, CommandError::Rejected(m) if m.contains("LARM_JOINT2")),
+        "{e}"
+    );
+    let mut nan = home;
+    nan[3] = f64::NAN;
+    assert!(matches!(
+        robot.command(&cmd(&nan, &[0.0, 0.0])),
+        Err(CommandError::Rejected(_))
+    ));
+    assert_eq!(
+        robot.read().unwrap().joints,
+        home.to_vec(),
+        "a refused command changes nothing"
+    );
+    let e = robot.command(&cmd(&home[..11], &[0.0, 0.0])).unwrap_err();
+    assert!(
+        matches!(&e, CommandError::Failed(m) if m.contains("expected 12 channels, got 11")),
+        "{e}"
+    );
+}
