@@ -86,6 +86,7 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
     let mut tmp = tempfile::NamedTempFile::new_in(dir)
         .with_context(|| format!("temporary file in {}", dir.display()))?;
     std::io::Write::write_all(&mut tmp, bytes)?;
+    publishable(tmp.as_file())?;
     tmp.as_file().sync_all()?;
     tmp.persist(path)
         .with_context(|| format!("writing {}", path.display()))?;
@@ -95,4 +96,18 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
 /// Converts a plotters drawing error into `anyhow`.
 pub fn err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow::anyhow!("drawing failed: {e:?}")
+}
+
+/// Temporary files are created private (0600); give the final file the
+/// usual permissions of a newly created file (0644) before it replaces the
+/// destination.
+fn publishable(file: &std::fs::File) -> std::io::Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        file.set_permissions(std::fs::Permissions::from_mode(0o644))?;
+    }
+    #[cfg(not(unix))]
+    let _ = file;
+    Ok(())
 }

@@ -9,6 +9,20 @@ use tempfile::NamedTempFile;
 
 use crate::error::{Error, Result};
 
+/// Temporary files are created private (0600); give the final file the
+/// usual permissions of a newly created file (0644) before it replaces the
+/// destination.
+fn publishable(file: &std::fs::File) -> std::io::Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        file.set_permissions(std::fs::Permissions::from_mode(0o644))?;
+    }
+    #[cfg(not(unix))]
+    let _ = file;
+    Ok(())
+}
+
 fn temp_beside(path: &Path) -> Result<NamedTempFile> {
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
@@ -26,6 +40,7 @@ fn temp_beside(path: &Path) -> Result<NamedTempFile> {
 }
 
 fn finish(tmp: NamedTempFile, path: &Path) -> Result<()> {
+    publishable(tmp.as_file()).map_err(|e| Error::io(path, e))?;
     tmp.as_file().sync_all().map_err(|e| Error::io(path, e))?;
     tmp.persist(path).map_err(|e| Error::io(path, e.error))?;
     Ok(())
