@@ -7,6 +7,10 @@
 //! | crate | what it is |
 //! |---|---|
 //! | [`mtrnn`] | the multiple time-scale RNN: cell, generation, BPTT trainer, PCA |
+//! | [`nextage`] | the Nextage kinematic model: FK, Jacobian, IK, safety |
+//! | [`sequencer`] | instruction phases, patterns, schedules, datasets, normalisation |
+//! | [`foldsim`] | the simulated folding cell, demonstrator and judge |
+//! | [`controller`] | the online loop and the traits it composes the others through |
 //!
 //! See `docs/architecture.md` for how the crates fit together.
 //!
@@ -17,7 +21,11 @@
 
 #![deny(missing_docs)]
 
+pub use controller;
+pub use foldsim;
 pub use mtrnn;
+pub use nextage;
+pub use sequencer;
 
 pub mod dynamics;
 pub mod figures;
