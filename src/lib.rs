@@ -7,6 +7,7 @@
 //! | crate | what it is |
 //! |---|---|
 //! | [`mtrnn`] | the multiple time-scale RNN: cell, generation, BPTT trainer, PCA |
+//! | [`cae`] | the convolutional autoencoder (Table II) on candle, with fast CPU kernels |
 //! | [`nextage`] | the Nextage kinematic model: FK, Jacobian, IK, safety |
 //! | [`sequencer`] | instruction phases, patterns, schedules, datasets, normalisation |
 //! | [`foldsim`] | the simulated folding cell, demonstrator and judge |
@@ -21,6 +22,7 @@
 
 #![deny(missing_docs)]
 
+pub use cae;
 pub use controller;
 pub use foldsim;
 pub use mtrnn;

@@ -1,0 +1,972 @@
+//! Plain-slice CPU kernels: im2col / col2im gathers, a checked wrapper
+//! around the `gemm` crate, activations, and per-thread scratch buffers.
+//!
+//! Everything here works on contiguous `f32` slices in NCHW order, one image
+//! at a time; the callers in [`crate::ops`] parallelise over images.
+
+use std::cell::RefCell;
+
+pub(crate) use gemm::Parallelism;
+
+use crate::ops::Activation;
+
+/// The geometry of a convolution seen from its input image, in phase
+/// (space-to-depth) form.
+///
+/// A convolution with kernel `kh x kw`, stride `s` and padding `p` over a
+/// `c x h x w` image reads `xpad[ci, s*oy + ki, s*ox + kj]`. Writing
+/// `ki = s*qi + ri` (and the same for `kj`), that is
+/// `X'[(ri, rj, ci), oy + qi, ox + qj]` with the phase image
+/// `X'[(ri, rj, ci), Y, X] = xpad[ci, s*Y + ri, s*X + rj]`: a stride-1
+/// access. Over the *wide* output grid `q = oy * wp + ox` (`ox` up to
+/// `wp = ow + ceil(kw/s) - 1`, the extra columns being garbage), each
+/// column-matrix row `(ci, ki, kj)` is then one contiguous run of
+/// `oh * wp` values of `X'` starting at `qi * wp + qj`. So im2col is a
+/// space-to-depth gather over the input followed by one `memcpy` per row,
+/// and col2im is one vectorisable add per row followed by the inverse
+/// gather. Garbage columns are dropped from outputs and zeroed in
+/// gradients, so they never leak into results.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Phase {
+    /// Image channels.
+    pub c: usize,
+    /// Image height.
+    pub h: usize,
+    /// Image width.
+    pub w: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub s: usize,
+    pub p: usize,
+    /// Output (window position) rows.
+    pub oh: usize,
+    /// Output (window position) columns.
+    pub ow: usize,
+    /// Phase-image rows: `oh + ceil(kh / s) - 1`.
+    pub hp: usize,
+    /// Phase-image columns and wide-grid row length: `ow + ceil(kw / s) - 1`.
+    pub wp: usize,
+}
+
+impl Phase {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        c: usize,
+        h: usize,
+        w: usize,
+        kh: usize,
+        kw: usize,
+        s: usize,
+        p: usize,
+        oh: usize,
+        ow: usize,
+    ) -> Self {
+        Phase {
+            c,
+            h,
+            w,
+            kh,
+            kw,
+            s,
+            p,
+            oh,
+            ow,
+            hp: oh + kh.div_ceil(s) - 1,
+            wp: ow + kw.div_ceil(s) - 1,
+        }
+    }
+    /// Rows of the column matrix: `c * kh * kw`.
+    pub fn rows(&self) -> usize {
+        self.c * self.kh * self.kw
+    }
+    /// Columns of the wide grid: `oh * wp`.
+    pub fn wide(&self) -> usize {
+        self.oh * self.wp
+    }
+    /// Dense output positions: `oh * ow`.
+    pub fn positions(&self) -> usize {
+        self.oh * self.ow
+    }
+    /// Elements of one image: `c * h * w`.
+    pub fn image_len(&self) -> usize {
+        self.c * self.h * self.w
+    }
+    fn plane(&self) -> usize {
+        self.hp * self.wp
+    }
+    /// Length of a phase-image buffer, with slack for the last row's
+    /// garbage columns.
+    pub fn phase_len(&self) -> usize {
+        self.s * self.s * self.c * self.plane() + self.wp
+    }
+
+    /// Per column phase `rj`: `(x0, x1, base)`, the phase columns `x0..x1`
+    /// holding image columns `base, base + s, ...` (`s*X + rj - p` in `0..w`).
+    fn col_map(&self) -> Vec<(usize, usize, usize)> {
+        (0..self.s)
+            .map(|rj| {
+                let lo = if self.p > rj {
+                    (self.p - rj).div_ceil(self.s)
+                } else {
+                    0
+                };
+                let hi = if self.w + self.p > rj {
+                    (self.w + self.p - rj).div_ceil(self.s)
+                } else {
+                    0
+                };
+                let hi = hi.min(self.wp);
+                let lo = lo.min(hi);
+                (lo, hi, (lo * self.s + rj).saturating_sub(self.p))
+            })
+            .collect()
+    }
+
+    /// Image rows with a phase row inside the phase image: `(y, ri, Y)`
+    /// with `s*Y + ri = y + p` and `Y < hp`.
+    fn row_map(&self) -> Vec<(usize, usize, usize)> {
+        let (mut yy, mut ri) = (self.p / self.s, self.p % self.s);
+        let mut out = Vec::with_capacity(self.h);
+        for y in 0..self.h {
+            if yy < self.hp {
+                out.push((y, ri, yy));
+            }
+            ri += 1;
+            if ri == self.s {
+                ri = 0;
+                yy += 1;
+            }
+        }
+        out
+    }
+
+    /// Space-to-depth: fills the phase image `xp` from `img` (zero padding).
+    pub fn s2d(&self, img: &[f32], xp: &mut [f32]) {
+        assert!(img.len() >= self.image_len() && xp.len() >= self.phase_len());
+        let (s, pl, wp) = (self.s, self.plane(), self.wp);
+        let rows = self.row_map();
+        let cols = self.col_map();
+        // Zero what the copy below leaves untouched.
+        for ri in 0..s {
+            let mut ys = rows.iter().filter(|r| r.1 == ri).map(|r| r.2);
+            let ylo = ys.next();
+            let (ylo, yhi) = match ylo {
+                Some(lo) => (lo, ys.next_back().unwrap_or(lo) + 1),
+                None => (0, 0),
+            };
+            for (rj, &(x0, x1, _)) in cols.iter().enumerate() {
+                for ci in 0..self.c {
+                    let plane = &mut xp[((ri * s + rj) * self.c + ci) * pl..][..pl];
+                    plane[..ylo * wp].fill(0.0);
+                    plane[yhi * wp..].fill(0.0);
+                    for yy in ylo..yhi {
+                        let row = &mut plane[yy * wp..(yy + 1) * wp];
+                        row[..x0].fill(0.0);
+                        row[x1..].fill(0.0);
+                    }
+                }
+            }
+        }
+        xp[s * s * self.c * pl..self.phase_len()].fill(0.0);
+        for ci in 0..self.c {
+            for &(y, ri, yy) in &rows {
+                let src = &img[(ci * self.h + y) * self.w..(ci * self.h + y + 1) * self.w];
+                for (rj, &(x0, x1, base)) in cols.iter().enumerate() {
+                    if x1 > x0 {
+                        let o = ((ri * s + rj) * self.c + ci) * pl + yy * wp;
+                        gather(
+                            &src[base..base + (x1 - x0 - 1) * s + 1],
+                            s,
+                            &mut xp[o + x0..o + x1],
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// The adjoint of [`Phase::s2d`]: adds the phase image into `img`.
+    pub fn d2s_add(&self, xp: &[f32], img: &mut [f32]) {
+        assert!(img.len() >= self.image_len() && xp.len() >= self.phase_len());
+        let (s, pl, wp) = (self.s, self.plane(), self.wp);
+        let rows = self.row_map();
+        let cols = self.col_map();
+        for ci in 0..self.c {
+            for &(y, ri, yy) in &rows {
+                let dst = &mut img[(ci * self.h + y) * self.w..(ci * self.h + y + 1) * self.w];
+                for (rj, &(x0, x1, base)) in cols.iter().enumerate() {
+                    if x1 > x0 {
+                        let o = ((ri * s + rj) * self.c + ci) * pl + yy * wp;
+                        scatter_add(
+                            &xp[o + x0..o + x1],
+                            s,
+                            &mut dst[base..base + (x1 - x0 - 1) * s + 1],
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// Start of column-matrix row `(ci, ki, kj)` in the phase image.
+    fn row_offset(&self, ci: usize, ki: usize, kj: usize) -> usize {
+        let s = self.s;
+        let plane = ((ki % s) * s + kj % s) * self.c + ci;
+        plane * self.plane() + (ki / s) * self.wp + kj / s
+    }
+
+    /// im2col over the wide grid: `col[(ci, ki, kj), q] = X'[.., row_offset + q]`.
+    pub fn im2col_wide(&self, xp: &[f32], col: &mut [f32]) {
+        let n = self.wide();
+        assert!(xp.len() >= self.phase_len() && col.len() >= self.rows() * n);
+        let mut r = 0;
+        for ci in 0..self.c {
+            for ki in 0..self.kh {
+                for kj in 0..self.kw {
+                    let o = self.row_offset(ci, ki, kj);
+                    col[r * n..(r + 1) * n].copy_from_slice(&xp[o..o + n]);
+                    r += 1;
+                }
+            }
+        }
+    }
+
+    /// The adjoint of [`Phase::im2col_wide`]: adds every row into the phase
+    /// image (initialised by the caller).
+    pub fn col2im_wide_add(&self, col: &[f32], xp: &mut [f32]) {
+        let n = self.wide();
+        assert!(xp.len() >= self.phase_len() && col.len() >= self.rows() * n);
+        let mut r = 0;
+        for ci in 0..self.c {
+            for ki in 0..self.kh {
+                for kj in 0..self.kw {
+                    let o = self.row_offset(ci, ki, kj);
+                    for (d, v) in xp[o..o + n].iter_mut().zip(&col[r * n..(r + 1) * n]) {
+                        *d += *v;
+                    }
+                    r += 1;
+                }
+            }
+        }
+    }
+
+    /// Copies dense `[rows, oh * ow]` values onto the wide grid `[rows, oh * wp]`,
+    /// zeroing the garbage columns.
+    pub fn widen(&self, rows: usize, dense: &[f32], wide: &mut [f32]) {
+        let (ow, wp) = (self.ow, self.wp);
+        for r in 0..rows {
+            for oy in 0..self.oh {
+                let d = &mut wide[(r * self.oh + oy) * wp..(r * self.oh + oy + 1) * wp];
+                d[..ow]
+                    .copy_from_slice(&dense[(r * self.oh + oy) * ow..(r * self.oh + oy + 1) * ow]);
+                d[ow..].fill(0.0);
+            }
+        }
+    }
+
+    /// `wide = grad * act'(res)` on the wide grid (garbage columns zero),
+    /// from dense `[rows, oh * ow]` `res` and `grad`.
+    pub fn widen_act_grad(
+        &self,
+        rows: usize,
+        act: Activation,
+        res: &[f32],
+        grad: &[f32],
+        wide: &mut [f32],
+    ) {
+        let (ow, wp) = (self.ow, self.wp);
+        for r in 0..rows {
+            for oy in 0..self.oh {
+                let d = &mut wide[(r * self.oh + oy) * wp..(r * self.oh + oy + 1) * wp];
+                let i = (r * self.oh + oy) * ow;
+                activation_grad(act, &res[i..i + ow], &grad[i..i + ow], &mut d[..ow]);
+                d[ow..].fill(0.0);
+            }
+        }
+    }
+
+    /// [`Phase::compact`] from a transposed wide buffer `[oh * wp, rows]`.
+    pub fn compact_t(
+        &self,
+        rows: usize,
+        wide_t: &[f32],
+        bias: Option<&[f32]>,
+        act: Activation,
+        dense: &mut [f32],
+    ) {
+        let (ow, wp) = (self.ow, self.wp);
+        for r in 0..rows {
+            let b = bias.map_or(0.0, |b| b[r]);
+            for oy in 0..self.oh {
+                let dst = &mut dense[(r * self.oh + oy) * ow..(r * self.oh + oy + 1) * ow];
+                for (ox, d) in dst.iter_mut().enumerate() {
+                    *d = wide_t[(oy * wp + ox) * rows + r] + b;
+                }
+            }
+            activate(act, &mut dense[r * self.oh * ow..(r + 1) * self.oh * ow]);
+        }
+    }
+
+    /// Drops the garbage columns: wide `[rows, oh * wp]` to dense `[rows, oh * ow]`,
+    /// adding `bias[r]` (if any) and applying `act`.
+    pub fn compact(
+        &self,
+        rows: usize,
+        wide: &[f32],
+        bias: Option<&[f32]>,
+        act: Activation,
+        dense: &mut [f32],
+    ) {
+        let (ow, wp) = (self.ow, self.wp);
+        for r in 0..rows {
+            let b = bias.map_or(0.0, |b| b[r]);
+            for oy in 0..self.oh {
+                let src = &wide[(r * self.oh + oy) * wp..(r * self.oh + oy) * wp + ow];
+                let dst = &mut dense[(r * self.oh + oy) * ow..(r * self.oh + oy + 1) * ow];
+                for (d, v) in dst.iter_mut().zip(src) {
+                    *d = *v + b;
+                }
+            }
+            activate(act, &mut dense[r * self.oh * ow..(r + 1) * self.oh * ow]);
+        }
+    }
+}
+
+/// One convolution's GEMM work on a [`Phase`] geometry: `m` output
+/// channels, weight `w` as `[m, c * kh * kw]` (the standard layout).
+///
+/// Two formulations, chosen by the phase-image channel count `c' = s^2 c`:
+/// with few channels (the RGB input), an explicit wide column matrix and one
+/// GEMM with `k = c * kh * kw`; otherwise one GEMM per kernel tap `(qi, qj)`
+/// straight on the phase image (`k = c'`, the right-hand side a window of
+/// the phase image starting at `qi * wp + qj`), with no column matrix at all.
+pub(crate) struct ConvCore<'a> {
+    pub g: Phase,
+    pub m: usize,
+    w: &'a [f32],
+    /// Shifted form: per tap, `[m, c']`.
+    wsh: Vec<f32>,
+    taps: Vec<usize>,
+    cp: usize,
+    shifted: bool,
+}
+
+impl<'a> ConvCore<'a> {
+    pub fn new(g: Phase, m: usize, w: &'a [f32]) -> Self {
+        let cp = g.s * g.s * g.c;
+        let shifted = cp >= 32;
+        let (kqh, kqw) = (g.kh.div_ceil(g.s), g.kw.div_ceil(g.s));
+        let taps: Vec<usize> = (0..kqh)
+            .flat_map(|qi| (0..kqw).map(move |qj| qi * g.wp + qj))
+            .collect();
+        let mut wsh = Vec::new();
+        if shifted {
+            wsh = vec![0f32; taps.len() * m * cp];
+            let k = g.rows();
+            for (kk, (tap, c2)) in Self::tap_map(&g).into_iter().enumerate() {
+                // Kernel position kk = ki * kw + kj of every (co, ci).
+                for co in 0..m {
+                    let src = &w[co * k..(co + 1) * k];
+                    let dst = &mut wsh[(tap * m + co) * cp + c2..];
+                    for ci in 0..g.c {
+                        dst[ci] = src[ci * g.kh * g.kw + kk];
+                    }
+                }
+            }
+        }
+        ConvCore {
+            g,
+            m,
+            w,
+            wsh,
+            taps,
+            cp,
+            shifted,
+        }
+    }
+
+    /// For every kernel position `ki * kw + kj`: its tap `(ki / s) * kqw + kj / s`
+    /// and the first phase channel `((ki % s) * s + kj % s) * c` of its phase.
+    fn tap_map(g: &Phase) -> Vec<(usize, usize)> {
+        let kqw = g.kw.div_ceil(g.s);
+        (0..g.kh)
+            .flat_map(|ki| {
+                (0..g.kw).map(move |kj| {
+                    (
+                        (ki / g.s) * kqw + kj / g.s,
+                        ((ki % g.s) * g.s + kj % g.s) * g.c,
+                    )
+                })
+            })
+            .collect()
+    }
+
+    /// Scratch lengths: phase image, column matrix, transposed wide output.
+    pub fn scratch(&self) -> [usize; 3] {
+        let col = if self.shifted {
+            0
+        } else {
+            self.g.rows() * self.g.wide()
+        };
+        [self.g.phase_len(), col, self.g.wide() * self.m]
+    }
+
+    /// Length of a weight-gradient accumulator.
+    pub fn acc_len(&self) -> usize {
+        if self.shifted {
+            self.taps.len() * self.cp * self.m
+        } else {
+            self.g.rows() * self.m
+        }
+    }
+
+    fn window(&self) -> Strides {
+        Strides {
+            rs: self.g.hp * self.g.wp,
+            cs: 1,
+        }
+    }
+
+    /// `dense [m, oh*ow] = act(conv(img) + bias)`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        img: &[f32],
+        xp: &mut [f32],
+        col: &mut [f32],
+        out_t: &mut [f32],
+        bias: Option<&[f32]>,
+        act: Activation,
+        dense: &mut [f32],
+        par: Parallelism,
+    ) {
+        let (m, n, k) = (self.m, self.g.wide(), self.g.rows());
+        self.g.s2d(img, xp);
+        if self.shifted {
+            // Column-major output: the faster GEMM orientation here.
+            let dst = Strides { rs: 1, cs: m };
+            for (t, &o) in self.taps.iter().enumerate() {
+                let wt = &self.wsh[t * m * self.cp..(t + 1) * m * self.cp];
+                matmul(
+                    m,
+                    n,
+                    self.cp,
+                    out_t,
+                    dst,
+                    t > 0,
+                    wt,
+                    Strides::row_major(self.cp),
+                    &xp[o..],
+                    self.window(),
+                    par,
+                );
+            }
+            self.g.compact_t(m, out_t, bias, act, dense);
+        } else {
+            self.g.im2col_wide(xp, col);
+            let rm = Strides::row_major;
+            matmul(m, n, k, out_t, rm(n), false, self.w, rm(k), col, rm(n), par);
+            self.g.compact(m, out_t, bias, act, dense);
+        }
+    }
+
+    /// `acc += dW` for an image and its output gradient on the wide grid
+    /// (`[m, oh*wp]`, garbage columns zero). Leaves `xp` holding the image's
+    /// phase form.
+    pub fn backward_weight(
+        &self,
+        img: &[f32],
+        g_wide: &[f32],
+        xp: &mut [f32],
+        col: &mut [f32],
+        acc: &mut [f32],
+        par: Parallelism,
+    ) {
+        let (m, n, k) = (self.m, self.g.wide(), self.g.rows());
+        let (rm, tr) = (Strides::row_major, Strides::transposed);
+        self.g.s2d(img, xp);
+        if self.shifted {
+            let cp = self.cp;
+            for (t, &o) in self.taps.iter().enumerate() {
+                let a = &mut acc[t * cp * m..(t + 1) * cp * m];
+                matmul(
+                    cp,
+                    m,
+                    n,
+                    a,
+                    rm(m),
+                    true,
+                    &xp[o..],
+                    self.window(),
+                    g_wide,
+                    tr(n),
+                    par,
+                );
+            }
+        } else {
+            self.g.im2col_wide(xp, col);
+            matmul(k, m, n, acc, rm(m), true, col, rm(n), g_wide, tr(n), par);
+        }
+    }
+
+    /// `img += conv^T(g_wide)`: the gradient of the image.
+    pub fn backward_data(
+        &self,
+        g_wide: &[f32],
+        xp: &mut [f32],
+        col: &mut [f32],
+        img: &mut [f32],
+        par: Parallelism,
+    ) {
+        let (m, n, k) = (self.m, self.g.wide(), self.g.rows());
+        let (rm, tr) = (Strides::row_major, Strides::transposed);
+        xp.fill(0.0);
+        if self.shifted {
+            let cp = self.cp;
+            for (t, &o) in self.taps.iter().enumerate() {
+                let wt = &self.wsh[t * m * cp..(t + 1) * m * cp];
+                matmul(
+                    cp,
+                    n,
+                    m,
+                    &mut xp[o..],
+                    self.window(),
+                    true,
+                    wt,
+                    tr(cp),
+                    g_wide,
+                    rm(n),
+                    par,
+                );
+            }
+        } else {
+            matmul(
+                k,
+                n,
+                m,
+                col,
+                rm(n),
+                false,
+                self.w,
+                tr(k),
+                g_wide,
+                rm(n),
+                par,
+            );
+            self.g.col2im_wide_add(col, xp);
+        }
+        self.g.d2s_add(xp, img);
+    }
+
+    /// The weight gradient in the standard `[m, c * kh * kw]` layout from
+    /// an accumulator.
+    pub fn finish_weight(&self, acc: &[f32]) -> Vec<f32> {
+        let (g, m) = (&self.g, self.m);
+        let k = g.rows();
+        let mut out = vec![0f32; m * k];
+        if self.shifted {
+            for (kk, (tap, c2)) in Self::tap_map(g).into_iter().enumerate() {
+                for ci in 0..g.c {
+                    let src = &acc[(tap * self.cp + c2 + ci) * m..][..m];
+                    for (co, v) in src.iter().enumerate() {
+                        out[co * k + ci * g.kh * g.kw + kk] = *v;
+                    }
+                }
+            }
+        } else {
+            for r in 0..k {
+                for co in 0..m {
+                    out[co * k + r] = acc[r * m + co];
+                }
+            }
+        }
+        out
+    }
+}
+
+/// `dst[j] = src[j * s]` (with `src.len() == (dst.len() - 1) * s + 1`).
+#[inline]
+fn gather(src: &[f32], s: usize, dst: &mut [f32]) {
+    match s {
+        1 => dst.copy_from_slice(&src[..dst.len()]),
+        2 => {
+            let n = dst.len();
+            let (body, last) = dst.split_at_mut(n - 1);
+            for (d, pair) in body.iter_mut().zip(src.chunks_exact(2)) {
+                *d = pair[0];
+            }
+            last[0] = src[2 * (n - 1)];
+        }
+        _ => {
+            for (d, v) in dst.iter_mut().zip(src.chunks(s)) {
+                *d = v[0];
+            }
+        }
+    }
+}
+
+/// `dst[j * s] += src[j]` (with `dst.len() == (src.len() - 1) * s + 1`).
+#[inline]
+fn scatter_add(src: &[f32], s: usize, dst: &mut [f32]) {
+    match s {
+        1 => {
+            for (d, v) in dst.iter_mut().zip(src) {
+                *d += *v;
+            }
+        }
+        2 => {
+            let n = src.len();
+            for (pair, v) in dst.chunks_exact_mut(2).zip(&src[..n - 1]) {
+                pair[0] += *v;
+            }
+            dst[2 * (n - 1)] += src[n - 1];
+        }
+        _ => {
+            for (d, v) in dst.chunks_mut(s).zip(src) {
+                d[0] += *v;
+            }
+        }
+    }
+}
+
+/// Row and column strides of a matrix stored in a slice.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Strides {
+    pub rs: usize,
+    pub cs: usize,
+}
+
+impl Strides {
+    /// Row-major with `cols` columns.
+    pub fn row_major(cols: usize) -> Self {
+        Strides { rs: cols, cs: 1 }
+    }
+    /// The transpose of a row-major matrix with `cols` columns.
+    pub fn transposed(cols: usize) -> Self {
+        Strides { rs: 1, cs: cols }
+    }
+    fn last(&self, rows: usize, cols: usize) -> usize {
+        (rows - 1) * self.rs + (cols - 1) * self.cs
+    }
+}
+
+/// `dst (m x n) = [dst +] a (m x k) * b (k x n)`, through the `gemm` crate
+/// (AVX-512 kernels when built with its `x86-v4` feature). Bounds are
+/// checked against the slices, so the unsafe call cannot read or write
+/// outside them.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    ds: Strides,
+    accumulate: bool,
+    a: &[f32],
+    as_: Strides,
+    b: &[f32],
+    bs: Strides,
+    par: Parallelism,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            for i in 0..m {
+                for j in 0..n {
+                    dst[i * ds.rs + j * ds.cs] = 0.0;
+                }
+            }
+        }
+        return;
+    }
+    assert!(ds.last(m, n) < dst.len(), "gemm: destination out of bounds");
+    assert!(as_.last(m, k) < a.len(), "gemm: lhs out of bounds");
+    assert!(bs.last(k, n) < b.len(), "gemm: rhs out of bounds");
+    // SAFETY: the asserts above keep every accessed element inside the
+    // slices; `dst` is exclusively borrowed and does not alias `a` or `b`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            ds.cs as isize,
+            ds.rs as isize,
+            accumulate,
+            a.as_ptr(),
+            as_.cs as isize,
+            as_.rs as isize,
+            b.as_ptr(),
+            bs.cs as isize,
+            bs.rs as isize,
+            1.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+/// Threads in the current rayon pool.
+pub(crate) fn threads() -> usize {
+    rayon::current_num_threads().max(1)
+}
+
+/// How to spread `items` independent pieces of work (images) over the pool:
+/// `(chunks, gemm parallelism)`. With at least as many items as threads, each
+/// thread takes whole items and runs single-threaded GEMMs; with fewer, the
+/// items run one after another, and only large GEMMs use the whole pool
+/// (on the 2-core machine, splitting one 112 x 112 frame's GEMMs over both
+/// cores made encoding one frame twice as slow).
+pub(crate) fn plan(items: usize, flops_per_item: usize) -> (usize, Parallelism) {
+    let t = threads();
+    if t == 1 || items == 0 {
+        return (1, Parallelism::None);
+    }
+    if items >= t {
+        (t.min(items), Parallelism::None)
+    } else if flops_per_item >= 100_000_000 {
+        (1, Parallelism::Rayon(t))
+    } else {
+        (1, Parallelism::None)
+    }
+}
+
+/// GEMM parallelism for one matrix product of about `flops` multiply-adds.
+pub(crate) fn gemm_par(flops: usize) -> Parallelism {
+    let t = threads();
+    if t > 1 && flops >= 20_000_000 {
+        Parallelism::Rayon(t)
+    } else {
+        Parallelism::None
+    }
+}
+
+type Bufs = [Vec<f32>; 4];
+
+thread_local! {
+    static SCRATCH: RefCell<Bufs> = const { RefCell::new([Vec::new(), Vec::new(), Vec::new(), Vec::new()]) };
+}
+
+/// Runs `f` with four per-thread scratch buffers of at least the given
+/// lengths (contents unspecified). Falls back to fresh buffers if this
+/// thread's are already in use (re-entrancy through rayon work stealing).
+pub(crate) fn with_scratch<R, F>(lens: [usize; 4], f: F) -> R
+where
+    F: FnOnce(&mut [f32], &mut [f32], &mut [f32], &mut [f32]) -> R,
+{
+    fn run<R, F: FnOnce(&mut [f32], &mut [f32], &mut [f32], &mut [f32]) -> R>(
+        bufs: &mut Bufs,
+        lens: [usize; 4],
+        f: F,
+    ) -> R {
+        for (b, &l) in bufs.iter_mut().zip(&lens) {
+            if b.len() < l {
+                b.resize(l, 0.0);
+            }
+        }
+        let [a, b, c, d] = bufs;
+        f(
+            &mut a[..lens[0]],
+            &mut b[..lens[1]],
+            &mut c[..lens[2]],
+            &mut d[..lens[3]],
+        )
+    }
+    let mut f = Some(f);
+    let done = SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut bufs) => f.take().map(|f| run(&mut bufs, lens, f)),
+        Err(_) => None,
+    });
+    match (done, f) {
+        (Some(r), _) => r,
+        (None, Some(f)) => run(
+            &mut [Vec::new(), Vec::new(), Vec::new(), Vec::new()],
+            lens,
+            f,
+        ),
+        (None, None) => unreachable!("the closure ran or is still here"),
+    }
+}
+
+/// Logistic sigmoid, written so that it stays finite for any input.
+#[inline]
+pub(crate) fn sigmoid(x: f32) -> f32 {
+    if x >= 0.0 {
+        1.0 / (1.0 + (-x).exp())
+    } else {
+        let e = x.exp();
+        e / (1.0 + e)
+    }
+}
+
+/// Applies `act` in place.
+pub(crate) fn activate(act: Activation, x: &mut [f32]) {
+    match act {
+        Activation::Identity => {}
+        Activation::Relu => {
+            for v in x.iter_mut() {
+                *v = v.max(0.0);
+            }
+        }
+        Activation::Sigmoid => {
+            for v in x.iter_mut() {
+                *v = sigmoid(*v);
+            }
+        }
+    }
+}
+
+/// `out = grad * act'(pre)`, with the derivative written in terms of the
+/// activation's output `res`.
+pub(crate) fn activation_grad(act: Activation, res: &[f32], grad: &[f32], out: &mut [f32]) {
+    match act {
+        Activation::Identity => out.copy_from_slice(grad),
+        Activation::Relu => {
+            for ((o, &r), &g) in out.iter_mut().zip(res).zip(grad) {
+                *o = if r > 0.0 { g } else { 0.0 };
+            }
+        }
+        Activation::Sigmoid => {
+            for ((o, &r), &g) in out.iter_mut().zip(res).zip(grad) {
+                *o = g * r * (1.0 - r);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Plain im2col over the dense grid, the definition.
+    fn naive_im2col(g: &Phase, img: &[f32]) -> Vec<f32> {
+        let p = g.positions();
+        let mut col = vec![0.0; g.rows() * p];
+        for ci in 0..g.c {
+            for i in 0..g.kh {
+                for j in 0..g.kw {
+                    for y in 0..g.oh {
+                        for x in 0..g.ow {
+                            let iy = (y * g.s + i) as isize - g.p as isize;
+                            let ix = (x * g.s + j) as isize - g.p as isize;
+                            if iy >= 0 && ix >= 0 && (iy as usize) < g.h && (ix as usize) < g.w {
+                                col[((ci * g.kh + i) * g.kw + j) * p + y * g.ow + x] =
+                                    img[(ci * g.h + iy as usize) * g.w + ix as usize];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        col
+    }
+
+    #[test]
+    fn phase_im2col_matches_naive_and_col2im_is_its_adjoint() {
+        for &(c, h, w, k, s, p) in &[
+            (2, 7, 5, 3, 1, 1),
+            (3, 8, 8, 4, 2, 1),
+            (1, 9, 6, 4, 3, 2),
+            (2, 5, 5, 2, 2, 0),
+            (1, 3, 4, 5, 1, 3),
+            (2, 9, 7, 3, 2, 0),
+            (1, 2, 3, 1, 2, 0),
+        ] {
+            let oh = (h + 2 * p - k) / s + 1;
+            let ow = (w + 2 * p - k) / s + 1;
+            let g = Phase::new(c, h, w, k, k, s, p, oh, ow);
+            let img: Vec<f32> = (0..g.image_len())
+                .map(|i| (i as f32 * 0.37).sin())
+                .collect();
+            let mut xp = vec![f32::NAN; g.phase_len()];
+            g.s2d(&img, &mut xp);
+            assert!(
+                xp.iter().all(|v| v.is_finite()),
+                "s2d leaves no position unwritten"
+            );
+            let mut wide = vec![0.0; g.rows() * g.wide()];
+            g.im2col_wide(&xp, &mut wide);
+            let mut dense = vec![0.0; g.rows() * g.positions()];
+            g.compact(g.rows(), &wide, None, Activation::Identity, &mut dense);
+            assert_eq!(dense, naive_im2col(&g, &img), "{:?}", (c, h, w, k, s, p));
+            // <im2col(x), y> == <x, col2im(y)> with y zero on garbage columns.
+            let y: Vec<f32> = (0..dense.len()).map(|i| (i as f32 * 0.11).cos()).collect();
+            let lhs: f64 = dense
+                .iter()
+                .zip(&y)
+                .map(|(a, b)| (*a as f64) * (*b as f64))
+                .sum();
+            let mut yw = vec![f32::NAN; g.rows() * g.wide()];
+            g.widen(g.rows(), &y, &mut yw);
+            let mut gxp = vec![0.0; g.phase_len()];
+            g.col2im_wide_add(&yw, &mut gxp);
+            let mut back = vec![0.0; g.image_len()];
+            g.d2s_add(&gxp, &mut back);
+            let rhs: f64 = img
+                .iter()
+                .zip(&back)
+                .map(|(a, b)| (*a as f64) * (*b as f64))
+                .sum();
+            assert!(
+                (lhs - rhs).abs() < 1e-3 * lhs.abs().max(1.0),
+                "{lhs} vs {rhs}"
+            );
+        }
+    }
+
+    #[test]
+    fn matmul_all_stride_combinations() {
+        let (m, n, k) = (5, 7, 3);
+        let a: Vec<f32> = (0..m * k).map(|i| i as f32 * 0.5 - 3.0).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32).sin()).collect();
+        let mut want = vec![0.0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                for l in 0..k {
+                    want[i * n + j] += a[i * k + l] * b[l * n + j];
+                }
+            }
+        }
+        let at: Vec<f32> = (0..k * m).map(|idx| a[(idx % m) * k + idx / m]).collect();
+        let bt: Vec<f32> = (0..n * k).map(|idx| b[(idx % k) * n + idx / k]).collect();
+        let mut got = vec![1.0f32; m * n];
+        let (rm, tr) = (Strides::row_major, Strides::transposed);
+        matmul(
+            m,
+            n,
+            k,
+            &mut got,
+            rm(n),
+            false,
+            &at,
+            tr(m),
+            &bt,
+            tr(k),
+            Parallelism::None,
+        );
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-4);
+        }
+        matmul(
+            m,
+            n,
+            k,
+            &mut got,
+            rm(n),
+            true,
+            &a,
+            rm(k),
+            &b,
+            rm(n),
+            Parallelism::None,
+        );
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - 2.0 * w).abs() < 1e-4);
+        }
+    }
+}
