@@ -22,8 +22,12 @@ fn fd(h: f64, f: impl Fn(f64) -> f64) -> f64 {
     (8.0 * (f(h) - f(-h)) - (f(2.0 * h) - f(-2.0 * h))) / (12.0 * h)
 }
 
-fn rel_err(a: f64, b: f64) -> f64 {
-    (a - b).abs() / a.abs().max(b.abs()).max(1e-10)
+/// Relative error, with a floor of 1e-5 times the largest gradient
+/// magnitude of the check (`scale`): an element a hundred thousand times
+/// smaller than the gradient's scale is judged by its absolute error, since
+/// its difference quotient is dominated by rounding (about 1e-16 * L / h).
+fn rel_err(a: f64, b: f64, scale: f64) -> f64 {
+    (a - b).abs() / a.abs().max(b.abs()).max(1e-5 * scale).max(1e-300)
 }
 
 /// Checks every parameter and every input value; returns the worst
@@ -39,6 +43,13 @@ fn check(
     let mut trainer = Trainer::new(model.clone(), tc.clone()).unwrap();
     let g = trainer.gradients(&data).unwrap();
     let h = 1e-3;
+    let scale = g
+        .weights
+        .iter()
+        .chain(&g.bias)
+        .chain(&g.init_u)
+        .chain(g.inputs.iter().flatten())
+        .fold(0.0f64, |m, v| m.max(v.abs()));
     let mut worst = (0.0f64, String::new());
     let mut note = |e: f64, what: String| {
         if e > worst.0 {
@@ -69,7 +80,7 @@ fn check(
         };
         let fd = fd(h, f);
         note(
-            rel_err(g.weights[k], fd),
+            rel_err(g.weights[k], fd, scale),
             format!("w[{}][{}] g={:e} fd={fd:e}", k / n, k % n, g.weights[k]),
         );
     }
@@ -89,7 +100,7 @@ fn check(
                 &tc,
             )
         };
-        note(rel_err(g.bias[k], fd(h, f)), format!("b[{k}]"));
+        note(rel_err(g.bias[k], fd(h, f), scale), format!("b[{k}]"));
     }
     for k in 0..model.initial_states().len() {
         let learnable = model.learnable_init_mask()[k % n];
@@ -113,7 +124,7 @@ fn check(
             )
         };
         note(
-            rel_err(g.init_u[k], fd(h, f)),
+            rel_err(g.init_u[k], fd(h, f), scale),
             format!("u0[{}][{}]", k / n, k % n),
         );
     }
@@ -127,7 +138,7 @@ fn check(
                 loss(&model, &all, &tc)
             };
             note(
-                rel_err(g.inputs[i][k], fd(h, perturbed)),
+                rel_err(g.inputs[i][k], fd(h, perturbed), scale),
                 format!("input seq {i} value {k}"),
             );
         }
