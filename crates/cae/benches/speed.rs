@@ -4,14 +4,20 @@
 //! kernels and, for comparison, candle's stock ops in the same run (plus,
 //! for reference, a training step with batch norm on).
 //!
+//! Encoding one frame is measured three ways: with [`cae::FrameEncoder`]
+//! (from the `u8` frame to the features; the headline figure), through
+//! the model's candle path with this crate's kernels (`Cae::encode` of a
+//! ready `[1, 3, 112, 112]` tensor), and that path on stock candle ops.
+//!
 //! `cargo bench -p cae --bench speed` (optionally `-- --runs N` to scale
 //! the run counts, `--no-stock` to skip the stock-candle comparison). The
-//! last line is `train_step_s=<median> encode_ms=<median> batch_encode_fps=<median>`.
+//! last line is `train_step_s=<median> encode_ms=<median> batch_encode_fps=<median>`,
+//! `encode_ms` being the `FrameEncoder` figure.
 
 use std::time::Instant;
 
 use cae::synthetic::Scene;
-use cae::{Cae, CaeConfig, Frames, Kernels, TrainConfig, Trainer};
+use cae::{Cae, CaeConfig, FrameEncoder, Frames, Kernels, TrainConfig, Trainer};
 use candle_core::Tensor;
 use candle_nn::Optimizer;
 
@@ -83,7 +89,10 @@ fn loadavg() -> String {
 
 struct Numbers {
     train_step_s: f64,
+    /// Through the model's candle path.
     encode_ms: f64,
+    /// With `FrameEncoder` (fast kernels only).
+    frame_encoder_ms: Option<f64>,
     batch_encode_fps: f64,
 }
 
@@ -131,7 +140,29 @@ fn measure(cae: &Cae, frames: &Frames<'_>, scale: usize, label: &str) -> Numbers
         let z = cae.encode(&one).expect("encode");
         std::hint::black_box(z.to_vec2::<f32>().expect("features"));
     });
-    summary(&format!("{label} encode 1 frame"), &enc, 1e3, " ms");
+    summary(
+        &format!("{label} encode 1 frame, candle path"),
+        &enc,
+        1e3,
+        " ms",
+    );
+    // One frame with FrameEncoder, from the u8 frame.
+    let frame_encoder_ms = (!stock).then(|| {
+        let mut encoder = FrameEncoder::new(cae).expect("frame encoder");
+        let frame = frames.frame(0).expect("frame");
+        let mut z = vec![0f32; encoder.dim()];
+        let runs = time(20, 1000 * scale, || {
+            encoder.encode_rgb8(frame, &mut z).expect("encode");
+            std::hint::black_box(&z);
+        });
+        summary(
+            &format!("{label} encode 1 frame, FrameEncoder"),
+            &runs,
+            1e3,
+            " ms",
+        );
+        median(runs) * 1e3
+    });
     // 256 frames, from u8 frames to features.
     let batch_runs = if stock { 3 * scale } else { 15 * scale };
     let view = frames.range(0, BATCH_FRAMES).expect("256 frames");
@@ -148,6 +179,7 @@ fn measure(cae: &Cae, frames: &Frames<'_>, scale: usize, label: &str) -> Numbers
     Numbers {
         train_step_s: median(steps),
         encode_ms: median(enc) * 1e3,
+        frame_encoder_ms,
         batch_encode_fps: median(fps),
     }
 }
@@ -202,8 +234,9 @@ fn main() {
         stock_model.set_kernels(Kernels::Stock);
         let stock = measure(&stock_model, &frames, scale, "stock candle");
         println!(
-            "speed-up over stock candle: train step {:.1}x, encode {:.1}x, batched encode {:.1}x",
+            "speed-up over stock candle: train step {:.1}x, encode (FrameEncoder) {:.1}x, encode (candle path) {:.1}x, batched encode {:.1}x",
             stock.train_step_s / fast.train_step_s,
+            stock.encode_ms / fast.frame_encoder_ms.unwrap_or(f64::NAN),
             stock.encode_ms / fast.encode_ms,
             fast.batch_encode_fps / stock.batch_encode_fps
         );
@@ -230,12 +263,25 @@ fn main() {
         .iter()
         .zip(&b)
         .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+    let mut encoder = FrameEncoder::new(&fast_model).expect("frame encoder");
+    let mut z = vec![0f32; encoder.dim()];
+    let mut enc_diff = 0f32;
+    for i in 0..4 {
+        encoder
+            .encode_rgb8(frames.frame(i).expect("frame"), &mut z)
+            .expect("encode");
+        for (p, q) in z.iter().zip(&a[i * z.len()..]) {
+            enc_diff = enc_diff.max((p - q).abs());
+        }
+    }
     println!(
-        "max |fast - stock| feature difference on 4 frames: {diff:.2e}; load average now {}",
+        "max |fast - stock| feature difference on 4 frames: {diff:.2e}, |FrameEncoder - fast|: {enc_diff:.2e}; load average now {}",
         loadavg()
     );
     println!(
         "train_step_s={:.4} encode_ms={:.3} batch_encode_fps={:.1}",
-        fast.train_step_s, fast.encode_ms, fast.batch_encode_fps
+        fast.train_step_s,
+        fast.frame_encoder_ms.unwrap_or(f64::NAN),
+        fast.batch_encode_fps
     );
 }

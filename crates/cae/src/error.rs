@@ -46,6 +46,17 @@ pub enum Error {
         /// Channels per pixel.
         channels: usize,
     },
+    /// A buffer of the wrong length for what it must hold (one frame's
+    /// bytes, a feature output slice).
+    #[error("wrong length of the {what}: expected {expected}, got {got}")]
+    BufferLength {
+        /// What the buffer is for.
+        what: String,
+        /// The length it must have.
+        expected: usize,
+        /// The length it has.
+        got: usize,
+    },
     /// A frame index past the end of the frame set.
     #[error("frame index {index} is out of range for {len} frames")]
     FrameIndex {

@@ -13,6 +13,8 @@
 //! * [`Trainer`], [`TrainConfig`], [`Augment`], [`Adam`]: training with
 //!   augmentation, validation, early stopping, CSV log and resumable
 //!   checkpoints.
+//! * [`FrameEncoder`]: a prepared, allocation-free encoder for one frame
+//!   at a time (batch norm folded, weights prepacked, no candle tensors).
 //! * [`NearestCentroid`]: how well features separate visual states.
 //! * [`synthetic`]: labelled test frames with distinct fold-like states.
 //!
@@ -44,11 +46,13 @@
 //! ```
 //!
 //! Threads: the kernels use rayon's global pool (`RAYON_NUM_THREADS` sets
-//! its size). The library does not set a global allocator; binaries may.
+//! its size); a [`FrameEncoder`] owns one helper thread when that pool has
+//! two or more. The library does not set a global allocator; binaries may.
 
 #![deny(missing_docs)]
 
 pub mod augment;
+mod encoder;
 pub mod error;
 pub mod eval;
 pub mod frames;
@@ -62,10 +66,11 @@ pub mod synthetic;
 pub mod train;
 
 pub use augment::Augment;
+pub use encoder::FrameEncoder;
 pub use error::{Error, Result};
 pub use eval::{NearestCentroid, Separation};
 pub use frames::Frames;
-pub use model::{Cae, CaeConfig, Param, ParamKind, ParamSpec};
+pub use model::{Cae, CaeConfig, Param, ParamKind, ParamSpec, FRAME_ENCODER_MIN};
 pub use nn::Kernels;
 pub use ops::Activation;
 pub use optim::{Adam, AdamConfig, AdamState};

@@ -9,6 +9,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::encoder;
 use crate::error::{Error, Result};
 use crate::frames::{self, Frames};
 use crate::io;
@@ -22,6 +23,13 @@ pub const KERNEL: usize = 4;
 pub const STRIDE: usize = 2;
 /// Padding of every (transposed) convolution.
 pub const PADDING: usize = 1;
+
+/// From this many frames on, [`Cae::features`] (fast kernels) runs the
+/// [`crate::FrameEncoder`] kernels (conv stacks frame by frame, the fully
+/// connected layers per 64 frames) instead of batches through candle.
+/// Preparing their plan (10 to 20 ms for Table II) costs about as much as
+/// encoding 10 frames the batched way; below this the batched path is kept.
+pub const FRAME_ENCODER_MIN: usize = 32;
 
 /// File format tag of weight files.
 pub const MODEL_FORMAT: &str = "cae.model";
@@ -588,9 +596,20 @@ impl Cae {
     }
 
     /// Features of every frame, `[frames.len() * features]` row-major,
-    /// computed in evaluation mode in batches of `batch` frames.
+    /// computed in evaluation mode (pixels / 255, batch norm with the
+    /// running statistics).
+    ///
+    /// With the fast kernels and at least [`FRAME_ENCODER_MIN`] frames, a
+    /// [`crate::FrameEncoder`] plan is prepared once, the conv stacks run
+    /// frame by frame on rayon's threads (faster than batched convolutions
+    /// here) and the fully connected layers on chunks of 64 frames (`batch`
+    /// is then unused). Otherwise the frames go through [`Cae::encode`] in
+    /// batches of `batch`. Both agree to about 1e-6.
     pub fn features(&self, frames: &Frames<'_>, batch: usize) -> Result<Vec<f32>> {
         self.check_frames(frames)?;
+        if self.kernels == Kernels::Fast && frames.len() >= FRAME_ENCODER_MIN {
+            return encoder::features(self, frames);
+        }
         let batch = batch.max(1);
         let mut out = Vec::with_capacity(frames.len() * self.config.features);
         let mut start = 0;
