@@ -6,7 +6,7 @@ use sequencer::{ChannelSource, Normaliser, ScriptedSource};
 
 use crate::control::{Filtered, Safety, Scaling};
 use crate::error::DeviceError;
-use crate::traits::{Command, InstructionSource, Policy, SourceError};
+use crate::traits::{Command, FeatureEncoder, Image, InstructionSource, Policy, SourceError};
 
 /// The MTRNN as the policy: `step` is `Mtrnn::step_mixed`; the probes are
 /// the activations of the chosen context groups (default `Cf` and `Cs`).
@@ -207,5 +207,61 @@ impl Safety for NextageSafety {
             clamped,
             capped,
         })
+    }
+}
+
+/// The CAE as the feature encoder: one frame in, its image features out,
+/// through [`cae::FrameEncoder`] (weights prepacked, batch norm folded, no
+/// allocation per frame; the same numbers as [`cae::Cae::features`] to
+/// 1e-5).
+pub struct CaeEncoder {
+    encoder: cae::FrameEncoder,
+    dim: usize,
+    size: (usize, usize),
+}
+
+impl std::fmt::Debug for CaeEncoder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CaeEncoder")
+            .field("dim", &self.dim)
+            .field("size", &self.size)
+            .finish()
+    }
+}
+
+impl CaeEncoder {
+    /// Encodes with a snapshot of `cae`'s weights.
+    ///
+    /// # Errors
+    /// When the encoder cannot be prepared from the model.
+    pub fn new(cae: &cae::Cae) -> Result<Self, DeviceError> {
+        let encoder = cae::FrameEncoder::new(cae).map_err(|e| DeviceError::new(e.to_string()))?;
+        Ok(Self {
+            dim: encoder.dim(),
+            size: encoder.image_size(),
+            encoder,
+        })
+    }
+
+    /// The frame size it takes, `(height, width)`.
+    pub fn image_size(&self) -> (usize, usize) {
+        self.size
+    }
+}
+
+impl FeatureEncoder for CaeEncoder {
+    fn dim(&self) -> usize {
+        self.dim
+    }
+    fn encode(&mut self, image: &Image, out: &mut [f32]) -> Result<(), DeviceError> {
+        if (image.height, image.width) != self.size {
+            return Err(DeviceError::new(format!(
+                "the CAE takes {}x{} frames, the camera gave {}x{}",
+                self.size.0, self.size.1, image.height, image.width
+            )));
+        }
+        self.encoder
+            .encode_rgb8(&image.data, out)
+            .map_err(|e| DeviceError::new(e.to_string()))
     }
 }

@@ -90,6 +90,7 @@ pub mod adapters;
 mod control;
 mod error;
 mod io;
+pub mod monitor;
 pub mod sim;
 mod telemetry;
 mod traits;
