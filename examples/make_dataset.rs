@@ -32,17 +32,12 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use foldsim::record::{record_sequence, SequenceRecord};
-use foldsim::{
-    test_positions, training_positions, DatasetPlan, Judge, RecordOptions, ShirtPosition, Subtask,
-    SuccessCriteria, World, WorldConfig,
-};
+use foldsim::record::SequenceRecord;
+use foldsim::{test_positions, training_positions, ShirtPosition, World, WorldConfig};
+use motion_switching::experiment::data::{build_dataset, record_sets, RecordedSet};
 use motion_switching::plot;
 use plotters::prelude::*;
-use sequencer::{
-    ChannelLayout, DatasetBuilder, Frames, ObjectPosition, Pattern, Recording, Role, SequenceMeta,
-    TaskSet,
-};
+use sequencer::{Role, TaskSet};
 use serde_json::json;
 
 /// Command-line options.
@@ -62,10 +57,10 @@ struct Args {
     #[arg(long)]
     config: Option<PathBuf>,
     /// A training shirt position, `label:x,y` or `x,y` (m); repeatable.
-    #[arg(long = "train-position", value_parser = parse_position)]
+    #[arg(long = "train-position", value_parser = motion_switching::experiment::cli::parse_position)]
     train_positions: Vec<ShirtPosition>,
     /// A test shirt position, `label:x,y` or `x,y` (m); repeatable.
-    #[arg(long = "test-position", value_parser = parse_position)]
+    #[arg(long = "test-position", value_parser = motion_switching::experiment::cli::parse_position)]
     test_positions: Vec<ShirtPosition>,
     /// Pattern of the demonstration shown in the GIF.
     #[arg(long, default_value = "pattern4")]
@@ -82,66 +77,6 @@ struct Args {
     /// Also export EIPL-style `.npy` files (`eipl_train/`, `eipl_test/`).
     #[arg(long)]
     eipl: bool,
-}
-
-fn parse_position(s: &str) -> Result<ShirtPosition, String> {
-    let (label, xy) = match s.split_once(':') {
-        Some((l, r)) => (l.trim().to_owned(), r),
-        None => (String::new(), s),
-    };
-    let v: Vec<f64> = xy
-        .split(',')
-        .map(|t| t.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|e| format!("'{s}': {e} (expected label:x,y or x,y in metres)"))?;
-    if v.len() != 2 {
-        return Err(format!(
-            "'{s}': expected two numbers x,y (m), got {}",
-            v.len()
-        ));
-    }
-    let label = if label.is_empty() {
-        format!("({:.3},{:.3})", v[0], v[1])
-    } else {
-        label
-    };
-    Ok(ShirtPosition::new(label, v[0], v[1]))
-}
-
-/// A pattern's subtask names as foldsim subtasks.
-fn subtasks_of(pattern: &Pattern) -> Result<Vec<Subtask>> {
-    pattern
-        .subtask_names()
-        .iter()
-        .map(|n| {
-            n.parse::<Subtask>()
-                .with_context(|| format!("pattern '{}' cannot be simulated", pattern.name))
-        })
-        .collect()
-}
-
-/// One recorded sequence as sequencer recordings (whole subtasks).
-fn recordings(rec: &SequenceRecord) -> Result<Vec<Recording>> {
-    let (w, h) = (rec.width as usize, rec.height as usize);
-    rec.subtasks
-        .iter()
-        .map(|s| {
-            let n = s.steps();
-            let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-            let mut r = Recording::new(s.subtask.name(), n)
-                .with_group(ChannelLayout::JOINTS, 12, f32s(&s.joints))?
-                .with_group(ChannelLayout::GRIPPERS, 2, f32s(&s.grippers))?;
-            if let Some(px) = &s.frames {
-                r = r.with_frames(Frames::new(n, h, w, px.clone())?)?;
-            }
-            Ok(r)
-        })
-        .collect()
-}
-
-struct Set {
-    role: Role,
-    records: Vec<SequenceRecord>,
 }
 
 fn main() -> Result<()> {
@@ -180,112 +115,34 @@ fn main() -> Result<()> {
     let tasks = TaskSet::table_one();
     let mut world = World::new(config.clone(), &train_positions[0])
         .with_context(|| format!("training position '{}'", train_positions[0].label))?;
-    for p in train_positions.iter().chain(&test_positions) {
-        world
-            .demonstrator()
-            .check_position(p)
-            .with_context(|| format!("shirt position '{}'", p.label))?;
-    }
-    let mut judge = Judge::for_world(&world, SuccessCriteria::default())?;
-
-    let mut sets = Vec::new();
-    let mut judged = (0usize, 0usize);
-    let layout = ChannelLayout::nextage().without(&[ChannelLayout::IMAGE])?;
-    for (role, positions, seed) in [
-        (Role::Train, &train_positions, args.seed),
-        (
-            Role::Test,
-            &test_positions,
-            foldsim::record::mix_seed(args.seed, 0x7e57),
-        ),
-    ] {
-        let patterns: Vec<(String, Vec<Subtask>)> = tasks
-            .patterns_with_role(role)
-            .map(|p| Ok((p.name.clone(), subtasks_of(p)?)))
-            .collect::<Result<_>>()?;
-        let plan = DatasetPlan::cross(&patterns, positions, seed);
-        let mut records = Vec::new();
-        for spec in &plan.sequences {
-            let schedule = tasks.schedule(&spec.name)?;
-            let seg = &schedule.segments()[0];
-            if seg.behaviour_steps != config.demo.behaviour_steps {
-                bail!(
-                    "pattern '{}' has {}-step behaviour phases but the demonstrator makes {}",
-                    spec.name,
-                    seg.behaviour_steps,
-                    config.demo.behaviour_steps
-                );
-            }
-            let options = RecordOptions {
-                instruction_steps: seg.instruction_steps,
-                frames: true,
-            };
-            let t = Instant::now();
-            let rec = record_sequence(
-                &mut world,
-                &spec.name,
-                &spec.subtasks,
-                &spec.position,
-                spec.seed,
-                &options,
-            )?;
-            for s in &rec.subtasks {
-                let v = judge.subtask(s.subtask, &s.start, &s.end)?;
-                judged.0 += v.success as usize;
-                judged.1 += 1;
-                if !v.success {
-                    eprintln!(
-                        "warning: {} at {} subtask {}: {}",
-                        spec.name,
-                        spec.position.label,
-                        s.subtask,
-                        v.reason.unwrap_or_default()
-                    );
-                }
-            }
+    let (sets, judged) = record_sets(
+        &mut world,
+        &tasks,
+        &train_positions,
+        &test_positions,
+        args.seed,
+        true,
+        |role, rec| {
             println!(
-                "{:?} {} ({}) at {}: {} steps in {:.2} s",
+                "{:?} {} ({}) at {}: {} steps",
                 role,
-                spec.name,
+                rec.name,
                 rec.order()
                     .iter()
                     .map(|s| s.name())
                     .collect::<Vec<_>>()
                     .join("-"),
-                spec.position.label,
+                rec.position.label,
                 rec.steps(),
-                t.elapsed().as_secs_f64()
-            );
-            records.push(rec);
-        }
-        sets.push(Set { role, records });
-    }
+            )
+        },
+    )?;
 
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let mut files = Vec::new();
     for set in &sets {
-        let mut builder = DatasetBuilder::new(layout.clone());
-        builder
-            .attribute("generator", json!("foldsim (examples/make_dataset.rs)"))
-            .attribute("world_config", serde_json::to_value(&config)?)
-            .attribute(
-                "image_size",
-                json!([config.camera.height, config.camera.width]),
-            );
-        for rec in &set.records {
-            let meta = SequenceMeta::new(tasks.schedule(&rec.name)?)
-                .with_role(set.role)
-                .with_position(ObjectPosition {
-                    label: rec.position.label.clone(),
-                    x: rec.position.x,
-                    y: rec.position.y,
-                    yaw: rec.position.yaw,
-                })
-                .with_seed(rec.seed);
-            builder.push(meta, &recordings(rec)?)?;
-        }
-        let dataset = builder.build()?;
+        let dataset = build_dataset(set, &tasks, &config, "foldsim (examples/make_dataset.rs)")?;
         let name = match set.role {
             Role::Train => "train",
             Role::Test => "test",
@@ -347,8 +204,8 @@ fn main() -> Result<()> {
             "seed": r.seed,
             "steps": r.steps(),
         }))).collect::<Vec<_>>(),
-        "demonstrations_judged_successful": judged.0,
-        "demonstrations_judged": judged.1,
+        "demonstrations_judged_successful": judged.successful,
+        "demonstrations_judged": judged.total,
         "files": files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
         "wall_s": t_all.elapsed().as_secs_f64(),
     });
@@ -359,12 +216,12 @@ fn main() -> Result<()> {
     )?;
     println!(
         "{} of {} demonstrated subtasks match the nominal fold; wrote {} in {:.1} s",
-        judged.0,
-        judged.1,
+        judged.successful,
+        judged.total,
         summary_path.display(),
         t_all.elapsed().as_secs_f64()
     );
-    if judged.0 != judged.1 {
+    if judged.successful != judged.total {
         bail!("some demonstrations do not match the nominal fold (see the warnings)");
     }
     Ok(())
@@ -372,7 +229,7 @@ fn main() -> Result<()> {
 
 /// Camera frames at the start and end of every subtask: one row per
 /// recorded sequence, two columns per subtask.
-fn contact_sheet(sets: &[Set], path: &Path) -> Result<()> {
+fn contact_sheet(sets: &[RecordedSet], path: &Path) -> Result<()> {
     let records: Vec<&SequenceRecord> = sets.iter().flat_map(|s| &s.records).collect();
     let first = records.first().context("no sequences were recorded")?;
     let (fw, fh) = (first.width as usize, first.height as usize);

@@ -11,11 +11,16 @@
 //! - **Cs separates the subtasks**: the same with mean Cs states labelled by
 //!   subtask.
 //! - **Point attractor**: the Cf states at the end of every instruction
-//!   phase, across all trials, lie within `attractor_radius` (Euclidean, in
-//!   activation units) of their centroid; `attractor_radius_relative`
-//!   divides it by the RMS distance of all Cf states from their mean, so 0.1
-//!   means the end-of-phase states sit in a ball a tenth the size of the
-//!   cloud the trajectories fill.
+//!   phase of the same subtask, across all trials (other shirt positions,
+//!   other trajectories before it), lie within `attractor_radius`
+//!   (Euclidean, in activation units) of their centroid; the largest such
+//!   radius over the subtasks is reported. Different instructions must end
+//!   in different states (the network branches on them), so the states of
+//!   all phases together are no single point: `attractor_radius_all` gives
+//!   that radius for contrast. `attractor_radius_relative` divides
+//!   `attractor_radius` by the RMS distance of all Cf states from their
+//!   mean, so 0.1 means the end-of-phase states sit in a ball a tenth the
+//!   size of the cloud the trajectories fill.
 
 use anyhow::{ensure, Result};
 use mtrnn::analysis::{nearest_centroid_accuracy, radius, silhouette};
@@ -65,8 +70,11 @@ pub struct DynamicsReport {
     pub cs_subtask_silhouette: f64,
     /// For contrast: per-subtask mean Cf labelled by subtask.
     pub cf_subtask_accuracy: f64,
-    /// Radius of the Cf states at the end of every instruction phase.
+    /// Largest, over the subtasks, radius of the Cf states at the end of
+    /// that subtask's instruction phase across all trials.
     pub attractor_radius: f64,
+    /// Radius of the end-of-phase Cf states of all subtasks together.
+    pub attractor_radius_all: f64,
     /// `attractor_radius` over the RMS spread of all Cf states.
     pub attractor_radius_relative: f64,
     /// Number of (trial, subtask) points.
@@ -140,14 +148,25 @@ pub fn subtask_means(trials: &[TrialStates]) -> Result<SubtaskMeans> {
 pub fn measure(trials: &[TrialStates]) -> Result<DynamicsReport> {
     let m = subtask_means(trials)?;
     ensure!(m.cf.len() >= 3, "too few subtasks to measure clustering");
-    let ends: Vec<Vec<f64>> = trials
-        .iter()
-        .flat_map(|t| {
-            t.segments
-                .iter()
-                .map(move |s| t.cf[s.behaviour - 1].iter().map(|&v| v as f64).collect())
-        })
-        .collect();
+    let mut ends: Vec<(String, Vec<f64>)> = Vec::new();
+    for t in trials {
+        for s in &t.segments {
+            ends.push((
+                s.subtask.clone(),
+                t.cf[s.behaviour - 1].iter().map(|&v| v as f64).collect(),
+            ));
+        }
+    }
+    let all_ends: Vec<Vec<f64>> = ends.iter().map(|(_, p)| p.clone()).collect();
+    let mut r = 0.0f64;
+    for name in &m.names {
+        let group: Vec<Vec<f64>> = ends
+            .iter()
+            .filter(|(n, _)| n == name)
+            .map(|(_, p)| p.clone())
+            .collect();
+        r = r.max(radius(&group)?);
+    }
     let all: Vec<Vec<f64>> = trials
         .iter()
         .flat_map(|t| t.cf.iter().map(|r| r.iter().map(|&v| v as f64).collect()))
@@ -164,7 +183,6 @@ pub fn measure(trials: &[TrialStates]) -> Result<DynamicsReport> {
         .sum::<f64>()
         / all.len() as f64)
         .sqrt();
-    let r = radius(&ends)?;
     Ok(DynamicsReport {
         cf_instruction_accuracy: nearest_centroid_accuracy(&m.cf, &m.instruction)?,
         cf_instruction_silhouette: silhouette(&m.cf, &m.instruction)?,
@@ -172,6 +190,7 @@ pub fn measure(trials: &[TrialStates]) -> Result<DynamicsReport> {
         cs_subtask_silhouette: silhouette(&m.cs, &m.subtask)?,
         cf_subtask_accuracy: nearest_centroid_accuracy(&m.cf, &m.subtask)?,
         attractor_radius: r,
+        attractor_radius_all: radius(&all_ends)?,
         attractor_radius_relative: if rms > 0.0 { r / rms } else { 0.0 },
         points: m.cf.len(),
     })
@@ -237,6 +256,10 @@ mod tests {
             "B and E share an instruction, so Cf cannot tell them apart"
         );
         assert!(r.attractor_radius < 1e-6);
+        assert!(
+            r.attractor_radius_all > 0.1,
+            "different instructions end in different states"
+        );
         assert!(r.cf_instruction_silhouette > 0.5 && r.cs_subtask_silhouette > 0.5);
     }
 

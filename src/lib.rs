@@ -30,5 +30,6 @@ pub use nextage;
 pub use sequencer;
 
 pub mod dynamics;
+pub mod experiment;
 pub mod figures;
 pub mod plot;

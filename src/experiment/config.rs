@@ -1,0 +1,177 @@
+//! The experiment's settings: every stage's knobs, with the paper's set-up
+//! as the default and a small smoke configuration for CI.
+
+use foldsim::{test_positions, training_positions, ShirtPosition, WorldConfig};
+use serde::{Deserialize, Serialize};
+
+/// Settings of the whole experiment. Serialised into the run directory as
+/// `config.json`; each stage's part decides whether a cached result of that
+/// stage can be reused.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ExperimentConfig {
+    /// The data stage.
+    pub data: DataConfig,
+    /// The CAE stage.
+    pub cae: CaeStage,
+    /// The MTRNN stage.
+    pub mtrnn: MtrnnStage,
+    /// The closed-loop trials.
+    pub trials: TrialConfig,
+}
+
+/// Simulated cell and demonstrations.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DataConfig {
+    /// The cell: shirt, table, camera, demonstrator.
+    pub world: WorldConfig,
+    /// Where the shirt lies in the training demonstrations.
+    pub train_positions: Vec<ShirtPosition>,
+    /// Where it lies in the test trials.
+    pub test_positions: Vec<ShirtPosition>,
+    /// Base seed of the demonstrations' variation.
+    pub seed: u64,
+}
+
+/// CAE training.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CaeStage {
+    /// Largest number of epochs.
+    pub epochs: usize,
+    /// Mini-batches per epoch.
+    pub steps_per_epoch: usize,
+    /// Mini-batch size.
+    pub batch_size: usize,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Early-stopping patience (epochs).
+    pub patience: usize,
+    /// Batch norm on (Table II) or off.
+    pub batch_norm: bool,
+    /// Image features (the paper: 10).
+    pub features: usize,
+    /// Seed of weights, shuffling and augmentation.
+    pub seed: u64,
+}
+
+/// MTRNN training.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MtrnnStage {
+    /// Fast-context neurons (the paper: 80).
+    pub cf: usize,
+    /// Slow-context neurons (the paper: 20).
+    pub cs: usize,
+    /// Time constants of IO, Cf and Cs (the paper: 1, 5, 70).
+    pub tau: [f64; 3],
+    /// Training epochs (full batch).
+    pub epochs: usize,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Gradient-norm clipping.
+    pub clip_grad_norm: f64,
+    /// Gaussian noise added to the motor and image inputs in training.
+    pub input_noise_std: f64,
+    /// Share of the network's own prediction in the motor inputs during
+    /// training (the rest is the teacher signal).
+    pub train_mix_motor: f64,
+    /// Same for the image features.
+    pub train_mix_image: f64,
+    /// Seed of weights and noise.
+    pub seed: u64,
+}
+
+/// Closed-loop trials.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrialConfig {
+    /// Trials of the test pattern (spread evenly over the test positions).
+    pub test_trials: usize,
+    /// Trials of each training pattern at each training position.
+    pub train_trials_per_sequence: usize,
+    /// Random shift of the shirt in each trial, up to this much in x and y
+    /// (m), so repeated trials at one position differ.
+    pub position_jitter: f64,
+    /// Share of the policy's own prediction in the joint and gripper inputs
+    /// at run time (1: closed loop, the robot driven by the MTRNN alone).
+    pub mix_motor: f32,
+    /// Same for the image features (0: the camera's).
+    pub mix_image: f32,
+    /// Cap on each joint's change per control step (rad).
+    pub max_joint_step: f64,
+    /// Trials with an injected grasp slip for the error-recovery study.
+    pub recovery_trials: usize,
+    /// Also run the test pattern once per test position blind (image mix
+    /// 1: the camera's features never reach the network), to show what the
+    /// camera contributes.
+    #[serde(default)]
+    pub blind_ablation: bool,
+    /// Seed of the trials' jitter and slips.
+    pub seed: u64,
+}
+
+impl Default for ExperimentConfig {
+    fn default() -> Self {
+        ExperimentConfig {
+            data: DataConfig {
+                world: WorldConfig::default(),
+                train_positions: training_positions(),
+                test_positions: test_positions(),
+                seed: 2024,
+            },
+            cae: CaeStage {
+                epochs: 12,
+                steps_per_epoch: 60,
+                batch_size: 32,
+                lr: 1e-3,
+                patience: 4,
+                batch_norm: true,
+                features: 10,
+                seed: 1,
+            },
+            mtrnn: MtrnnStage {
+                cf: 80,
+                cs: 20,
+                tau: [1.0, 5.0, 70.0],
+                epochs: 8000,
+                lr: 2e-3,
+                clip_grad_norm: 1.0,
+                input_noise_std: 0.01,
+                train_mix_motor: 0.9,
+                train_mix_image: 0.0,
+                seed: 7,
+            },
+            trials: TrialConfig {
+                test_trials: 24,
+                train_trials_per_sequence: 1,
+                position_jitter: 0.004,
+                mix_motor: 1.0,
+                mix_image: 0.8,
+                max_joint_step: 0.1,
+                recovery_trials: 6,
+                blind_ablation: true,
+                seed: 11,
+            },
+        }
+    }
+}
+
+impl ExperimentConfig {
+    /// A smoke configuration for CI: every stage runs, on small images,
+    /// two training positions, few epochs and few trials. Its numbers mean
+    /// nothing; it shows the pipeline holds together.
+    pub fn quick() -> Self {
+        let mut c = ExperimentConfig::default();
+        c.data.world.camera.width = 32;
+        c.data.world.camera.height = 32;
+        c.data.train_positions.truncate(2);
+        c.data.test_positions = vec![c.data.train_positions[0].clone()];
+        c.cae.epochs = 1;
+        c.cae.steps_per_epoch = 4;
+        c.cae.batch_size = 16;
+        c.mtrnn.cf = 20;
+        c.mtrnn.cs = 6;
+        c.mtrnn.epochs = 20;
+        c.trials.test_trials = 1;
+        c.trials.train_trials_per_sequence = 1;
+        c.trials.recovery_trials = 1;
+        c
+    }
+}

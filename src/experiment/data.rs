@@ -1,0 +1,235 @@
+//! The data stage: the demonstrator folds the shirt in the simulated cell
+//! (`foldsim`), and the recordings are assembled by pattern into
+//! `sequencer` datasets (joints, grippers and instructions per step, with
+//! the head camera's frame).
+
+use anyhow::{bail, Context, Result};
+use foldsim::record::{mix_seed, record_sequence, SequenceRecord};
+use foldsim::{DatasetPlan, Judge, RecordOptions, ShirtPosition, Subtask, SuccessCriteria, World};
+use sequencer::{
+    ChannelLayout, Dataset, DatasetBuilder, Frames, ObjectPosition, Pattern, Recording, Role,
+    SequenceMeta, TaskSet,
+};
+use serde_json::json;
+
+use super::config::DataConfig;
+
+/// A pattern's subtask names as foldsim subtasks.
+///
+/// # Errors
+/// When a subtask name is not one foldsim can perform.
+pub fn subtasks_of(pattern: &Pattern) -> Result<Vec<Subtask>> {
+    pattern
+        .subtask_names()
+        .iter()
+        .map(|n| {
+            n.parse::<Subtask>()
+                .with_context(|| format!("pattern '{}' cannot be simulated", pattern.name))
+        })
+        .collect()
+}
+
+/// One recorded sequence as sequencer recordings (one per subtask).
+///
+/// # Errors
+/// When the record's arrays do not fit their shapes.
+pub fn recordings(rec: &SequenceRecord) -> Result<Vec<Recording>> {
+    let (w, h) = (rec.width as usize, rec.height as usize);
+    rec.subtasks
+        .iter()
+        .map(|s| {
+            let n = s.steps();
+            let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+            let mut r = Recording::new(s.subtask.name(), n)
+                .with_group(ChannelLayout::JOINTS, 12, f32s(&s.joints))?
+                .with_group(ChannelLayout::GRIPPERS, 2, f32s(&s.grippers))?;
+            if let Some(px) = &s.frames {
+                r = r.with_frames(Frames::new(n, h, w, px.clone())?)?;
+            }
+            Ok(r)
+        })
+        .collect()
+}
+
+/// The recorded sequences of one role.
+#[derive(Debug)]
+pub struct RecordedSet {
+    /// Training or test.
+    pub role: Role,
+    /// The sequences, pattern-major.
+    pub records: Vec<SequenceRecord>,
+}
+
+/// What [`record_sets`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Judged {
+    /// Demonstrated subtasks the judge passed.
+    pub successful: usize,
+    /// Demonstrated subtasks judged.
+    pub total: usize,
+}
+
+/// Records every pattern of each role at its positions: the training
+/// patterns at `train_positions`, the test patterns at `test_positions`
+/// (seeded apart), each subtask judged against the nominal demonstration.
+/// `on_sequence` is called after each sequence (for progress).
+///
+/// # Errors
+/// When a position is out of reach, a pattern cannot be simulated or its
+/// phase lengths differ from the demonstrator's.
+pub fn record_sets(
+    world: &mut World,
+    tasks: &TaskSet,
+    train_positions: &[ShirtPosition],
+    test_positions: &[ShirtPosition],
+    seed: u64,
+    frames: bool,
+    mut on_sequence: impl FnMut(Role, &SequenceRecord),
+) -> Result<(Vec<RecordedSet>, Judged)> {
+    for p in train_positions.iter().chain(test_positions) {
+        world
+            .demonstrator()
+            .check_position(p)
+            .with_context(|| format!("shirt position '{}'", p.label))?;
+    }
+    let mut judge = Judge::for_world(world, SuccessCriteria::default())?;
+    let behaviour_steps = world.config().demo.behaviour_steps;
+    let mut judged = Judged::default();
+    let mut sets = Vec::new();
+    for (role, positions, seed) in [
+        (Role::Train, train_positions, seed),
+        (Role::Test, test_positions, mix_seed(seed, 0x7e57)),
+    ] {
+        let patterns: Vec<(String, Vec<Subtask>)> = tasks
+            .patterns_with_role(role)
+            .map(|p| Ok((p.name.clone(), subtasks_of(p)?)))
+            .collect::<Result<_>>()?;
+        let plan = DatasetPlan::cross(&patterns, positions, seed);
+        let mut records = Vec::new();
+        for spec in &plan.sequences {
+            let schedule = tasks.schedule(&spec.name)?;
+            let seg = &schedule.segments()[0];
+            if seg.behaviour_steps != behaviour_steps {
+                bail!(
+                    "pattern '{}' has {}-step behaviour phases but the demonstrator makes {}",
+                    spec.name,
+                    seg.behaviour_steps,
+                    behaviour_steps
+                );
+            }
+            let options = RecordOptions {
+                instruction_steps: seg.instruction_steps,
+                frames,
+            };
+            let rec = record_sequence(
+                world,
+                &spec.name,
+                &spec.subtasks,
+                &spec.position,
+                spec.seed,
+                &options,
+            )?;
+            for s in &rec.subtasks {
+                let v = judge.subtask(s.subtask, &s.start, &s.end)?;
+                judged.successful += v.success as usize;
+                judged.total += 1;
+                if !v.success {
+                    eprintln!(
+                        "warning: demonstration {} at {} subtask {}: {}",
+                        spec.name,
+                        spec.position.label,
+                        s.subtask,
+                        v.reason.unwrap_or_default()
+                    );
+                }
+            }
+            on_sequence(role, &rec);
+            records.push(rec);
+        }
+        sets.push(RecordedSet { role, records });
+    }
+    Ok((sets, judged))
+}
+
+/// Assembles one role's records into a dataset with the 17-channel layout
+/// (joints, grippers, instruction; the image features are added once the
+/// CAE is trained) and the frames.
+///
+/// # Errors
+/// When the records do not fit the task set's schedules.
+pub fn build_dataset(
+    set: &RecordedSet,
+    tasks: &TaskSet,
+    world: &foldsim::WorldConfig,
+    generator: &str,
+) -> Result<Dataset> {
+    let layout = ChannelLayout::nextage().without(&[ChannelLayout::IMAGE])?;
+    let mut builder = DatasetBuilder::new(layout);
+    builder
+        .attribute("generator", json!(generator))
+        .attribute("world_config", serde_json::to_value(world)?)
+        .attribute(
+            "image_size",
+            json!([world.camera.height, world.camera.width]),
+        );
+    for rec in &set.records {
+        let meta = SequenceMeta::new(tasks.schedule(&rec.name)?)
+            .with_role(set.role)
+            .with_position(ObjectPosition {
+                label: rec.position.label.clone(),
+                x: rec.position.x,
+                y: rec.position.y,
+                yaw: rec.position.yaw,
+            })
+            .with_seed(rec.seed);
+        builder.push(meta, &recordings(rec)?)?;
+    }
+    Ok(builder.build()?)
+}
+
+/// The training and test datasets of the experiment.
+#[derive(Debug)]
+pub struct Datasets {
+    /// Patterns 1-3 at the training positions.
+    pub train: Dataset,
+    /// Pattern 4 at the test positions (the references of the test trials).
+    pub test: Dataset,
+    /// The demonstrations' own verdicts.
+    pub judged: Judged,
+}
+
+/// Records both datasets for `config`.
+///
+/// # Errors
+/// As [`record_sets`] and [`build_dataset`].
+pub fn generate(
+    config: &DataConfig,
+    tasks: &TaskSet,
+    on_sequence: impl FnMut(Role, &SequenceRecord),
+) -> Result<Datasets> {
+    config.world.validate()?;
+    let first = config
+        .train_positions
+        .first()
+        .context("no training positions")?;
+    if config.test_positions.is_empty() {
+        bail!("no test positions");
+    }
+    let mut world = World::new(config.world.clone(), first)
+        .with_context(|| format!("training position '{}'", first.label))?;
+    let (sets, judged) = record_sets(
+        &mut world,
+        tasks,
+        &config.train_positions,
+        &config.test_positions,
+        config.seed,
+        true,
+        on_sequence,
+    )?;
+    let gen = "foldsim (motion_switching::experiment)";
+    Ok(Datasets {
+        train: build_dataset(&sets[0], tasks, &config.world, gen)?,
+        test: build_dataset(&sets[1], tasks, &config.world, gen)?,
+        judged,
+    })
+}

@@ -1,0 +1,223 @@
+//! The learning stages: the CAE on the camera frames, then the MTRNN on
+//! joints, grippers, image features and instructions.
+
+use anyhow::{Context, Result};
+use cae::{Cae, CaeConfig, Frames, Split};
+use mtrnn::{ChannelGroup, MixSchedule, Mtrnn, MtrnnConfig, Optimizer, Sequence, Trainer};
+use sequencer::{ChannelLayout, Dataset, Normaliser, NormaliserConfig};
+
+use super::config::{CaeStage, MtrnnStage};
+
+/// Every `k`-th test frame goes into the CAE's validation set.
+const VAL_STRIDE: usize = 4;
+
+/// What the CAE stage did.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct CaeOutcome {
+    /// Epochs run.
+    pub epochs_run: usize,
+    /// Whether early stopping ended it.
+    pub stopped_early: bool,
+    /// Best validation loss (MSE on held-out test frames).
+    pub best_val_loss: f64,
+    /// Training wall time (s).
+    pub seconds: f64,
+}
+
+/// Trains the CAE on the training frames, validating on every
+/// [`VAL_STRIDE`]-th frame of the test sequences (positions and a pattern
+/// it never saw).
+///
+/// # Errors
+/// When the datasets have no frames or training fails.
+pub fn train_cae(
+    stage: &CaeStage,
+    train: &Dataset,
+    test: &Dataset,
+    log_csv: Option<std::path::PathBuf>,
+    progress: bool,
+) -> Result<(Cae, CaeOutcome)> {
+    let ti = train.images().context("the training set has no frames")?;
+    let vi = test.images().context("the test set has no frames")?;
+    let (h, w) = (ti.height(), ti.width());
+    let mut pixels = ti.data().to_vec();
+    let n_train = ti.count();
+    let mut val = Vec::new();
+    for i in (0..vi.count()).step_by(VAL_STRIDE) {
+        pixels.extend_from_slice(vi.frame(i).context("frame index")?);
+        val.push(n_train + val.len());
+    }
+    let frames = Frames::new(&pixels, h, w, 3)?;
+    let split = Split::new((0..n_train).collect(), val);
+    let config = CaeConfig {
+        height: h,
+        width: w,
+        batch_norm: stage.batch_norm,
+        features: stage.features,
+        ..CaeConfig::default()
+    };
+    let cae = Cae::new(config, stage.seed)?;
+    let tc = cae::TrainConfig {
+        epochs: stage.epochs,
+        batch_size: stage.batch_size,
+        adam: cae::AdamConfig {
+            lr: stage.lr,
+            ..Default::default()
+        },
+        patience: Some(stage.patience),
+        seed: stage.seed,
+        progress,
+        log_csv,
+        steps_per_epoch: Some(stage.steps_per_epoch),
+        ..cae::TrainConfig::default()
+    };
+    let mut trainer = cae::Trainer::new(&cae, tc)?;
+    let t = std::time::Instant::now();
+    let report = trainer.fit(&cae, &frames, &split)?;
+    Ok((
+        cae,
+        CaeOutcome {
+            epochs_run: report.epochs_run,
+            stopped_early: report.stopped_early,
+            best_val_loss: report.best_loss,
+            seconds: t.elapsed().as_secs_f64(),
+        },
+    ))
+}
+
+/// The CAE's features of every frame of `dataset`, `[N, T, features]`.
+///
+/// # Errors
+/// When the dataset has no frames or they do not fit the CAE.
+pub fn features(cae: &Cae, dataset: &Dataset) -> Result<Vec<f32>> {
+    let img = dataset.images().context("the dataset has no frames")?;
+    let frames = Frames::new(img.data(), img.height(), img.width(), 3)?;
+    Ok(cae.features(&frames, 64)?)
+}
+
+/// Adds the image features as group `image` after the grippers, making the
+/// paper's 27-channel layout.
+///
+/// # Errors
+/// When the values do not fit the dataset.
+pub fn add_features(dataset: &mut Dataset, dim: usize, values: &[f32]) -> Result<()> {
+    let at = dataset
+        .layout()
+        .group_names()
+        .iter()
+        .position(|g| g == ChannelLayout::INSTRUCTION)
+        .context("the dataset has no instruction group")?;
+    dataset.insert_group(
+        at,
+        sequencer::ChannelGroup::labelled(ChannelLayout::IMAGE, (0..dim).map(|i| format!("f{i}"))),
+        values,
+    )?;
+    Ok(())
+}
+
+/// The normaliser of the MTRNN's inputs: joints and image features fitted
+/// to the training data, grippers and instructions fixed to `[0, 1]`.
+///
+/// # Errors
+/// As [`Dataset::fit_normaliser`].
+pub fn fit_normaliser(train: &Dataset) -> Result<Normaliser> {
+    let config = NormaliserConfig::default()
+        .with_fixed(ChannelLayout::GRIPPERS, 0.0, 1.0)
+        .with_fixed(ChannelLayout::INSTRUCTION, 0.0, 1.0);
+    Ok(train.fit_normaliser(&config)?)
+}
+
+/// The normalised sequences of `dataset`, one per demonstration.
+///
+/// # Errors
+/// When the normaliser does not fit the dataset.
+pub fn sequences(dataset: &Dataset, normaliser: &Normaliser) -> Result<Vec<Sequence<f32>>> {
+    let values = dataset.normalised(normaliser)?;
+    let per = dataset.steps() * dataset.width();
+    values
+        .chunks_exact(per)
+        .map(|c| Ok(Sequence::new(c.to_vec(), dataset.width())?))
+        .collect()
+}
+
+/// The MTRNN's configuration for a dataset layout: IO = the layout's width
+/// with its groups as channel groups, `Cf` and `Cs` from the stage.
+pub fn mtrnn_config(stage: &MtrnnStage, layout: &ChannelLayout) -> MtrnnConfig {
+    MtrnnConfig::three_level(
+        layout.width(),
+        stage.cf,
+        stage.cs,
+        stage.tau[0],
+        stage.tau[1],
+        stage.tau[2],
+    )
+    .with_io_channels(
+        layout
+            .groups()
+            .iter()
+            .map(|g| ChannelGroup::new(g.name.clone(), g.width))
+            .collect(),
+    )
+}
+
+/// What the MTRNN stage did.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct MtrnnOutcome {
+    /// Epochs run.
+    pub epochs: usize,
+    /// Final training loss.
+    pub final_loss: f64,
+    /// Training wall time (s).
+    pub seconds: f64,
+}
+
+/// Trains the MTRNN on the normalised training sequences. The instruction
+/// channels are inputs only (loss weight 0): predicting when instructions
+/// come would make the network keep time instead of resting in the
+/// instruction phase's point attractor.
+///
+/// # Errors
+/// When the configuration is invalid.
+pub fn train_mtrnn(
+    stage: &MtrnnStage,
+    layout: &ChannelLayout,
+    data: &[Sequence<f32>],
+    log_csv: Option<std::path::PathBuf>,
+    progress: bool,
+) -> Result<(Mtrnn<f32>, MtrnnOutcome)> {
+    let config = mtrnn_config(stage, layout);
+    let model = Mtrnn::<f32>::new(config, stage.seed)?;
+    let motor = [ChannelLayout::JOINTS, ChannelLayout::GRIPPERS];
+    let tc = mtrnn::TrainConfig {
+        epochs: stage.epochs,
+        optimizer: Optimizer::adam(stage.lr),
+        clip_grad_norm: Some(stage.clip_grad_norm),
+        input_noise_std: stage.input_noise_std,
+        noise_groups: motor
+            .iter()
+            .chain(&[ChannelLayout::IMAGE])
+            .map(|s| s.to_string())
+            .collect(),
+        loss_weights: vec![(ChannelLayout::INSTRUCTION.into(), 0.0)],
+        mix: MixSchedule::constant(
+            stage.train_mix_motor,
+            &[(ChannelLayout::IMAGE, stage.train_mix_image)],
+        )
+        .with_external(&[ChannelLayout::INSTRUCTION]),
+        seed: stage.seed,
+        progress,
+        log_csv,
+        ..Default::default()
+    };
+    let mut trainer = Trainer::new(model, tc)?;
+    let report = trainer.fit(data, None)?;
+    let final_loss = report.history.last().map_or(f64::NAN, |s| s.train_loss);
+    Ok((
+        trainer.into_model(),
+        MtrnnOutcome {
+            epochs: report.epochs_completed,
+            final_loss,
+            seconds: report.seconds,
+        },
+    ))
+}

@@ -1,0 +1,710 @@
+//! The experiment's report: `report.json`, `report.md`, `trials.json`, the
+//! figures (after the paper's Figs. 4-6) and a GIF of one test trial.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::Result;
+use sequencer::{ChannelLayout, Dataset, Normaliser};
+use serde::Serialize;
+
+use super::config::ExperimentConfig;
+use super::models::{CaeOutcome, MtrnnOutcome};
+use super::trial::TrialRun;
+use super::{Results, StageTimes};
+use crate::dynamics::{self, DynamicsReport, TrialStates};
+use crate::figures::{self, Scatter};
+use crate::plot::{self, atomic_write};
+
+/// The paper's figures for the same experiment (Suzuki, Mori and Ogata).
+#[derive(Clone, Debug, Serialize)]
+pub struct PaperFigures {
+    /// Test trials.
+    pub trials: usize,
+    /// Successful test trials.
+    pub successes: usize,
+    /// MSE per joint per step (normalised units).
+    pub mse_per_joint_step: f64,
+    /// Tool-point error (cm).
+    pub tip_error_cm: f64,
+}
+
+/// The error-recovery study.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct RecoveryReport {
+    /// Trials with an injected slip.
+    pub injected: usize,
+    /// Of those, trials where the slip happened (the grasp was attempted).
+    pub slipped: usize,
+    /// Trials where the controller saw the subtask had not happened and
+    /// repeated it.
+    pub detected: usize,
+    /// Trials that still ended in success.
+    pub recovered: usize,
+    /// `recovered / slipped`.
+    pub recovery_rate: f64,
+    /// Successes of the same slipped trials without recovery (baseline).
+    pub baseline_successes: usize,
+    /// Subtask repeats in trials without a slip that happened (false alarms).
+    pub false_alarms: usize,
+    /// Slipped trials whose slip the monitor could not see (the stages
+    /// before and after that subtask are not separable in feature space).
+    pub invisible: usize,
+    /// How well the stage monitor separates the stages before and after
+    /// each subtask of the test pattern: the share of training frames of the
+    /// two stages the nearer centroid assigns correctly (see
+    /// `StageMonitor::separation`; checks below 0.95 are not decisive).
+    pub separation: Vec<(String, f64)>,
+}
+
+/// The headline results.
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    /// Test-pattern trials run.
+    pub trials: usize,
+    /// Of those, successes.
+    pub successes: usize,
+    /// `successes / trials`.
+    pub success_rate: f64,
+    /// Mean over the test trials of the MSE per joint per step against the
+    /// nominal demonstration, normalised units.
+    pub mse_per_joint_step: f64,
+    /// The same as tool-point error (cm).
+    pub tip_error_cm: f64,
+    /// Successes per subtask of the test pattern, `(successes, trials)`.
+    pub per_subtask_success: BTreeMap<String, (usize, usize)>,
+    /// Successes per test position, `(successes, trials)`.
+    pub per_position_success: BTreeMap<String, (usize, usize)>,
+    /// Training-pattern trials run.
+    pub train_trials: usize,
+    /// Of those, successes.
+    pub train_successes: usize,
+    /// Training-pattern MSE per joint per step.
+    pub train_mse_per_joint_step: f64,
+    /// Blind ablation (image mix 1): trials and successes.
+    pub blind_trials: usize,
+    /// Of those, successes.
+    pub blind_successes: usize,
+    /// Leave-one-out nearest-centroid accuracy of per-subtask mean Cf
+    /// labelled by instruction (test trials).
+    pub cf_instruction_accuracy: f64,
+    /// Same for Cs labelled by subtask.
+    pub cs_subtask_accuracy: f64,
+    /// All dynamics measures.
+    pub dynamics: Option<DynamicsReport>,
+    /// Radius of the end-of-instruction-phase Cf states (activation units).
+    pub attractor_radius: f64,
+    /// Median control-step time over every test step (ms).
+    pub step_p50_ms: f64,
+    /// 99th percentile (ms).
+    pub step_p99_ms: f64,
+    /// Held-out reconstruction MSE of the CAE (pixels in [0, 1]).
+    pub cae_reconstruction_mse: f64,
+    /// Fold stage told from the features (nearest centroid fitted on the
+    /// training frames) on held-out start-of-subtask frames (the
+    /// instruction phases) and the final frames of each test sequence.
+    pub cae_stage_accuracy: f64,
+    /// The same on the start-of-subtask frames alone (issue 5's measure).
+    pub cae_start_stage_accuracy: f64,
+    /// `[true stage][seen stage]` counts behind `cae_stage_accuracy`
+    /// (stages: flat, after A, after B, after A+B, after C, after D or E).
+    pub cae_stage_confusion: Vec<Vec<usize>>,
+    /// The CAE stage.
+    pub cae: CaeOutcome,
+    /// The MTRNN stage.
+    pub mtrnn: MtrnnOutcome,
+    /// Error recovery.
+    pub recovery: RecoveryReport,
+    /// Faults handled over all trials, summed.
+    pub faults: controller::Faults,
+    /// The paper's figures.
+    pub paper: PaperFigures,
+    /// Stage wall times.
+    pub stage_times: StageTimes,
+    /// Wall time of the whole run (s).
+    pub wall_s: f64,
+}
+
+/// What the report is made from.
+pub struct Inputs<'a> {
+    /// The settings.
+    pub config: &'a ExperimentConfig,
+    /// The trials.
+    pub results: &'a Results,
+    /// The normaliser.
+    pub normaliser: &'a Normaliser,
+    /// The 27-channel test references.
+    pub test: &'a Dataset,
+    /// The CAE stage.
+    pub cae: &'a CaeOutcome,
+    /// The MTRNN stage.
+    pub mtrnn: &'a MtrnnOutcome,
+    /// Held-out reconstruction MSE.
+    pub recon_mse: f64,
+    /// Fold-stage accuracy from features.
+    pub stage_accuracy: f64,
+    /// Frames it was measured on.
+    pub stage_frames: usize,
+    /// `[true][seen]` counts.
+    pub stage_confusion: &'a [Vec<usize>],
+    /// Fold-stage accuracy on the start-of-subtask frames alone.
+    pub start_stage_accuracy: f64,
+    /// How many.
+    pub start_stage_frames: usize,
+    /// The monitor's separation of each transition of the test pattern.
+    pub separation: &'a [(String, f64)],
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    if n == 0 {
+        f64::NAN
+    } else {
+        s / n as f64
+    }
+}
+
+fn percentile(v: &mut [f64], p: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * p).round() as usize]
+}
+
+fn states(r: &TrialRun) -> TrialStates {
+    TrialStates {
+        cf: r.cf.clone(),
+        cs: r.cs.clone(),
+        segments: r.segments.clone(),
+    }
+}
+
+/// Aggregates the trials.
+///
+/// # Errors
+/// When the dynamics cannot be measured (too few subtasks).
+pub fn build(i: &Inputs<'_>) -> Result<Report> {
+    let r = i.results;
+    let test = &r.test;
+    let mut per_subtask: BTreeMap<String, (usize, usize)> = BTreeMap::new();
+    let mut per_position: BTreeMap<String, (usize, usize)> = BTreeMap::new();
+    for t in test {
+        for (s, ok) in &t.subtask_success {
+            let e = per_subtask.entry(s.name().to_string()).or_default();
+            e.0 += *ok as usize;
+            e.1 += 1;
+        }
+        let label = t
+            .spec
+            .position
+            .label
+            .split('#')
+            .next()
+            .unwrap_or_default()
+            .to_string();
+        let e = per_position.entry(label).or_default();
+        e.0 += t.success as usize;
+        e.1 += 1;
+    }
+    let dynamics = if test.is_empty() {
+        None
+    } else {
+        let s: Vec<TrialStates> = test.iter().map(states).collect();
+        dynamics::measure(&s).ok()
+    };
+    let mut steps: Vec<f64> = test
+        .iter()
+        .flat_map(|t| t.step_ms.iter().copied())
+        .collect();
+    let p50 = percentile(&mut steps, 0.5);
+    let p99 = percentile(&mut steps, 0.99);
+    let mut faults = controller::Faults::default();
+    for t in test
+        .iter()
+        .chain(&r.train)
+        .chain(&r.recovery)
+        .chain(&r.no_recovery)
+        .chain(&r.blind)
+    {
+        let f = &t.faults;
+        faults.frames_reused += f.frames_reused;
+        faults.commands_rejected += f.commands_rejected;
+        faults.overruns += f.overruns;
+        faults.source_ended |= f.source_ended;
+        faults.joints_clamped += f.joints_clamped;
+        faults.steps_capped += f.steps_capped;
+    }
+    let slipped: Vec<&TrialRun> = r.recovery.iter().filter(|t| t.slipped).collect();
+    let repeated = |t: &TrialRun| t.attempts.len() > t.spec.subtasks.len();
+    let recovered = slipped.iter().filter(|t| t.success).count();
+    let recovery = RecoveryReport {
+        injected: r.recovery.len(),
+        slipped: slipped.len(),
+        detected: slipped.iter().filter(|t| repeated(t)).count(),
+        recovered,
+        recovery_rate: if slipped.is_empty() {
+            f64::NAN
+        } else {
+            recovered as f64 / slipped.len() as f64
+        },
+        baseline_successes: r.no_recovery.iter().filter(|t| t.success).count(),
+        false_alarms: r
+            .recovery
+            .iter()
+            .filter(|t| !t.slipped && repeated(t))
+            .count(),
+        invisible: slipped
+            .iter()
+            .filter(|t| {
+                let Some(k) = t.spec.slip.as_ref().map(|s| s.subtask) else {
+                    return false;
+                };
+                let s = t.spec.subtasks[k];
+                t.attempts
+                    .iter()
+                    .find(|a| a.subtask == s)
+                    .and_then(|a| a.check.as_ref())
+                    .is_some_and(|c| !c.decisive)
+            })
+            .count(),
+        separation: i.separation.to_vec(),
+    };
+    let successes = test.iter().filter(|t| t.success).count();
+    Ok(Report {
+        trials: test.len(),
+        successes,
+        success_rate: successes as f64 / test.len().max(1) as f64,
+        mse_per_joint_step: mean(test.iter().map(|t| t.mse_per_joint_step)),
+        tip_error_cm: mean(test.iter().map(|t| t.tip_error_cm)),
+        per_subtask_success: per_subtask,
+        per_position_success: per_position,
+        train_trials: r.train.len(),
+        train_successes: r.train.iter().filter(|t| t.success).count(),
+        train_mse_per_joint_step: mean(r.train.iter().map(|t| t.mse_per_joint_step)),
+        blind_trials: r.blind.len(),
+        blind_successes: r.blind.iter().filter(|t| t.success).count(),
+        cf_instruction_accuracy: dynamics
+            .as_ref()
+            .map_or(f64::NAN, |d| d.cf_instruction_accuracy),
+        cs_subtask_accuracy: dynamics
+            .as_ref()
+            .map_or(f64::NAN, |d| d.cs_subtask_accuracy),
+        attractor_radius: dynamics.as_ref().map_or(f64::NAN, |d| d.attractor_radius),
+        dynamics,
+        step_p50_ms: p50,
+        step_p99_ms: p99,
+        cae_reconstruction_mse: i.recon_mse,
+        cae_stage_accuracy: i.stage_accuracy,
+        cae_start_stage_accuracy: i.start_stage_accuracy,
+        cae_stage_confusion: i.stage_confusion.to_vec(),
+        cae: i.cae.clone(),
+        mtrnn: i.mtrnn.clone(),
+        recovery,
+        faults,
+        paper: PaperFigures {
+            trials: 24,
+            successes: 24,
+            mse_per_joint_step: 0.00331,
+            tip_error_cm: 1.63,
+        },
+        stage_times: StageTimes::default(),
+        wall_s: 0.0,
+    })
+}
+
+fn f(v: f64, digits: usize) -> String {
+    if v.is_finite() {
+        format!("{v:.digits$}")
+    } else {
+        "n/a".into()
+    }
+}
+
+/// The report as Markdown.
+pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "# Folding experiment: report\n");
+    let _ = writeln!(
+        s,
+        "Closed-loop trials of the untrained test pattern (B-A-C-E), the simulated Nextage driven only by the MTRNN's outputs, judged by the simulator's cloth state.\n"
+    );
+    let _ = writeln!(s, "| measure | this run | paper |");
+    let _ = writeln!(s, "|---|---|---|");
+    let _ = writeln!(
+        s,
+        "| successful test trials | {}/{} | {}/{} |",
+        r.successes, r.trials, r.paper.successes, r.paper.trials
+    );
+    let _ = writeln!(
+        s,
+        "| MSE per joint per step (normalised) | {} | {} |",
+        f(r.mse_per_joint_step, 5),
+        r.paper.mse_per_joint_step
+    );
+    let _ = writeln!(
+        s,
+        "| tool-point error (cm) | {} | {} |",
+        f(r.tip_error_cm, 2),
+        r.paper.tip_error_cm
+    );
+    let _ = writeln!(
+        s,
+        "| training-pattern trials | {}/{} (MSE {}) | - |",
+        r.train_successes,
+        r.train_trials,
+        f(r.train_mse_per_joint_step, 5)
+    );
+    let _ = writeln!(
+        s,
+        "| test pattern blind (camera features cut off) | {}/{} | - |",
+        r.blind_successes, r.blind_trials
+    );
+    let _ = writeln!(
+        s,
+        "| control step p50 / p99 (ms) | {} / {} | 150 ms cycle |",
+        f(r.step_p50_ms, 2),
+        f(r.step_p99_ms, 2)
+    );
+    let _ = writeln!(s, "\n## Per subtask (test pattern)\n");
+    let _ = writeln!(s, "| subtask | successes |");
+    let _ = writeln!(s, "|---|---|");
+    for (k, (a, b)) in &r.per_subtask_success {
+        let _ = writeln!(s, "| {k} | {a}/{b} |");
+    }
+    let _ = writeln!(s, "\n## Per position (test pattern)\n");
+    let _ = writeln!(s, "| position | successes |");
+    let _ = writeln!(s, "|---|---|");
+    for (k, (a, b)) in &r.per_position_success {
+        let _ = writeln!(s, "| {k} | {a}/{b} |");
+    }
+    let _ = writeln!(s, "\n## Internal dynamics\n");
+    if let Some(d) = &r.dynamics {
+        let _ = writeln!(
+            s,
+            "Points: the mean Cf / Cs state over each subtask of each test trial ({} points).\n",
+            d.points
+        );
+        let _ = writeln!(s, "| claim | measure | value |");
+        let _ = writeln!(s, "|---|---|---|");
+        let _ = writeln!(
+            s,
+            "| Cf clusters by instruction (B and E together) | leave-one-out nearest-centroid accuracy / silhouette | {} / {} |",
+            f(d.cf_instruction_accuracy, 3),
+            f(d.cf_instruction_silhouette, 3)
+        );
+        let _ = writeln!(
+            s,
+            "| Cs separates the four subtasks | leave-one-out nearest-centroid accuracy / silhouette | {} / {} |",
+            f(d.cs_subtask_accuracy, 3),
+            f(d.cs_subtask_silhouette, 3)
+        );
+        let _ = writeln!(
+            s,
+            "| (for contrast) Cf by subtask | nearest-centroid accuracy | {} |",
+            f(d.cf_subtask_accuracy, 3)
+        );
+        let _ = writeln!(
+            s,
+            "| point attractor | radius of the end-of-instruction-phase Cf states of one subtask across all trials, largest over subtasks (absolute / relative to the Cf cloud's RMS spread; all subtasks together, for contrast) | {} / {} ({}) |",
+            f(d.attractor_radius, 4),
+            f(d.attractor_radius_relative, 4),
+            f(d.attractor_radius_all, 4)
+        );
+    } else {
+        let _ = writeln!(s, "Too few test subtasks to measure.");
+    }
+    let _ = writeln!(s, "\n## Error recovery\n");
+    let v = &r.recovery;
+    let _ = writeln!(
+        s,
+        "Injected grasp slips (the grasp holds nothing) in single-arm subtasks of the test pattern: {} trials, {} slipped, {} detected from the image features and repeated, {} ended in success (recovery rate {}); without recovery {} of the same trials succeeded. Slips the monitor could not see: {}. False alarms: {}.",
+        v.injected,
+        v.slipped,
+        v.detected,
+        v.recovered,
+        f(v.recovery_rate, 3),
+        v.baseline_successes,
+        v.invisible,
+        v.false_alarms
+    );
+    let _ = writeln!(
+        s,
+        "\nStage separation of each subtask of the test pattern (share of the two stages' training frames the nearer centroid assigns correctly; a check is decisive from 0.95): {}.",
+        v.separation
+            .iter()
+            .map(|(k, x)| format!("{k} {}", f(*x, 2)))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let _ = writeln!(s, "\n## CAE\n");
+    let _ = writeln!(
+        s,
+        "{} epochs ({:.0} s), best held-out loss {}; held-out reconstruction MSE {}. Fold stage from the features (nearest centroid fitted on training frames): {}% of {} held-out start-of-subtask frames; {}% of {} with the final frames of each sequence.",
+        r.cae.epochs_run,
+        r.cae.seconds,
+        f(r.cae.best_val_loss, 5),
+        f(r.cae_reconstruction_mse, 5),
+        f(100.0 * r.cae_start_stage_accuracy, 1),
+        i.start_stage_frames,
+        f(100.0 * r.cae_stage_accuracy, 1),
+        i.stage_frames
+    );
+    let _ = writeln!(s, "\nConfusion (rows: true stage, columns: seen):\n");
+    let names = ["flat", "A", "B", "A+B", "C", "D/E"];
+    let _ = writeln!(s, "| | {} |", names.join(" | "));
+    let _ = writeln!(s, "|---|{}", "---|".repeat(names.len()));
+    for (k, row) in r.cae_stage_confusion.iter().enumerate() {
+        let cells: Vec<String> = row.iter().map(|v| v.to_string()).collect();
+        let _ = writeln!(s, "| {} | {} |", names[k], cells.join(" | "));
+    }
+    let _ = writeln!(s, "\n## MTRNN\n");
+    let _ = writeln!(
+        s,
+        "{} epochs ({:.0} s), final training loss {:.3e}.",
+        r.mtrnn.epochs, r.mtrnn.seconds, r.mtrnn.final_loss
+    );
+    let _ = writeln!(s, "\n## Trials\n");
+    let _ = writeln!(s, "| trial | result | MSE | tip (cm) | note |");
+    let _ = writeln!(s, "|---|---|---|---|---|");
+    for t in i
+        .results
+        .test
+        .iter()
+        .chain(&i.results.train)
+        .chain(&i.results.recovery)
+        .chain(&i.results.no_recovery)
+        .chain(&i.results.blind)
+    {
+        let _ = writeln!(
+            s,
+            "| {} ({}) | {} | {} | {} | {} |",
+            t.spec.label,
+            t.spec.position.label,
+            if t.success { "success" } else { "failure" },
+            f(t.mse_per_joint_step, 5),
+            f(t.tip_error_cm, 2),
+            t.reason.clone().unwrap_or_default()
+        );
+    }
+    let _ = writeln!(s, "\n## Time\n");
+    let st = &r.stage_times;
+    let _ = writeln!(
+        s,
+        "data {:.0} s, CAE {:.0} s, features {:.0} s, MTRNN {:.0} s, trials {:.0} s, report {:.0} s; total {:.0} s (cached stages count 0).",
+        st.data_s, st.cae_s, st.features_s, st.mtrnn_s, st.trials_s, st.report_s, r.wall_s
+    );
+    s
+}
+
+/// Writes `report.json`, `report.md` and `trials.json`.
+///
+/// # Errors
+/// When a file cannot be written.
+pub fn write(r: &Report, i: &Inputs<'_>, out: &Path) -> Result<()> {
+    atomic_write(
+        &out.join("report.json"),
+        serde_json::to_string_pretty(r)?.as_bytes(),
+    )?;
+    atomic_write(&out.join("report.md"), markdown(r, i).as_bytes())?;
+    let all: Vec<&TrialRun> = i
+        .results
+        .test
+        .iter()
+        .chain(&i.results.train)
+        .chain(&i.results.recovery)
+        .chain(&i.results.no_recovery)
+        .chain(&i.results.blind)
+        .collect();
+    atomic_write(
+        &out.join("trials.json"),
+        serde_json::to_string_pretty(&all)?.as_bytes(),
+    )?;
+    Ok(())
+}
+
+/// The figures: generated vs reference joints (Fig. 4), the Cf PCA
+/// trajectory (Fig. 5), per-subtask mean Cf and Cs (Fig. 6), and the GIF.
+///
+/// # Errors
+/// When drawing or writing fails.
+pub fn figures(i: &Inputs<'_>, out: &Path) -> Result<()> {
+    let Some(trial) = i
+        .results
+        .test
+        .iter()
+        .find(|t| !t.frames.is_empty())
+        .or(i.results.test.first())
+    else {
+        return Ok(());
+    };
+    let layout = i.normaliser.layout();
+    let jr = layout.range(ChannelLayout::JOINTS)?;
+    let names: Vec<String> = jr.clone().filter_map(|k| layout.label(k)).collect();
+    let norm = |q: &[f64; 12]| -> Result<Vec<f32>> {
+        let mut row = vec![0.0f32; layout.width()];
+        for (k, v) in q.iter().enumerate() {
+            row[jr.start + k] = *v as f32;
+        }
+        i.normaliser.normalise_row(0, &mut row)?;
+        Ok(row[jr.clone()].to_vec())
+    };
+    let n = trial
+        .joints
+        .len()
+        .min(trial.reference.len().saturating_sub(1));
+    let generated: Vec<Vec<f32>> = trial.joints[..n].iter().map(norm).collect::<Result<_>>()?;
+    let reference: Vec<Vec<f32>> = trial.reference[1..=n]
+        .iter()
+        .map(norm)
+        .collect::<Result<_>>()?;
+    figures::channels(
+        &out.join("fig4_joints.png"),
+        &format!(
+            "{}: generated (thin) vs demonstrator reference (thick), normalised joints",
+            trial.spec.label
+        ),
+        &names,
+        &generated,
+        &reference,
+        &trial.segments,
+    )?;
+    let cf: Vec<&Vec<f32>> = trial.cf.iter().collect();
+    let pca = dynamics::group_pca(&cf, 3)?;
+    let traj: Vec<Vec<f64>> = trial
+        .cf
+        .iter()
+        .map(|r| pca.transform(&r.iter().map(|&v| v as f64).collect::<Vec<_>>()))
+        .collect();
+    figures::pca_trajectory(
+        &out.join("fig5_cf_pca.png"),
+        "Cf",
+        &traj,
+        &pca.explained_variance_ratio,
+        &trial.segments,
+    )?;
+    let s: Vec<TrialStates> = i.results.test.iter().map(states).collect();
+    if let Ok(m) = dynamics::subtask_means(&s) {
+        if m.cf.len() >= 3 {
+            let pf = mtrnn::Pca::fit(&m.cf, 2)?;
+            let ps = mtrnn::Pca::fit(&m.cs, 2)?;
+            let cfp = pf.transform_all(&m.cf);
+            let csp = ps.transform_all(&m.cs);
+            let inames: Vec<String> = ["Right", "Left", "Up"].map(String::from).to_vec();
+            let r2 = |p: &mtrnn::Pca| {
+                [
+                    p.explained_variance_ratio.first().copied().unwrap_or(0.0),
+                    p.explained_variance_ratio.get(1).copied().unwrap_or(0.0),
+                ]
+            };
+            figures::scatters(
+                &out.join("fig6_subtask_means.png"),
+                &[
+                    Scatter {
+                        title: "mean Cf per subtask, by instruction".into(),
+                        points: &cfp,
+                        labels: &m.instruction,
+                        names: &inames,
+                        ratio: r2(&pf),
+                    },
+                    Scatter {
+                        title: "mean Cs per subtask, by subtask".into(),
+                        points: &csp,
+                        labels: &m.subtask,
+                        names: &m.names,
+                        ratio: r2(&ps),
+                    },
+                ],
+            )?;
+        }
+    }
+    if !trial.frames.is_empty() {
+        let (h, w) = (
+            i.config.data.world.camera.height,
+            i.config.data.world.camera.width,
+        );
+        gif_frames(
+            &trial.frames,
+            &trial.segments,
+            w,
+            h,
+            &out.join("test_trial.gif"),
+        )?;
+    }
+    Ok(())
+}
+
+/// The head camera's view of a run (`frames[t]` after step `t`), every
+/// other step, scaled up, with the subtask and phase written below.
+///
+/// # Errors
+/// When encoding or writing fails, or a step lies outside every segment.
+pub fn gif_frames(
+    frames: &[Vec<u8>],
+    segments: &[crate::dynamics::Segment],
+    fw: u32,
+    fh: u32,
+    path: &Path,
+) -> Result<()> {
+    use image::codecs::gif::{GifEncoder, Repeat};
+    use image::{Delay, Frame, RgbaImage};
+    use plotters::prelude::*;
+    let scale = (224 / fw.max(1)).max(1);
+    let (w, h) = (fw * scale, fh * scale);
+    let strip = 22u32;
+    let stride = 2usize;
+    let mut bytes = Vec::new();
+    {
+        let mut enc = GifEncoder::new_with_speed(&mut bytes, 10);
+        enc.set_repeat(Repeat::Infinite)?;
+        plot::init();
+        for t in (0..frames.len()).step_by(stride) {
+            let frame = &frames[t];
+            let mut rgb = vec![255u8; (w * (h + strip) * 3) as usize];
+            for y in 0..h {
+                for x in 0..w {
+                    let s = ((y / scale * fw + x / scale) * 3) as usize;
+                    let d = ((y * w + x) * 3) as usize;
+                    rgb[d..d + 3].copy_from_slice(&frame[s..s + 3]);
+                }
+            }
+            let Some(seg) = segments
+                .iter()
+                .find(|s| s.start <= t && t < s.end)
+                .or(segments.last())
+            else {
+                anyhow::bail!("no segments to label the frames with");
+            };
+            let phase = if t < seg.behaviour {
+                format!(
+                    "instruction {}",
+                    ["Right", "Left", "Up"][seg.instruction.min(2)]
+                )
+            } else {
+                "behaviour".into()
+            };
+            {
+                let root = BitMapBackend::with_buffer(&mut rgb, (w, h + strip)).into_drawing_area();
+                root.draw(&Text::new(
+                    format!("{} | {phase}", seg.subtask),
+                    (4, h as i32 + 3),
+                    (plot::FONT, 14).into_font().color(&BLACK),
+                ))
+                .map_err(plot::err)?;
+                root.present().map_err(plot::err)?;
+            }
+            let mut rgba = RgbaImage::new(w, h + strip);
+            for (p, c) in rgba.pixels_mut().zip(rgb.chunks_exact(3)) {
+                *p = image::Rgba([c[0], c[1], c[2], 255]);
+            }
+            enc.encode_frame(Frame::from_parts(
+                rgba,
+                0,
+                0,
+                Delay::from_numer_denom_ms((150 * stride) as u32, 1),
+            ))?;
+        }
+    }
+    atomic_write(path, &bytes)
+}

@@ -1,0 +1,636 @@
+//! Closed-loop trials: the simulated Nextage driven only by the MTRNN's
+//! outputs through the online controller, judged by the simulator's cloth
+//! state, and compared with the nominal demonstration from the same start.
+
+use anyhow::{bail, Context, Result};
+use controller::adapters::{
+    CaeEncoder, ChannelInstructions, MtrnnPolicy, NextageSafety, NormaliserScaling,
+    ScriptedInstructions,
+};
+use controller::monitor::{StageCheck, StageMonitor};
+use controller::sim::{SimCamera, SimCell, SimRobot};
+use controller::{
+    Controller, ControllerConfig, Faults, FeatureEncoder, InstructionSource, Policy, RowLayout,
+    SystemClock, Timing,
+};
+use foldsim::record::record_subtask;
+use foldsim::{
+    Judge, RecordOptions, ShirtPosition, Slip, SlipMode, Snapshot, Subtask, SuccessCriteria, World,
+    WorldConfig,
+};
+use mtrnn::{InitialState, Mtrnn};
+use nextage::{DualArmAngles, Nextage, DUAL_ARM_DOF};
+use sequencer::{ChannelLayout, Cycle, Normaliser, ScriptedSource, TaskSet};
+use serde::Serialize;
+
+use crate::dynamics::Segment;
+
+/// The fold stage reached after doing `done` (in any order): 0 flat, 1
+/// after A, 2 after B, 3 after A and B, 4 after C, 5 after D or E. `None`
+/// for combinations the task never shows.
+pub fn stage_after(done: &[Subtask]) -> Option<usize> {
+    let has = |s: Subtask| done.contains(&s);
+    Some(
+        match (
+            has(Subtask::A),
+            has(Subtask::B),
+            has(Subtask::C),
+            has(Subtask::D) || has(Subtask::E),
+        ) {
+            (false, false, false, false) => 0,
+            (true, false, false, false) => 1,
+            (false, true, false, false) => 2,
+            (true, true, false, false) => 3,
+            (true, true, true, false) => 4,
+            (true, true, true, true) => 5,
+            _ => return None,
+        },
+    )
+}
+
+/// The trained parts a trial needs.
+#[derive(Clone, Copy)]
+pub struct Models<'a> {
+    /// The CAE (its encoder).
+    pub cae: &'a cae::Cae,
+    /// The MTRNN.
+    pub mtrnn: &'a Mtrnn<f32>,
+    /// The normaliser of the 27-channel rows.
+    pub normaliser: &'a Normaliser,
+    /// The fold-stage monitor (for error recovery).
+    pub monitor: Option<&'a StageMonitor>,
+}
+
+/// An injected grasp slip.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SlipPlan {
+    /// The subtask (index in the pattern) whose grasp slips.
+    pub subtask: usize,
+    /// What goes wrong.
+    pub mode: SlipMode,
+}
+
+/// One trial to run.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TrialSpec {
+    /// A name for reports.
+    pub label: String,
+    /// The pattern (its instructions are given in order).
+    pub pattern: String,
+    /// Its subtasks.
+    pub subtasks: Vec<Subtask>,
+    /// Where the shirt lies.
+    pub position: ShirtPosition,
+    /// A slip to inject.
+    pub slip: Option<SlipPlan>,
+    /// Watch the fold stage and repeat a subtask that did not happen.
+    pub recover: bool,
+    /// Keep the head camera's frames (for a GIF).
+    pub keep_frames: bool,
+}
+
+/// One subtask attempt, as the recovering controller saw it.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Attempt {
+    /// The subtask.
+    pub subtask: Subtask,
+    /// First step of its instruction phase.
+    pub start: usize,
+    /// What the stage monitor saw at the next instruction phase.
+    pub check: Option<StageCheck>,
+}
+
+/// What a trial did.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrialRun {
+    /// What was asked.
+    pub spec: TrialSpec,
+    /// Steps run.
+    pub steps: usize,
+    /// Whether the trial succeeded (every subtask judged successful, or for
+    /// a recovering trial the end state matching the nominal chain).
+    pub success: bool,
+    /// Subtasks judged successful in order before the first failure
+    /// (non-recovering trials).
+    pub completed: usize,
+    /// Per-subtask verdicts (non-recovering trials).
+    pub subtask_success: Vec<(Subtask, bool)>,
+    /// Why it failed, when it did.
+    pub reason: Option<String>,
+    /// The subtask attempts (recovering trials show repeats here).
+    pub attempts: Vec<Attempt>,
+    /// Whether the injected slip happened.
+    pub slipped: bool,
+    /// Mean squared error per joint per step against the nominal
+    /// demonstration, in the normalised units the network sees.
+    pub mse_per_joint_step: f64,
+    /// The same as mean tool-point distance (cm, both arms).
+    pub tip_error_cm: f64,
+    /// Faults the controller handled.
+    pub faults: Faults,
+    /// Median control-step time (ms).
+    pub step_p50_ms: f64,
+    /// 99th percentile (ms).
+    pub step_p99_ms: f64,
+    /// Every step's compute time (ms).
+    #[serde(skip)]
+    pub step_ms: Vec<f64>,
+    /// Commanded joints per step (rad).
+    #[serde(skip)]
+    pub joints: Vec<DualArmAngles>,
+    /// The nominal demonstration's joints per step (rad), row `t + 1`
+    /// beside command `t`.
+    #[serde(skip)]
+    pub reference: Vec<DualArmAngles>,
+    /// Cf activations per step.
+    #[serde(skip)]
+    pub cf: Vec<Vec<f32>>,
+    /// Cs activations per step.
+    #[serde(skip)]
+    pub cs: Vec<Vec<f32>>,
+    /// Image features per step.
+    #[serde(skip)]
+    pub features: Vec<Vec<f32>>,
+    /// Subtask segments in steps.
+    #[serde(skip)]
+    pub segments: Vec<Segment>,
+    /// Frames, when kept.
+    #[serde(skip)]
+    pub frames: Vec<Vec<u8>>,
+}
+
+/// The nominal (jitter-free) demonstration of `subtasks` from a fresh shirt
+/// at `position`: joints per step, instruction phases included.
+///
+/// # Errors
+/// When the demonstrator cannot plan a subtask there.
+pub fn nominal_reference(
+    world: &WorldConfig,
+    position: &ShirtPosition,
+    subtasks: &[Subtask],
+    instruction_steps: usize,
+) -> Result<Vec<DualArmAngles>> {
+    let mut w = World::new(world.clone(), position)?;
+    let options = RecordOptions {
+        instruction_steps,
+        frames: false,
+    };
+    let mut rows = Vec::new();
+    for &s in subtasks {
+        let r = record_subtask(&mut w, s, None, &options)?;
+        for q in r.joints.chunks_exact(DUAL_ARM_DOF) {
+            let mut a = [0.0; DUAL_ARM_DOF];
+            a.copy_from_slice(q);
+            rows.push(a);
+        }
+    }
+    Ok(rows)
+}
+
+/// An interactive run: the instructions a person gave, cycle by cycle.
+#[derive(Clone, Debug)]
+pub struct InteractiveRun {
+    /// `(cycle, instruction, fold stage seen before it)`.
+    pub cycles: Vec<(usize, String, Option<usize>)>,
+    /// The cycles as segments (named by instruction).
+    pub segments: Vec<Segment>,
+    /// The head camera's frames, the first before any command.
+    pub frames: Vec<Vec<u8>>,
+}
+
+/// Runs trials in one simulated cell.
+pub struct TrialRunner<'a> {
+    /// The trained parts.
+    pub models: Models<'a>,
+    /// The task definition.
+    pub tasks: &'a TaskSet,
+    /// The cell's settings.
+    pub world: &'a WorldConfig,
+    /// The robot model (safety, tool points).
+    pub robot: Nextage,
+    /// Share of the policy's own prediction in the motor inputs.
+    pub mix_motor: f32,
+    /// Same for the image features.
+    pub mix_image: f32,
+    /// Cap on each joint's change per step (rad).
+    pub max_joint_step: f64,
+    /// Most repeats of one subtask in a recovering trial.
+    pub max_repeats: usize,
+}
+
+enum Source {
+    Scripted(ScriptedInstructions),
+    Channel(ChannelInstructions),
+}
+
+impl InstructionSource for Source {
+    fn width(&self) -> usize {
+        match self {
+            Source::Scripted(s) => s.width(),
+            Source::Channel(s) => s.width(),
+        }
+    }
+    fn instruction(&mut self, step: usize) -> Result<Vec<f32>, controller::SourceError> {
+        match self {
+            Source::Scripted(s) => s.instruction(step),
+            Source::Channel(s) => s.instruction(step),
+        }
+    }
+}
+
+type SimController = Controller<SimCamera, CaeEncoder, MtrnnPolicy, SimRobot, Source, SystemClock>;
+
+impl TrialRunner<'_> {
+    fn channel(
+        &self,
+        seg0: &sequencer::Segment,
+    ) -> Result<(std::sync::mpsc::Sender<sequencer::Instruction>, Source)> {
+        let cycle = Cycle::new(
+            seg0.instruction_steps,
+            seg0.behaviour_steps,
+            *self.tasks.window(),
+        )?;
+        let (tx, src) = sequencer::ChannelSource::channel(self.tasks.vocabulary().clone(), cycle);
+        Ok((tx, Source::Channel(ChannelInstructions(src))))
+    }
+
+    fn controller(&self, cell: &SimCell, source: Source) -> Result<SimController> {
+        let policy = MtrnnPolicy::new(self.models.mtrnn.clone(), InitialState::Learned(0))
+            .map_err(|e| anyhow::anyhow!(e.0))?;
+        let encoder = CaeEncoder::new(self.models.cae).map_err(|e| anyhow::anyhow!(e.0))?;
+        check_encoder(&encoder, self.world)?;
+        let config = ControllerConfig {
+            layout: self.layout()?,
+            mix_joints: self.mix_motor,
+            mix_grippers: self.mix_motor,
+            mix_image: self.mix_image,
+            timing: Timing::AsFastAsPossible,
+            ..ControllerConfig::default()
+        };
+        Ok(Controller::new(
+            cell.camera(),
+            encoder,
+            policy,
+            cell.robot(),
+            source,
+            SystemClock::default(),
+            Box::new(NormaliserScaling(self.models.normaliser.clone())),
+            Box::new(NextageSafety::new(self.robot.clone(), self.max_joint_step)),
+            config,
+        )?)
+    }
+
+    /// An open-ended run steered cycle by cycle: before each instruction
+    /// phase `ask(cycle, stage)` is told the fold stage the camera shows
+    /// (through the stage monitor, when there is one) and returns the
+    /// instruction to give, or `None` to stop. At most `max_cycles` cycles.
+    /// For a person typing R, L or U.
+    ///
+    /// # Errors
+    /// When a part fails or `ask` does.
+    pub fn run_interactive(
+        &self,
+        position: &ShirtPosition,
+        max_cycles: usize,
+        mut ask: impl FnMut(usize, Option<usize>) -> Result<Option<sequencer::Instruction>>,
+    ) -> Result<InteractiveRun> {
+        let seg0 = self
+            .tasks
+            .patterns()
+            .first()
+            .map(|p| self.tasks.schedule_for(p))
+            .transpose()?
+            .context("the task set has no patterns")?
+            .segments()[0]
+            .clone();
+        let period = seg0.instruction_steps + seg0.behaviour_steps;
+        let cell = SimCell::new(World::new(self.world.clone(), position)?);
+        let (tx, source) = self.channel(&seg0)?;
+        let mut ctl = self.controller(&cell, source)?;
+        let vocabulary = self.tasks.vocabulary().clone();
+        let mut run = InteractiveRun {
+            cycles: Vec::new(),
+            segments: Vec::new(),
+            frames: vec![cell.with(|w| w.render().into_data())?],
+        };
+        let mut t = 0usize;
+        for cycle in 0..max_cycles {
+            let stage = match self.models.monitor {
+                Some(m) => {
+                    let features = if cycle == 0 {
+                        // Nothing encoded yet: look at the first frame.
+                        let (w, h) = (
+                            self.world.camera.width as usize,
+                            self.world.camera.height as usize,
+                        );
+                        let image = controller::Image::new(w, h, run.frames[0].clone())
+                            .map_err(|e| anyhow::anyhow!(e.0))?;
+                        let mut f = vec![0.0; m.dim()];
+                        CaeEncoder::new(self.models.cae)
+                            .and_then(|mut e| e.encode(&image, &mut f))
+                            .map_err(|e| anyhow::anyhow!(e.0))?;
+                        f
+                    } else {
+                        ctl.features().to_vec()
+                    };
+                    Some(m.classify(&features).map_err(|e| anyhow::anyhow!(e.0))?.0)
+                }
+                None => None,
+            };
+            let Some(instruction) = ask(cycle, stage)? else {
+                break;
+            };
+            let index = vocabulary.index_of(&instruction)?;
+            tx.send(instruction.clone())
+                .context("the instruction channel closed")?;
+            run.segments.push(Segment {
+                subtask: instruction.name().to_string(),
+                instruction: index,
+                start: t,
+                onset: t + self.tasks.window().start,
+                behaviour: t + seg0.instruction_steps,
+                end: t + period,
+            });
+            for _ in 0..period {
+                ctl.step()?;
+                t += 1;
+                run.frames.push(cell.with(|w| w.render().into_data())?);
+            }
+            run.cycles
+                .push((cycle, instruction.name().to_string(), stage));
+        }
+        Ok(run)
+    }
+
+    fn layout(&self) -> Result<RowLayout> {
+        let l = self.models.normaliser.layout();
+        Ok(RowLayout {
+            joints: l.range(ChannelLayout::JOINTS)?,
+            grippers: l.range(ChannelLayout::GRIPPERS)?,
+            image: l.range(ChannelLayout::IMAGE)?,
+            instruction: l.range(ChannelLayout::INSTRUCTION)?,
+        })
+    }
+
+    /// Runs one trial.
+    ///
+    /// # Errors
+    /// When a part fails (not when the robot fails the task: that is a
+    /// result).
+    pub fn run(&self, spec: &TrialSpec) -> Result<TrialRun> {
+        let schedule = self.tasks.schedule(&spec.pattern)?;
+        let seg0 = schedule.segments()[0].clone();
+        let period = seg0.instruction_steps + seg0.behaviour_steps;
+        if schedule
+            .segments()
+            .iter()
+            .any(|s| s.instruction_steps + s.behaviour_steps != period)
+        {
+            bail!(
+                "pattern '{}' has subtasks of different lengths",
+                spec.pattern
+            );
+        }
+        let cell = SimCell::new(World::new(self.world.clone(), &spec.position)?);
+        let mut judge = Judge::for_world(&cell.with(|w| w.clone())?, SuccessCriteria::default())?;
+        let start_snapshot = cell.with(|w| w.snapshot())?;
+
+        let vocabulary = self.tasks.vocabulary().clone();
+        let (sender, source) = if spec.recover {
+            let (tx, src) = self.channel(&seg0)?;
+            (Some(tx), src)
+        } else {
+            (
+                None,
+                Source::Scripted(ScriptedInstructions(ScriptedSource::new(schedule.clone()))),
+            )
+        };
+        let mut ctl = self.controller(&cell, source)?;
+
+        let mut attempts: Vec<Attempt> = Vec::new();
+        let mut snapshots = vec![start_snapshot.clone()];
+        let mut frames = Vec::new();
+        let mut slipped = false;
+        let mut done: Vec<Subtask> = Vec::new();
+        let mut next = 0usize; // index of the next planned subtask
+        let mut repeats = 0usize;
+        let mut policy_at_start: Vec<f64> = Vec::new();
+        let mut segments = Vec::new();
+        let mut t = 0usize;
+        loop {
+            // Each cycle: decide the subtask, then run its steps.
+            let subtask = if spec.recover {
+                // Look at the cloth (through the features) after the last
+                // attempt; repeat it if its stage was not reached.
+                let mut repeat = false;
+                if let Some(last) = attempts.last_mut() {
+                    let monitor = self
+                        .models
+                        .monitor
+                        .context("a recovering trial needs a stage monitor")?;
+                    let before = stage_after(&done).unwrap_or(0);
+                    let mut expect = done.clone();
+                    expect.push(last.subtask);
+                    let expected = stage_after(&expect).unwrap_or(0);
+                    let check = monitor
+                        .check(ctl.features(), before, expected)
+                        .map_err(|e| anyhow::anyhow!(e.0))?;
+                    if check.reached() {
+                        done.push(last.subtask);
+                        repeats = 0;
+                    } else if repeats < self.max_repeats {
+                        repeat = true;
+                        repeats += 1;
+                    } else {
+                        // Give up on it and go on.
+                        done.push(last.subtask);
+                        repeats = 0;
+                    }
+                    last.check = Some(check);
+                }
+                if repeat {
+                    ctl.policy_mut()
+                        .restore(&policy_at_start)
+                        .map_err(|e| anyhow::anyhow!(e.0))?;
+                    attempts.last().map(|a| a.subtask)
+                } else if next < spec.subtasks.len() {
+                    next += 1;
+                    Some(spec.subtasks[next - 1])
+                } else {
+                    None
+                }
+            } else if next < spec.subtasks.len() {
+                next += 1;
+                Some(spec.subtasks[next - 1])
+            } else {
+                None
+            };
+            let Some(subtask) = subtask else { break };
+            let instruction = self.tasks.subtask(subtask.name())?.instruction.clone();
+            if let Some(tx) = &sender {
+                tx.send(instruction.clone())
+                    .context("the instruction channel closed")?;
+            }
+            policy_at_start = ctl.policy().snapshot();
+            if let Some(slip) = &spec.slip {
+                if slip.subtask == next - 1 && attempts.iter().all(|a| a.subtask != subtask) {
+                    cell.with(|w| {
+                        w.inject_slip(Slip {
+                            arm: None,
+                            mode: slip.mode,
+                        })
+                    })?;
+                }
+            }
+            attempts.push(Attempt {
+                subtask,
+                start: t,
+                check: None,
+            });
+            segments.push(Segment {
+                subtask: subtask.name().to_string(),
+                instruction: vocabulary.index_of(&instruction)?,
+                start: t,
+                onset: t + self.tasks.window().start,
+                behaviour: t + seg0.instruction_steps,
+                end: t + period,
+            });
+            for _ in 0..period {
+                ctl.step()?;
+                t += 1;
+                if spec.keep_frames {
+                    frames.push(cell.with(|w| w.render().into_data())?);
+                }
+            }
+            let events = cell.with(|w| w.take_events())?;
+            slipped |= events
+                .iter()
+                .any(|e| matches!(e.kind, foldsim::GraspEventKind::Slipped { .. }));
+            if !spec.recover {
+                snapshots.push(cell.with(|w| w.snapshot())?);
+            }
+        }
+        if spec.recover {
+            snapshots.push(cell.with(|w| w.snapshot())?);
+        }
+        let end: &Snapshot = snapshots.last().expect("at least the start");
+
+        let (success, completed, subtask_success, reason) = if spec.recover {
+            let v = judge.outcome(&spec.subtasks, &start_snapshot, end)?;
+            (v.success, 0, Vec::new(), v.reason)
+        } else {
+            let v = judge.trial(&spec.subtasks, &snapshots)?;
+            let reason = v
+                .subtasks
+                .iter()
+                .find(|s| !s.success)
+                .and_then(|s| s.reason.clone().map(|r| format!("{}: {r}", s.subtask)));
+            (
+                v.success,
+                v.completed,
+                v.subtasks.iter().map(|s| (s.subtask, s.success)).collect(),
+                reason,
+            )
+        };
+
+        // Errors against the nominal demonstration (the planned subtasks;
+        // a recovering trial's repeats make it longer: compare the overlap).
+        let reference = nominal_reference(
+            self.world,
+            &spec.position,
+            &spec.subtasks,
+            seg0.instruction_steps,
+        )?;
+        let records = ctl.telemetry().records();
+        let joints: Vec<DualArmAngles> = records
+            .iter()
+            .map(|r| {
+                let mut a = [0.0; DUAL_ARM_DOF];
+                a.copy_from_slice(&r.command.joints);
+                a
+            })
+            .collect();
+        let n = joints.len().min(reference.len().saturating_sub(1));
+        let jr = self
+            .models
+            .normaliser
+            .layout()
+            .range(ChannelLayout::JOINTS)?;
+        let (lo, hi) = (
+            &self.models.normaliser.min()[jr.clone()],
+            &self.models.normaliser.max()[jr.clone()],
+        );
+        let [a, b] = self.models.normaliser.target();
+        let norm = |k: usize, v: f64| {
+            a as f64 + (b - a) as f64 * (v - lo[k] as f64) / (hi[k] - lo[k]) as f64
+        };
+        let mut se = 0.0;
+        for t in 0..n {
+            for k in 0..DUAL_ARM_DOF {
+                let d = norm(k, joints[t][k]) - norm(k, reference[t + 1][k]);
+                se += d * d;
+            }
+        }
+        let mse = se / (n * DUAL_ARM_DOF).max(1) as f64;
+        let tip = self
+            .robot
+            .tool_error_cm(&reference[1..=n], &joints[..n])?
+            .mean_cm();
+        let probe = |name: &str| -> Vec<Vec<f32>> {
+            records
+                .iter()
+                .map(|r| {
+                    r.probes
+                        .iter()
+                        .find(|(g, _)| g == name)
+                        .map(|(_, v)| v.clone())
+                        .unwrap_or_default()
+                })
+                .collect()
+        };
+        let img = self.layout()?.image;
+        let report = ctl.report();
+        Ok(TrialRun {
+            spec: spec.clone(),
+            steps: report.steps,
+            success,
+            completed,
+            subtask_success,
+            reason,
+            attempts,
+            slipped,
+            mse_per_joint_step: mse,
+            tip_error_cm: tip,
+            faults: report.faults.clone(),
+            step_p50_ms: report.step_p50_ms,
+            step_p99_ms: report.step_p99_ms,
+            step_ms: records.iter().map(|r| r.timings.total * 1e3).collect(),
+            joints,
+            reference,
+            cf: probe("Cf"),
+            cs: probe("Cs"),
+            features: records
+                .iter()
+                .map(|r| r.input[img.clone()].to_vec())
+                .collect(),
+            segments,
+            frames,
+        })
+    }
+}
+
+/// Checks that an encoder fits the cell's camera.
+///
+/// # Errors
+/// When the sizes differ.
+pub fn check_encoder(encoder: &CaeEncoder, world: &WorldConfig) -> Result<()> {
+    let (h, w) = encoder.image_size();
+    if (h, w) != (world.camera.height as usize, world.camera.width as usize) || encoder.dim() == 0 {
+        bail!(
+            "the CAE takes {h}x{w} frames but the camera makes {}x{}",
+            world.camera.height,
+            world.camera.width
+        );
+    }
+    Ok(())
+}

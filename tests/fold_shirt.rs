@@ -1,0 +1,155 @@
+//! The main job in its smoke configuration (`fold_shirt --quick`), as CI
+//! runs it: every stage, the run directory, the report's fields, and the
+//! reuse of cached stages on a rerun.
+
+use motion_switching::experiment::cli::main_with_args;
+use motion_switching::experiment::{Experiment, ExperimentConfig, RunOptions};
+use motion_switching::sequencer::Instruction;
+
+#[test]
+fn quick_run_writes_a_complete_run_directory_and_reuses_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let out_s = out.to_str().unwrap();
+    let args = ["fold_shirt", "--quick", "--quiet", "--out", out_s];
+    let report = main_with_args(args).unwrap().unwrap();
+    assert!(report.trials >= 1);
+    assert!(report.successes <= report.trials);
+    assert!(report.mse_per_joint_step.is_finite() && report.mse_per_joint_step > 0.0);
+    assert!(report.tip_error_cm.is_finite() && report.tip_error_cm > 0.0);
+    assert!(report.step_p99_ms > 0.0 && report.step_p99_ms >= report.step_p50_ms);
+    assert!(report.wall_s > 0.0);
+    for f in [
+        "config.json",
+        "report.json",
+        "report.md",
+        "trials.json",
+        "train.safetensors",
+        "test.safetensors",
+        "cae.safetensors",
+        "mtrnn.safetensors",
+        "normaliser.safetensors",
+        "monitor.json",
+        "fig4_joints.png",
+        "fig5_cf_pca.png",
+        "test_trial.gif",
+    ] {
+        assert!(out.join(f).is_file(), "{f} is missing");
+    }
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    for key in [
+        "trials",
+        "successes",
+        "mse_per_joint_step",
+        "tip_error_cm",
+        "cf_instruction_accuracy",
+        "cs_subtask_accuracy",
+        "attractor_radius",
+        "step_p99_ms",
+        "wall_s",
+    ] {
+        assert!(json.get(key).is_some(), "report.json lacks {key}");
+    }
+    assert_eq!(json["trials"], report.trials);
+
+    // A rerun reuses every trained stage: the weights are not rewritten.
+    let modified = |f: &str| std::fs::metadata(out.join(f)).unwrap().modified().unwrap();
+    let before = (modified("cae.safetensors"), modified("mtrnn.safetensors"));
+    let again = main_with_args([
+        "fold_shirt",
+        "--quick",
+        "--quiet",
+        "--no-figures",
+        "--out",
+        out_s,
+    ])
+    .unwrap()
+    .unwrap();
+    assert_eq!(
+        (modified("cae.safetensors"), modified("mtrnn.safetensors")),
+        before
+    );
+    assert_eq!(again.stage_times.cae_s, 0.0);
+    assert_eq!(again.stage_times.mtrnn_s, 0.0);
+    assert_eq!(again.trials, report.trials);
+    assert_eq!(again.successes, report.successes);
+    assert_eq!(again.mse_per_joint_step, report.mse_per_joint_step);
+
+    // A changed setting retrains the stages after it.
+    let changed = main_with_args([
+        "fold_shirt",
+        "--quick",
+        "--quiet",
+        "--no-figures",
+        "--mtrnn-epochs",
+        "5",
+        "--out",
+        out_s,
+    ])
+    .unwrap()
+    .unwrap();
+    assert_eq!(changed.mtrnn.epochs, 5);
+    assert_eq!(changed.stage_times.cae_s, 0.0);
+
+    // The interactive mode's loop, with a script in place of a person:
+    // two instructions, then stop.
+    let experiment = Experiment::new(
+        ExperimentConfig::quick(),
+        RunOptions {
+            out: out.clone(),
+            progress: false,
+            ..RunOptions::default()
+        },
+    );
+    let prepared = experiment.prepare().unwrap();
+    let runner = experiment.runner(&prepared).unwrap();
+    let position = experiment.config().data.test_positions[0].clone();
+    let mut asked = Vec::new();
+    let run = runner
+        .run_interactive(&position, 5, |cycle, stage| {
+            asked.push((cycle, stage));
+            Ok(match cycle {
+                0 => Some(Instruction::LEFT),
+                1 => Some(Instruction::RIGHT),
+                _ => None,
+            })
+        })
+        .unwrap();
+    assert_eq!(asked.len(), 3, "asked before each cycle, then stopped");
+    assert_eq!(asked[0], (0, Some(0)), "the shirt starts flat");
+    assert_eq!(run.cycles.len(), 2);
+    assert_eq!(run.cycles[0].1, "Left");
+    assert_eq!(run.frames.len(), 1 + 2 * 152);
+    assert_eq!(run.segments[1].start, 152);
+}
+
+#[test]
+fn bad_options_are_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().to_str().unwrap();
+    for bad in [
+        vec!["fold_shirt", "--quick", "--out", out, "--image-size", "30"],
+        vec!["fold_shirt", "--quick", "--out", out, "--shirt-scale", "9"],
+        vec![
+            "fold_shirt",
+            "--quick",
+            "--out",
+            out,
+            "--test-position",
+            "0.3",
+        ],
+        vec!["fold_shirt", "--quick", "--out", out, "--cf", "0"],
+        vec![
+            "fold_shirt",
+            "--quick",
+            "--out",
+            out,
+            "--test-position",
+            "far:0.9,0.5",
+        ],
+    ] {
+        let e = main_with_args(bad.clone()).unwrap_err();
+        assert!(!e.to_string().is_empty(), "{bad:?}");
+    }
+}
