@@ -13,6 +13,14 @@
 //! | [`foldsim`] | the simulated folding cell, demonstrator and judge |
 //! | [`controller`] | the online loop and the traits it composes the others through |
 //!
+//! Its own modules: [`experiment`] (the folding experiment end to end, run
+//! by `examples/fold_shirt.rs`; see `docs/experiment.md`), [`dynamics`]
+//! (the paper's internal-dynamics claims as numbers), [`figures`] and
+//! [`plot`] (Figs. 4-6). Dependencies beyond the workspace: `plotters`
+//! (figures, pure Rust), `image` (PNG and GIF encoding), `clap` (the
+//! examples' command lines), `indicatif` (progress bars), `anyhow`
+//! (application-level errors with context), `serde_json` (reports).
+//!
 //! See `docs/architecture.md` for how the crates fit together.
 //!
 //! ```
