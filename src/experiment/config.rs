@@ -145,7 +145,7 @@ impl Default for ExperimentConfig {
                 mix_motor: 1.0,
                 mix_image: 0.8,
                 max_joint_step: 0.1,
-                recovery_trials: 6,
+                recovery_trials: 12,
                 blind_ablation: true,
                 seed: 11,
             },

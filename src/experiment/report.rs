@@ -40,8 +40,12 @@ pub struct RecoveryReport {
     /// Trials where the controller saw the subtask had not happened and
     /// repeated it.
     pub detected: usize,
-    /// Trials that still ended in success.
+    /// Trials that still ended in success (every planned subtask's last
+    /// attempt judged successful, as trials without slips are judged).
     pub recovered: usize,
+    /// Of the slipped trials, those whose end state also matches the
+    /// nominal demonstrator's chain from the start (stricter).
+    pub recovered_strict: usize,
     /// `recovered / slipped`.
     pub recovery_rate: f64,
     /// Successes of the same slipped trials without recovery (baseline).
@@ -244,6 +248,10 @@ pub fn build(i: &Inputs<'_>) -> Result<Report> {
         slipped: slipped.len(),
         detected: slipped.iter().filter(|t| repeated(t)).count(),
         recovered,
+        recovered_strict: slipped
+            .iter()
+            .filter(|t| t.outcome_success == Some(true))
+            .count(),
         recovery_rate: if slipped.is_empty() {
             f64::NAN
         } else {
@@ -419,12 +427,13 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
     let v = &r.recovery;
     let _ = writeln!(
         s,
-        "Injected grasp slips (the grasp holds nothing) in single-arm subtasks of the test pattern: {} trials, {} slipped, {} detected from the image features and repeated, {} ended in success (recovery rate {}); without recovery {} of the same trials succeeded. Slips the monitor could not see: {}. False alarms: {}.",
+        "Injected grasp slips (the grasp holds nothing) in single-arm subtasks of the test pattern: {} trials, {} slipped, {} detected from the image features and repeated, {} ended in success (recovery rate {}; judged as trials without slips are, every planned subtask's last attempt from the cloth before it), {} of them with the end state also matching the nominal chain of B-A-C-E from the start; without recovery {} of the same trials succeeded. Slips the monitor could not see: {}. False alarms: {}.",
         v.injected,
         v.slipped,
         v.detected,
         v.recovered,
         f(v.recovery_rate, 3),
+        v.recovered_strict,
         v.baseline_successes,
         v.invisible,
         v.false_alarms

@@ -98,6 +98,9 @@ pub struct Attempt {
     pub start: usize,
     /// What the stage monitor saw at the next instruction phase.
     pub check: Option<StageCheck>,
+    /// The judge's verdict on this attempt alone (from the cloth before it
+    /// to the cloth after it), for the record: the controller never sees it.
+    pub success: Option<bool>,
 }
 
 /// What a trial did.
@@ -107,8 +110,9 @@ pub struct TrialRun {
     pub spec: TrialSpec,
     /// Steps run.
     pub steps: usize,
-    /// Whether the trial succeeded (every subtask judged successful, or for
-    /// a recovering trial the end state matching the nominal chain).
+    /// Whether the trial succeeded: every subtask judged successful from
+    /// the cloth the robot left before it (for a recovering trial, every
+    /// planned subtask's last attempt).
     pub success: bool,
     /// Subtasks judged successful in order before the first failure
     /// (non-recovering trials).
@@ -117,6 +121,10 @@ pub struct TrialRun {
     pub subtask_success: Vec<(Subtask, bool)>,
     /// Why it failed, when it did.
     pub reason: Option<String>,
+    /// For a recovering trial, the stricter whole-run verdict: does the end
+    /// state match the nominal demonstrator's chain of the planned
+    /// subtasks from the same start (errors of every subtask compound)?
+    pub outcome_success: Option<bool>,
     /// The subtask attempts (recovering trials show repeats here).
     pub attempts: Vec<Attempt>,
     /// Whether the injected slip happened.
@@ -486,6 +494,7 @@ impl TrialRunner<'_> {
                 subtask,
                 start: t,
                 check: None,
+                success: None,
             });
             segments.push(Segment {
                 subtask: subtask.name().to_string(),
@@ -506,18 +515,45 @@ impl TrialRunner<'_> {
             slipped |= events
                 .iter()
                 .any(|e| matches!(e.kind, foldsim::GraspEventKind::Slipped { .. }));
-            if !spec.recover {
-                snapshots.push(cell.with(|w| w.snapshot())?);
-            }
-        }
-        if spec.recover {
             snapshots.push(cell.with(|w| w.snapshot())?);
         }
         let end: &Snapshot = snapshots.last().expect("at least the start");
+        let mut outcome = None;
 
         let (success, completed, subtask_success, reason) = if spec.recover {
+            // Each attempt on its own, for the record.
+            for (k, a) in attempts.iter_mut().enumerate() {
+                let v = judge.subtask(a.subtask, &snapshots[k], &snapshots[k + 1])?;
+                a.success = Some(v.success);
+            }
+            // The trial succeeds, as a trial without slips does, when every
+            // planned subtask's last attempt succeeded, judged from the cloth
+            // the robot left before it.
+            let mut ok = true;
+            let mut reason = None;
+            let mut per = Vec::new();
+            for s in &spec.subtasks {
+                let last = attempts.iter().rev().find(|a| a.subtask == *s);
+                let done = last.and_then(|a| a.success) == Some(true);
+                per.push((*s, done));
+                if !done && ok {
+                    ok = false;
+                    reason = Some(format!("{s}: its last attempt failed"));
+                }
+            }
             let v = judge.outcome(&spec.subtasks, &start_snapshot, end)?;
-            (v.success, 0, Vec::new(), v.reason)
+            outcome = Some(v.success);
+            if !v.success {
+                let why = format!(
+                    "end state vs the nominal chain: {}",
+                    v.reason.unwrap_or_default()
+                );
+                reason = Some(match reason {
+                    Some(r) => format!("{r}; {why}"),
+                    None => why,
+                });
+            }
+            (ok, 0, per, reason)
         } else {
             let v = judge.trial(&spec.subtasks, &snapshots)?;
             let reason = v
@@ -597,6 +633,7 @@ impl TrialRunner<'_> {
             completed,
             subtask_success,
             reason,
+            outcome_success: outcome,
             attempts,
             slipped,
             mse_per_joint_step: mse,
