@@ -222,9 +222,12 @@ mod tests {
                     for t in 0..30 {
                         let wobble = 0.01 * ((t + trial) as f32).sin();
                         let mut f = vec![0.5f32; 4];
-                        // Every instruction phase ends at the same Cf point.
-                        if t >= 10 {
-                            f[*instr] = 0.9 + wobble;
+                        // From the onset (step 2) Cf moves to the
+                        // instruction's point, reached exactly by the end of
+                        // the phase (step 9) in every trial; the behaviour
+                        // phase wobbles.
+                        if t >= 2 {
+                            f[*instr] = 0.9 + if t >= 10 { wobble } else { 0.0 };
                         }
                         cf.push(f);
                         let mut s = vec![0.5f32; 4];
