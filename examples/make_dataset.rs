@@ -305,56 +305,25 @@ fn write_gif(
     scale: u32,
     path: &Path,
 ) -> Result<()> {
-    use image::codecs::gif::{GifEncoder, Repeat};
-    use image::{Delay, Frame, RgbaImage};
     let schedule = tasks.schedule(&rec.name)?;
-    let (fw, fh) = (rec.width, rec.height);
-    let (w, h) = (fw * scale, fh * scale);
-    let strip = 22u32;
-    let mut bytes = Vec::new();
-    {
-        let mut enc = GifEncoder::new_with_speed(&mut bytes, 10);
-        enc.set_repeat(Repeat::Infinite)?;
-        plot::init();
-        for t in (0..rec.steps()).step_by(stride) {
-            let frame = rec.frame(t).context("frames were recorded")?;
-            let mut rgb = vec![255u8; (w * (h + strip) * 3) as usize];
-            for y in 0..h {
-                for x in 0..w {
-                    let s = ((y / scale * fw + x / scale) * 3) as usize;
-                    let d = ((y * w + x) * 3) as usize;
-                    rgb[d..d + 3].copy_from_slice(&frame[s..s + 3]);
-                }
-            }
-            let at = schedule.at(t)?;
-            let phase = match at.cue() {
-                Some(c) => format!("instruction: {}", c.instruction),
-                None if at.phase == sequencer::Phase::Instruction => "instruction phase".into(),
-                None => "behaviour".into(),
-            };
-            {
-                let root = BitMapBackend::with_buffer(&mut rgb, (w, h + strip)).into_drawing_area();
-                root.draw(&Text::new(
-                    format!("{} {} | {phase}", rec.name, at.subtask),
-                    (4, h as i32 + 3),
-                    (plot::FONT, 14).into_font().color(&BLACK),
-                ))
-                .map_err(plot::err)?;
-                root.present().map_err(plot::err)?;
-            }
-            let mut rgba = RgbaImage::new(w, h + strip);
-            for (p, c) in rgba.pixels_mut().zip(rgb.chunks_exact(3)) {
-                *p = image::Rgba([c[0], c[1], c[2], 255]);
-            }
-            // The paper's control period is 0.15 s per step.
-            let ms = (150 * stride) as u32;
-            enc.encode_frame(Frame::from_parts(
-                rgba,
-                0,
-                0,
-                Delay::from_numer_denom_ms(ms, 1),
-            ))?;
-        }
+    let mut frames = Vec::new();
+    for t in (0..rec.steps()).step_by(stride) {
+        let frame = rec.frame(t).context("frames were recorded")?;
+        let at = schedule.at(t)?;
+        let phase = match at.cue() {
+            Some(c) => format!("instruction: {}", c.instruction),
+            None if at.phase == sequencer::Phase::Instruction => "instruction phase".into(),
+            None => "behaviour".into(),
+        };
+        frames.push((frame, format!("{} {} | {phase}", rec.name, at.subtask)));
     }
-    plot::atomic_write(path, &bytes)
+    // The paper's control period is 0.15 s per step.
+    plot::write_gif(
+        path,
+        rec.width,
+        rec.height,
+        scale,
+        (150 * stride) as u32,
+        frames,
+    )
 }

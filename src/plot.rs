@@ -111,3 +111,66 @@ fn publishable(file: &std::fs::File) -> std::io::Result<()> {
     let _ = file;
     Ok(())
 }
+
+/// Writes an animated GIF (atomically) of RGB8 frames of `width x height`,
+/// each scaled up `scale` times with its caption written in a white strip
+/// below, shown for `delay_ms` each, looping.
+///
+/// # Errors
+/// When a frame has the wrong length, or encoding or writing fails.
+pub fn write_gif<'a>(
+    path: &Path,
+    width: u32,
+    height: u32,
+    scale: u32,
+    delay_ms: u32,
+    frames: impl IntoIterator<Item = (&'a [u8], String)>,
+) -> Result<()> {
+    use image::codecs::gif::{GifEncoder, Repeat};
+    use image::{Delay, Frame, RgbaImage};
+    let (w, h) = (width * scale, height * scale);
+    let strip = 22u32;
+    let mut bytes = Vec::new();
+    {
+        let mut enc = GifEncoder::new_with_speed(&mut bytes, 10);
+        enc.set_repeat(Repeat::Infinite)?;
+        init();
+        for (frame, caption) in frames {
+            anyhow::ensure!(
+                frame.len() == (width * height * 3) as usize,
+                "a {width}x{height} RGB frame has {} bytes, got {}",
+                width * height * 3,
+                frame.len()
+            );
+            let mut rgb = vec![255u8; (w * (h + strip) * 3) as usize];
+            for y in 0..h {
+                for x in 0..w {
+                    let s = ((y / scale * width + x / scale) * 3) as usize;
+                    let d = ((y * w + x) * 3) as usize;
+                    rgb[d..d + 3].copy_from_slice(&frame[s..s + 3]);
+                }
+            }
+            {
+                let root = BitMapBackend::with_buffer(&mut rgb, (w, h + strip)).into_drawing_area();
+                root.draw(&Text::new(
+                    caption,
+                    (4, h as i32 + 3),
+                    (FONT, 14).into_font().color(&BLACK),
+                ))
+                .map_err(err)?;
+                root.present().map_err(err)?;
+            }
+            let mut rgba = RgbaImage::new(w, h + strip);
+            for (p, c) in rgba.pixels_mut().zip(rgb.chunks_exact(3)) {
+                *p = image::Rgba([c[0], c[1], c[2], 255]);
+            }
+            enc.encode_frame(Frame::from_parts(
+                rgba,
+                0,
+                0,
+                Delay::from_numer_denom_ms(delay_ms, 1),
+            ))?;
+        }
+    }
+    atomic_write(path, &bytes)
+}

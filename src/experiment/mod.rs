@@ -668,14 +668,3 @@ pub fn joint_names(layout: &ChannelLayout) -> Result<Vec<String>> {
     let r = layout.range(ChannelLayout::JOINTS)?;
     Ok(r.filter_map(|k| layout.label(k)).collect())
 }
-
-/// Whether a normaliser and a dataset fit.
-pub fn check_fit(normaliser: &Normaliser, dataset: &Dataset) -> Result<()> {
-    anyhow::ensure!(
-        normaliser.width() == dataset.width(),
-        "the normaliser has {} channels, the dataset {}",
-        normaliser.width(),
-        dataset.width()
-    );
-    Ok(())
-}

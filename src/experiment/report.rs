@@ -6,7 +6,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::Result;
-use sequencer::{ChannelLayout, Dataset, Normaliser};
+use sequencer::{Dataset, Normaliser};
 use serde::Serialize;
 
 use super::config::ExperimentConfig;
@@ -548,17 +548,8 @@ pub fn figures(i: &Inputs<'_>, out: &Path) -> Result<()> {
     else {
         return Ok(());
     };
-    let layout = i.normaliser.layout();
-    let jr = layout.range(ChannelLayout::JOINTS)?;
-    let names: Vec<String> = jr.clone().filter_map(|k| layout.label(k)).collect();
-    let norm = |q: &[f64; 12]| -> Result<Vec<f32>> {
-        let mut row = vec![0.0f32; layout.width()];
-        for (k, v) in q.iter().enumerate() {
-            row[jr.start + k] = *v as f32;
-        }
-        i.normaliser.normalise_row(0, &mut row)?;
-        Ok(row[jr.clone()].to_vec())
-    };
+    let names = super::joint_names(i.normaliser.layout())?;
+    let norm = |q: &[f64; 12]| super::trial::normalised_joints(i.normaliser, q);
     let n = trial
         .joints
         .len()
@@ -648,7 +639,7 @@ pub fn figures(i: &Inputs<'_>, out: &Path) -> Result<()> {
 /// other step, scaled up, with the subtask and phase written below.
 ///
 /// # Errors
-/// When encoding or writing fails, or a step lies outside every segment.
+/// When encoding or writing fails, or there are no segments.
 pub fn gif_frames(
     frames: &[Vec<u8>],
     segments: &[crate::dynamics::Segment],
@@ -656,64 +647,24 @@ pub fn gif_frames(
     fh: u32,
     path: &Path,
 ) -> Result<()> {
-    use image::codecs::gif::{GifEncoder, Repeat};
-    use image::{Delay, Frame, RgbaImage};
-    use plotters::prelude::*;
-    let scale = (224 / fw.max(1)).max(1);
-    let (w, h) = (fw * scale, fh * scale);
-    let strip = 22u32;
     let stride = 2usize;
-    let mut bytes = Vec::new();
-    {
-        let mut enc = GifEncoder::new_with_speed(&mut bytes, 10);
-        enc.set_repeat(Repeat::Infinite)?;
-        plot::init();
-        for t in (0..frames.len()).step_by(stride) {
-            let frame = &frames[t];
-            let mut rgb = vec![255u8; (w * (h + strip) * 3) as usize];
-            for y in 0..h {
-                for x in 0..w {
-                    let s = ((y / scale * fw + x / scale) * 3) as usize;
-                    let d = ((y * w + x) * 3) as usize;
-                    rgb[d..d + 3].copy_from_slice(&frame[s..s + 3]);
-                }
-            }
-            let Some(seg) = segments
-                .iter()
-                .find(|s| s.start <= t && t < s.end)
-                .or(segments.last())
-            else {
-                anyhow::bail!("no segments to label the frames with");
-            };
-            let phase = if t < seg.behaviour {
-                format!(
-                    "instruction {}",
-                    ["Right", "Left", "Up"][seg.instruction.min(2)]
-                )
-            } else {
-                "behaviour".into()
-            };
-            {
-                let root = BitMapBackend::with_buffer(&mut rgb, (w, h + strip)).into_drawing_area();
-                root.draw(&Text::new(
-                    format!("{} | {phase}", seg.subtask),
-                    (4, h as i32 + 3),
-                    (plot::FONT, 14).into_font().color(&BLACK),
-                ))
-                .map_err(plot::err)?;
-                root.present().map_err(plot::err)?;
-            }
-            let mut rgba = RgbaImage::new(w, h + strip);
-            for (p, c) in rgba.pixels_mut().zip(rgb.chunks_exact(3)) {
-                *p = image::Rgba([c[0], c[1], c[2], 255]);
-            }
-            enc.encode_frame(Frame::from_parts(
-                rgba,
-                0,
-                0,
-                Delay::from_numer_denom_ms((150 * stride) as u32, 1),
-            ))?;
-        }
-    }
-    atomic_write(path, &bytes)
+    anyhow::ensure!(!segments.is_empty(), "no segments to label the frames with");
+    let captioned = (0..frames.len()).step_by(stride).map(|t| {
+        let seg = segments
+            .iter()
+            .find(|s| s.start <= t && t < s.end)
+            .unwrap_or(&segments[segments.len() - 1]);
+        let phase = if t < seg.behaviour {
+            format!(
+                "instruction {}",
+                ["Right", "Left", "Up"][seg.instruction.min(2)]
+            )
+        } else {
+            "behaviour".into()
+        };
+        (frames[t].as_slice(), format!("{} | {phase}", seg.subtask))
+    });
+    // The paper's control period is 0.15 s per step.
+    let scale = (224 / fw.max(1)).max(1);
+    plot::write_gif(path, fw, fh, scale, (150 * stride) as u32, captioned)
 }

@@ -587,25 +587,16 @@ impl TrialRunner<'_> {
             })
             .collect();
         let n = joints.len().min(reference.len().saturating_sub(1));
-        let jr = self
-            .models
-            .normaliser
-            .layout()
-            .range(ChannelLayout::JOINTS)?;
-        let (lo, hi) = (
-            &self.models.normaliser.min()[jr.clone()],
-            &self.models.normaliser.max()[jr.clone()],
-        );
-        let [a, b] = self.models.normaliser.target();
-        let norm = |k: usize, v: f64| {
-            a as f64 + (b - a) as f64 * (v - lo[k] as f64) / (hi[k] - lo[k]) as f64
-        };
+        let normaliser = self.models.normaliser;
         let mut se = 0.0;
         for t in 0..n {
-            for k in 0..DUAL_ARM_DOF {
-                let d = norm(k, joints[t][k]) - norm(k, reference[t + 1][k]);
-                se += d * d;
-            }
+            let g = normalised_joints(normaliser, &joints[t])?;
+            let r = normalised_joints(normaliser, &reference[t + 1])?;
+            se += g
+                .iter()
+                .zip(&r)
+                .map(|(a, b)| ((a - b) as f64).powi(2))
+                .sum::<f64>();
         }
         let mse = se / (n * DUAL_ARM_DOF).max(1) as f64;
         let tip = self
@@ -654,6 +645,26 @@ impl TrialRunner<'_> {
             frames,
         })
     }
+}
+
+/// The 12 arm joints (rad) in the network's normalised units, through the
+/// normaliser of the 27-channel rows.
+///
+/// # Errors
+/// When the normaliser has no joint group of 12 channels.
+pub fn normalised_joints(normaliser: &Normaliser, q: &DualArmAngles) -> Result<Vec<f32>> {
+    let jr = normaliser.layout().range(ChannelLayout::JOINTS)?;
+    anyhow::ensure!(
+        jr.len() == DUAL_ARM_DOF,
+        "the normaliser has {} joint channels, the Nextage {DUAL_ARM_DOF}",
+        jr.len()
+    );
+    let mut row = vec![0.0f32; normaliser.width()];
+    for (d, v) in row[jr.clone()].iter_mut().zip(q) {
+        *d = *v as f32;
+    }
+    normaliser.normalise_row(0, &mut row)?;
+    Ok(row[jr].to_vec())
 }
 
 /// Checks that an encoder fits the cell's camera.
