@@ -313,6 +313,10 @@ struct Shared {
     stop: AtomicBool,
     /// Set by the helper thread if a chunk panicked (a bug); it then exits.
     failed: AtomicBool,
+    /// Tests: `(stage + 1) << 32 | chunk` of a chunk that panics, on
+    /// whichever thread claims it (0: none).
+    #[cfg(test)]
+    panic_at: AtomicU64,
 }
 
 // SAFETY: the raw buffer pointers are only dereferenced under the protocol
@@ -337,6 +341,10 @@ impl Shared {
     /// The caller holds the claim on this chunk under the protocol on
     /// [`Shared`].
     unsafe fn run_chunk(&self, s: usize, c: usize) {
+        #[cfg(test)]
+        if self.panic_at.load(Ordering::Relaxed) == ((s as u64 + 1) << 32 | c as u64) {
+            panic!("test: chunk {c} of stage {s} panics");
+        }
         let st = self.plan.stages[s];
         match st.kind {
             StageKind::Conv(i) => {
@@ -402,11 +410,14 @@ impl Shared {
         if tag == 0 || c >= self.plan.stages[tag - 1].chunks {
             return false;
         }
+        // Counts the chunk as finished even if it unwinds, so that the
+        // calling thread never waits forever for it nor starts the next
+        // stage while it runs.
+        let _finish = Finish(self);
         // SAFETY: the fetch_add above claimed chunk `c` of stage `tag - 1`
         // for this thread alone; its acquire half makes the stage's inputs
         // visible (protocol on `Shared`).
         unsafe { self.run_chunk(tag - 1, c) };
-        self.done.fetch_add(1, Ordering::Release);
         true
     }
 
@@ -428,9 +439,7 @@ impl Shared {
                     self.claim_and_run();
                 }));
                 if run.is_err() {
-                    // Never leave the calling thread waiting for the chunk.
-                    self.failed.store(true, Ordering::Release);
-                    self.done.fetch_add(1, Ordering::Release);
+                    // `Finish` has set `failed` and counted the chunk.
                     return;
                 }
                 idle_since = None;
@@ -450,6 +459,20 @@ impl Shared {
                 }
             }
         }
+    }
+}
+
+/// Marks a claimed chunk finished when dropped, also when its kernel
+/// panicked (then the encoder stops sharing: `failed`).
+struct Finish<'a>(&'a Shared);
+
+impl Drop for Finish<'_> {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            // Before the release increment below, which publishes it.
+            self.0.failed.store(true, Ordering::Relaxed);
+        }
+        self.0.done.fetch_add(1, Ordering::Release);
     }
 }
 
@@ -596,6 +619,11 @@ impl FrameEncoder {
     /// convolutions, repacks every weight for the kernels, allocates all
     /// buffers and, on a machine with two or more threads, starts the
     /// helper thread.
+    ///
+    /// The thread count is rayon's (`RAYON_NUM_THREADS`, capped by the
+    /// cores). Asking rayon starts its global pool if nothing has yet, so
+    /// configure a custom global pool (`ThreadPoolBuilder::build_global`)
+    /// before the first encoder.
     pub fn new(cae: &Cae) -> Result<FrameEncoder> {
         let threads = rayon::current_num_threads()
             .min(std::thread::available_parallelism().map_or(1, |n| n.get()));
@@ -643,6 +671,8 @@ impl FrameEncoder {
             done: AtomicUsize::new(0),
             stop: AtomicBool::new(false),
             failed: AtomicBool::new(false),
+            #[cfg(test)]
+            panic_at: AtomicU64::new(0),
         });
         let helper = if with_helper {
             let sh = Arc::clone(&shared);
@@ -665,10 +695,11 @@ impl FrameEncoder {
     /// thread alone, into `x` (fc1's input, channels-last; for
     /// [`Cae::features`]).
     pub(crate) fn convs_alone(&mut self, rgb: &[u8], x: &mut [f32]) {
-        let plan = &self.shared.plan;
+        let shared = Arc::clone(&self.shared);
+        let plan = &shared.plan;
         assert!(rgb.len() == plan.frame_len() && x.len() == plan.fc1.n_in);
         self.run_convs(rgb, false);
-        let src = self.shared.bufs[plan.convs.len()];
+        let src = shared.bufs[plan.convs.len()];
         // SAFETY: no stage is published (`run_convs` without the helper).
         x.copy_from_slice(unsafe { std::slice::from_raw_parts(src.ptr, src.len) });
     }
@@ -723,8 +754,9 @@ impl FrameEncoder {
     }
 
     /// The forward pass (`team`: share the large layers with the helper).
-    fn run(&self, rgb: &[u8], out: &mut [f32], team: bool) {
-        let sh = &*self.shared;
+    fn run(&mut self, rgb: &[u8], out: &mut [f32], team: bool) {
+        let shared = Arc::clone(&self.shared);
+        let sh = &*shared;
         let plan = &sh.plan;
         self.run_convs(rgb, team);
         let n = plan.convs.len();
@@ -737,12 +769,15 @@ impl FrameEncoder {
         let hidden = sh.hidden_buf();
         // SAFETY: no stage is published; `hidden` is complete.
         let hidden = unsafe { std::slice::from_raw_parts(hidden.ptr, hidden.len) };
-        plan.fc2_sigmoid(hidden, sh.out_buf(), out);
+        // SAFETY: no stage is published, so the output buffer is this
+        // thread's.
+        unsafe { plan.fc2_sigmoid(hidden, sh.out_buf(), out) };
     }
 
     /// The frame's conv stack, up to the last conv output in `bufs[n]`.
-    fn run_convs(&self, rgb: &[u8], team: bool) {
-        let sh = &*self.shared;
+    fn run_convs(&mut self, rgb: &[u8], team: bool) {
+        let shared = Arc::clone(&self.shared);
+        let sh = &*shared;
         let plan = &sh.plan;
         if team {
             if let Some(h) = &self.helper {
@@ -757,16 +792,19 @@ impl FrameEncoder {
             self.stage(team, plan.shared[i], |sh| {
                 let l = &sh.plan.convs[i];
                 let (src, dst) = (sh.bufs[i], sh.bufs[i + 1]);
-                // SAFETY: no stage is published (see above).
-                let src = unsafe { std::slice::from_raw_parts(src.ptr, src.len) };
-                conv(sh.plan.isa, l, src, dst, 0..l.positions());
+                // SAFETY: no stage is published (see above); the plan's
+                // `isa` was detected.
+                unsafe {
+                    let src = std::slice::from_raw_parts(src.ptr, src.len);
+                    conv(sh.plan.isa, l, src, dst, 0..l.positions());
+                }
             });
         }
     }
 
     /// Runs stage `tag - 1` shared with the helper thread, or, for `tag ==
     /// 0`, without `team` or without a helper, `alone` on the calling thread.
-    fn stage(&self, team: bool, tag: usize, alone: impl FnOnce(&Shared)) {
+    fn stage(&mut self, team: bool, tag: usize, alone: impl FnOnce(&Shared)) {
         let sh = &*self.shared;
         let Some(h) = self
             .helper
@@ -780,16 +818,26 @@ impl FrameEncoder {
         sh.done.store(0, Ordering::Relaxed);
         sh.state.store((tag as u64) << 32, Ordering::Release);
         h.thread.unpark();
-        while sh.claim_and_run() {}
+        // A panic in one of this thread's chunks must not leave the stage
+        // published with the helper still in it: the caller could catch
+        // the panic and encode again while the helper writes the buffers.
+        let run =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| while sh.claim_and_run() {}));
+        // Nothing more of the stage can be claimed once it is withdrawn;
+        // wait for every chunk that was (all of them, unless a chunk of
+        // this thread panicked).
+        let claimed = ((sh.state.swap(0, Ordering::AcqRel) & 0xffff_ffff) as usize).min(chunks);
         let mut spins = 0u32;
-        while sh.done.load(Ordering::Acquire) < chunks {
+        while sh.done.load(Ordering::Acquire) < claimed {
             std::hint::spin_loop();
             spins = spins.wrapping_add(1);
             if spins.is_multiple_of(1024) {
                 std::thread::yield_now();
             }
         }
-        sh.state.store(0, Ordering::Relaxed);
+        if let Err(panic) = run {
+            std::panic::resume_unwind(panic);
+        }
         if sh.failed.load(Ordering::Acquire) {
             // The helper has exited; redo the stage on this thread.
             alone(sh);
@@ -897,7 +945,8 @@ pub(crate) fn features(cae: &Cae, frames: &Frames<'_>) -> Result<Vec<f32>> {
                 ptr: z.as_mut_ptr(),
                 len: z.len(),
             };
-            plan.fc2_sigmoid(&hidden, zb, o);
+            // SAFETY: `zb` is the local buffer `z`, not aliased.
+            unsafe { plan.fc2_sigmoid(&hidden, zb, o) };
         }
     }
     Ok(out)
@@ -919,10 +968,14 @@ impl Plan {
     }
 
     /// `out = sigmoid(fc2(hidden))`, with `z` (fc2's padded output) as scratch.
-    fn fc2_sigmoid(&self, hidden: &[f32], z: RawBuf, out: &mut [f32]) {
+    ///
+    /// # Safety
+    /// `z` points to `z.len` floats that are the caller's alone.
+    unsafe fn fc2_sigmoid(&self, hidden: &[f32], z: RawBuf, out: &mut [f32]) {
         let d = &self.fc2;
-        dense(self.isa, d, hidden, false, 0..d.blocks(), z);
-        // SAFETY: `z` is the caller's exclusive scratch, just written.
+        // SAFETY: `z` is the caller's alone; the plan's `isa` was detected.
+        unsafe { dense(self.isa, d, hidden, false, 0..d.blocks(), z) };
+        // SAFETY: as above, and just written.
         let z = unsafe { std::slice::from_raw_parts(z.ptr, z.len) };
         for (o, &v) in out.iter_mut().zip(z) {
             *o = sigmoid(v);
@@ -1168,7 +1221,12 @@ fn pack_sparse(
 // ------------------------------------------------------------ dispatch --
 
 /// Output positions `range` of one convolution layer: `dst` from `src`.
-fn conv(isa: Isa, l: &ConvLayer, src: &[f32], dst: RawBuf, range: Range<usize>) {
+///
+/// # Safety
+/// `dst` points to `dst.len` writable floats whose outputs in `range` no
+/// other thread reads or writes meanwhile, and `isa` was detected on this
+/// CPU ([`Isa::detect`], [`Isa::available`]).
+unsafe fn conv(isa: Isa, l: &ConvLayer, src: &[f32], dst: RawBuf, range: Range<usize>) {
     assert!(src.len() >= l.in_len() && dst.len >= l.out_len() && range.end <= l.positions());
     if range.is_empty() {
         return;
@@ -1201,7 +1259,10 @@ fn conv(isa: Isa, l: &ConvLayer, src: &[f32], dst: RawBuf, range: Range<usize>) 
 
 /// Output blocks `blocks` of `y = act(W x + b)` for a packed layer (`act`:
 /// ReLU or identity).
-fn dense(isa: Isa, d: &Dense, x: &[f32], relu: bool, blocks: Range<usize>, y: RawBuf) {
+///
+/// # Safety
+/// As [`conv`], for the outputs of `blocks`.
+unsafe fn dense(isa: Isa, d: &Dense, x: &[f32], relu: bool, blocks: Range<usize>, y: RawBuf) {
     assert!(x.len() == d.n_in && y.len == d.n_out_pad && blocks.end <= d.blocks());
     match isa {
         #[cfg(target_arch = "x86_64")]
@@ -1218,7 +1279,10 @@ fn dense(isa: Isa, d: &Dense, x: &[f32], relu: bool, blocks: Range<usize>, y: Ra
 
 /// Output vectors `vecs` of `y = relu(W x + b)` from the rows of the
 /// nonzero inputs `idx` only.
-fn sparse(isa: Isa, d: &Sparse, x: &[f32], idx: &[u32], vecs: Range<usize>, y: RawBuf) {
+///
+/// # Safety
+/// As [`conv`], for the outputs of `vecs`.
+unsafe fn sparse(isa: Isa, d: &Sparse, x: &[f32], idx: &[u32], vecs: Range<usize>, y: RawBuf) {
     assert!(x.len() == d.n_in && y.len == d.n_out_pad && vecs.end <= d.vectors());
     assert!(idx.iter().all(|&i| (i as usize) < d.n_in));
     match isa {
@@ -1578,7 +1642,7 @@ mod tests {
         let pixels: Vec<u8> = (0..4 * 32 * 32 * 3).map(|i| (i * 13 % 253) as u8).collect();
         let frames = Frames::new(&pixels, 32, 32, 3).unwrap();
         let mut alone = FrameEncoder::with_options(&cae, Isa::detect(), Sharing::Off).unwrap();
-        let team = FrameEncoder::with_options(&cae, Isa::detect(), Sharing::All).unwrap();
+        let mut team = FrameEncoder::with_options(&cae, Isa::detect(), Sharing::All).unwrap();
         let (mut a, mut b) = ([0f32; 5], [0f32; 5]);
         for i in 0..400 {
             let f = frames.frame(i % 4).unwrap();
@@ -1586,6 +1650,70 @@ mod tests {
             team.run(f, &mut b, true);
             assert_eq!(a, b, "frame {i}");
         }
+    }
+
+    /// A chunk that panics, on either thread, leaves an encoder that
+    /// still gives the right features (no stale chunk of the broken frame
+    /// runs on, no hang): the calling thread's panic reaches the caller
+    /// only once the helper is out of the stage; the helper's makes the
+    /// encoder redo the stage alone and stop sharing.
+    #[test]
+    fn a_panicking_chunk_leaves_a_working_encoder() {
+        let config = CaeConfig {
+            height: 32,
+            width: 32,
+            conv_channels: vec![16, 32, 8],
+            hidden: 64,
+            features: 5,
+            ..CaeConfig::default()
+        };
+        let cae = Cae::new(config, 3).unwrap();
+        let pixels: Vec<u8> = (0..3 * 32 * 32 * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let frames = Frames::new(&pixels, 32, 32, 3).unwrap();
+        let mut alone = FrameEncoder::with_options(&cae, Isa::detect(), Sharing::Off).unwrap();
+        let want: Vec<[f32; 5]> = (0..3)
+            .map(|i| {
+                let mut a = [0f32; 5];
+                alone.encode_rgb8(frames.frame(i).unwrap(), &mut a).unwrap();
+                a
+            })
+            .collect();
+        let mut caller_panics = 0;
+        for round in 0..40u64 {
+            let mut team = FrameEncoder::with_options(&cae, Isa::detect(), Sharing::All).unwrap();
+            let stages = team.shared.plan.stages.len() as u64;
+            let stage = round % stages;
+            let chunk = round / stages % team.shared.plan.stages[stage as usize].chunks as u64;
+            team.shared
+                .panic_at
+                .store((stage + 1) << 32 | chunk, Ordering::Relaxed);
+            let mut b = [0f32; 5];
+            let f = frames.frame(0).unwrap();
+            let hit = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                team.run(f, &mut b, true);
+            }));
+            team.shared.panic_at.store(0, Ordering::Relaxed);
+            match hit {
+                Err(_) => {
+                    // Withdrawn before the panic went on: the helper can
+                    // claim nothing more of the broken frame.
+                    let state = team.shared.state.load(Ordering::Acquire);
+                    assert_eq!(state >> 32, 0, "round {round}: stage still published");
+                    caller_panics += 1;
+                }
+                Ok(()) => {
+                    // The helper took the chunk: the frame is still right.
+                    assert!(team.shared.failed.load(Ordering::Acquire), "round {round}");
+                    assert_eq!(b, want[0], "round {round}");
+                }
+            }
+            for k in 0..30 {
+                let i = k % 3;
+                team.run(frames.frame(i).unwrap(), &mut b, true);
+                assert_eq!(b, want[i], "round {round}, frame {k} after the panic");
+            }
+        }
+        assert!(caller_panics > 0, "the calling thread never took the chunk");
     }
 
     /// Every kernel set, with and without the helper thread, against the
