@@ -19,6 +19,10 @@ fn quick_run_writes_a_complete_run_directory_and_reuses_it() {
     assert!(report.tip_error_cm.is_finite() && report.tip_error_cm > 0.0);
     assert!(report.step_p99_ms > 0.0 && report.step_p99_ms >= report.step_p50_ms);
     assert!(report.wall_s > 0.0);
+    // The CAE saw the training demonstrations (2 positions x 3 patterns)
+    // and the CAE-only ones (1 extra position x 3 patterns), 4 x 152 steps
+    // each.
+    assert_eq!(report.cae.train_frames, (2 + 1) * 3 * 4 * 152);
     for f in [
         "config.json",
         "report.json",

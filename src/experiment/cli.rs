@@ -77,6 +77,10 @@ pub struct Args {
     /// CAE mini-batches per epoch.
     #[arg(long)]
     pub cae_steps: Option<usize>,
+    /// Extra shirt positions demonstrated for the CAE alone (0: the
+    /// paper's set-up, the CAE sees the MTRNN's training frames only).
+    #[arg(long)]
+    pub cae_positions: Option<usize>,
     /// Skip the figures and the GIF.
     #[arg(long)]
     pub no_figures: bool,
@@ -178,6 +182,7 @@ impl Args {
             c.mtrnn.epochs => self.mtrnn_epochs,
             c.cae.epochs => self.cae_epochs,
             c.cae.steps_per_epoch => self.cae_steps,
+            c.cae.extra_positions => self.cae_positions,
         }
         if c.data.train_positions.is_empty() || c.data.test_positions.is_empty() {
             bail!("give at least one training and one test position");

@@ -51,6 +51,23 @@ pub struct CaeStage {
     pub features: usize,
     /// Seed of weights, shuffling and augmentation.
     pub seed: u64,
+    /// Extra shirt positions, drawn at random (seeded by the data seed)
+    /// in the rectangle the training positions span, at which the training
+    /// patterns are demonstrated once more for the CAE alone: their camera
+    /// frames join the CAE's training frames; the MTRNN never sees them.
+    /// 0 trains the CAE on the MTRNN's training frames only, as the paper
+    /// does. With only the four training positions the features encode the
+    /// shirt's position as four separate codes as far apart as the fold
+    /// stages (see `docs/experiment.md`).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub extra_positions: usize,
+}
+
+/// Whether `n` is 0 (settings written without a field that is 0 read the
+/// same, and cached stages of runs made before the field existed stay
+/// valid).
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// MTRNN training.
@@ -125,6 +142,7 @@ impl Default for ExperimentConfig {
                 batch_norm: true,
                 features: 10,
                 seed: 1,
+                extra_positions: 12,
             },
             mtrnn: MtrnnStage {
                 cf: 80,
@@ -166,6 +184,7 @@ impl ExperimentConfig {
         c.cae.epochs = 1;
         c.cae.steps_per_epoch = 4;
         c.cae.batch_size = 16;
+        c.cae.extra_positions = 1;
         c.mtrnn.cf = 20;
         c.mtrnn.cs = 6;
         c.mtrnn.epochs = 20;

@@ -6,6 +6,8 @@
 use anyhow::{bail, Context, Result};
 use foldsim::record::{mix_seed, record_sequence, SequenceRecord};
 use foldsim::{DatasetPlan, Judge, RecordOptions, ShirtPosition, Subtask, SuccessCriteria, World};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use sequencer::{
     ChannelLayout, Dataset, DatasetBuilder, Frames, ObjectPosition, Pattern, Recording, Role,
     SequenceMeta, TaskSet,
@@ -232,4 +234,99 @@ pub fn generate(
         test: build_dataset(&sets[1], tasks, &config.world, gen)?,
         judged,
     })
+}
+
+/// `count` shirt positions drawn uniformly (seeded) from the rectangle
+/// that `around` spans in x and y, with yaw 0, labelled `c1`, `c2`, ...
+///
+/// # Errors
+/// When `around` is empty or holds a non-finite coordinate.
+pub fn scattered_positions(
+    count: usize,
+    around: &[ShirtPosition],
+    seed: u64,
+) -> Result<Vec<ShirtPosition>> {
+    let first = around.first().context("no positions to scatter around")?;
+    if let Some(p) = around
+        .iter()
+        .find(|p| !(p.x.is_finite() && p.y.is_finite()))
+    {
+        bail!("shirt position '{}' has a non-finite coordinate", p.label);
+    }
+    let (mut x, mut y) = ((first.x, first.x), (first.y, first.y));
+    for p in around {
+        x = (x.0.min(p.x), x.1.max(p.x));
+        y = (y.0.min(p.y), y.1.max(p.y));
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    Ok((1..=count)
+        .map(|i| {
+            let px = rng.random_range(x.0..=x.1);
+            let py = rng.random_range(y.0..=y.1);
+            ShirtPosition::new(format!("c{i}"), px, py)
+        })
+        .collect())
+}
+
+/// The CAE's extra demonstrations: every training pattern at `count`
+/// [`scattered_positions`] around `config`'s training positions, frames
+/// included, seeded apart from the training and test demonstrations. With
+/// the judge's verdicts (a failed demonstration's frames are still
+/// plausible camera frames, so it is kept).
+///
+/// # Errors
+/// When `count` is 0, and as [`record_sets`] and [`build_dataset`].
+pub fn cae_demonstrations(
+    config: &DataConfig,
+    count: usize,
+    tasks: &TaskSet,
+    on_sequence: impl FnMut(Role, &SequenceRecord),
+) -> Result<(Dataset, Judged)> {
+    if count == 0 {
+        bail!("no extra positions to demonstrate");
+    }
+    let seed = mix_seed(config.seed, 0xcae);
+    let positions = scattered_positions(count, &config.train_positions, seed)?;
+    let mut world = World::new(config.world.clone(), &positions[0])
+        .with_context(|| format!("extra position '{}'", positions[0].label))?;
+    let (sets, judged) = record_sets(&mut world, tasks, &positions, &[], seed, true, on_sequence)?;
+    let gen = "foldsim (motion_switching::experiment, CAE-only frames)";
+    Ok((build_dataset(&sets[0], tasks, &config.world, gen)?, judged))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scattered_positions_fill_the_rectangle_reproducibly() {
+        let around = [
+            ShirtPosition::new("a", 0.27, -0.01),
+            ShirtPosition::new("b", 0.33, 0.01),
+            ShirtPosition::new("c", 0.30, 0.0),
+        ];
+        let p = scattered_positions(200, &around, 5).unwrap();
+        assert_eq!(p.len(), 200);
+        assert_eq!(p[0].label, "c1");
+        assert!(p.iter().all(|q| (0.27..=0.33).contains(&q.x)
+            && (-0.01..=0.01).contains(&q.y)
+            && q.yaw == 0.0));
+        // Spread over the whole rectangle, not clustered in a corner.
+        let xs: Vec<f64> = p.iter().map(|q| q.x).collect();
+        assert!(xs.iter().any(|&x| x < 0.285) && xs.iter().any(|&x| x > 0.315));
+        assert_eq!(scattered_positions(200, &around, 5).unwrap(), p);
+        assert_ne!(scattered_positions(200, &around, 6).unwrap(), p);
+        // One position spans a point.
+        let one = scattered_positions(3, &around[..1], 1).unwrap();
+        assert!(one.iter().all(|q| q.x == 0.27 && q.y == -0.01));
+    }
+
+    #[test]
+    fn scattered_positions_reject_bad_input() {
+        assert!(scattered_positions(3, &[], 1).is_err());
+        let e = scattered_positions(3, &[ShirtPosition::new("n", f64::NAN, 0.0)], 1)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("'n'"), "{e}");
+    }
 }

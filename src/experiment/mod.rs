@@ -298,15 +298,48 @@ impl Experiment {
                 "cae: training (up to {} epochs x {} batches of {})",
                 c.cae.epochs, c.cae.steps_per_epoch, c.cae.batch_size
             );
-            let (cae, outcome) =
-                models::train_cae(&c.cae, &train, &test, Some(out.join("cae_loss.csv")), show)?;
+            let t_extra = Instant::now();
+            let extra = if c.cae.extra_positions > 0 {
+                let t = Instant::now();
+                let n = (c.cae.extra_positions * self.tasks.patterns_with_role(Role::Train).count())
+                    as u64;
+                let b = bar(n, "CAE-only demonstrations", show);
+                let (ds, judged) = data::cae_demonstrations(
+                    &c.data,
+                    c.cae.extra_positions,
+                    &self.tasks,
+                    |_, _| b.inc(1),
+                )?;
+                b.finish();
+                println!(
+                    "cae: {} extra demonstrations at {} positions around the training ones, for the CAE alone, in {:.1} s ({} of {} subtasks judged successful)",
+                    ds.len(),
+                    c.cae.extra_positions,
+                    t.elapsed().as_secs_f64(),
+                    judged.successful,
+                    judged.total
+                );
+                Some(ds)
+            } else {
+                None
+            };
+            let (cae, outcome) = models::train_cae(
+                &c.cae,
+                &train,
+                extra.as_ref(),
+                &test,
+                Some(out.join("cae_loss.csv")),
+                show,
+            )?;
+            drop(extra);
+            let extra_s = t_extra.elapsed().as_secs_f64() - outcome.seconds;
             cae.save(&cae_path)?;
             atomic_write(
                 &out.join("cae_outcome.json"),
                 serde_json::to_string_pretty(&outcome)?.as_bytes(),
             )?;
             atomic_write(&out.join("cae.key.json"), key.as_bytes())?;
-            times.cae_s = outcome.seconds;
+            times.cae_s = outcome.seconds + extra_s;
             println!(
                 "cae: {} epochs in {:.1} s, best held-out loss {:.5}",
                 outcome.epochs_run, outcome.seconds, outcome.best_val_loss

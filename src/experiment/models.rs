@@ -14,6 +14,10 @@ const VAL_STRIDE: usize = 4;
 /// What the CAE stage did.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct CaeOutcome {
+    /// Frames trained on (the MTRNN's training frames and any CAE-only
+    /// ones).
+    #[serde(default)]
+    pub train_frames: usize,
     /// Epochs run.
     pub epochs_run: usize,
     /// Whether early stopping ended it.
@@ -24,15 +28,18 @@ pub struct CaeOutcome {
     pub seconds: f64,
 }
 
-/// Trains the CAE on the training frames, validating on every
+/// Trains the CAE on the training frames (and those of `extra`, the
+/// CAE-only demonstrations, if any), validating on every
 /// [`VAL_STRIDE`]-th frame of the test sequences (positions and a pattern
 /// it never saw).
 ///
 /// # Errors
-/// When the datasets have no frames or training fails.
+/// When the datasets have no frames, their frame sizes differ, or training
+/// fails.
 pub fn train_cae(
     stage: &CaeStage,
     train: &Dataset,
+    extra: Option<&Dataset>,
     test: &Dataset,
     log_csv: Option<std::path::PathBuf>,
     progress: bool,
@@ -41,7 +48,20 @@ pub fn train_cae(
     let vi = test.images().context("the test set has no frames")?;
     let (h, w) = (ti.height(), ti.width());
     let mut pixels = ti.data().to_vec();
-    let n_train = ti.count();
+    if let Some(extra) = extra {
+        let xi = extra
+            .images()
+            .context("the CAE's extra set has no frames")?;
+        if (xi.height(), xi.width()) != (h, w) {
+            anyhow::bail!(
+                "the CAE's extra frames are {}x{}, the training frames {h}x{w}",
+                xi.height(),
+                xi.width()
+            );
+        }
+        pixels.extend_from_slice(xi.data());
+    }
+    let n_train = pixels.len() / ti.frame_len();
     let mut val = Vec::new();
     for i in (0..vi.count()).step_by(VAL_STRIDE) {
         pixels.extend_from_slice(vi.frame(i).context("frame index")?);
@@ -77,6 +97,7 @@ pub fn train_cae(
     Ok((
         cae,
         CaeOutcome {
+            train_frames: n_train,
             epochs_run: report.epochs_run,
             stopped_early: report.stopped_early,
             best_val_loss: report.best_loss,

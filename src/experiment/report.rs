@@ -43,8 +43,10 @@ pub struct RecoveryReport {
     /// Trials that still ended in success (every planned subtask's last
     /// attempt judged successful, as trials without slips are judged).
     pub recovered: usize,
-    /// Of the slipped trials, those whose end state also matches the
-    /// nominal demonstrator's chain from the start (stricter).
+    /// Of the slipped trials, those whose end state matches the nominal
+    /// demonstrator's chain from the start: the whole-run verdict. Usually
+    /// the stricter one, but not a subset of `recovered`: a last attempt
+    /// that misses its own reference can still end near the chain's.
     pub recovered_strict: usize,
     /// `recovered / slipped`.
     pub recovery_rate: f64,
@@ -427,7 +429,7 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
     let v = &r.recovery;
     let _ = writeln!(
         s,
-        "Injected grasp slips (the grasp holds nothing) in single-arm subtasks of the test pattern: {} trials, {} slipped, {} detected from the image features and repeated, {} ended in success (recovery rate {}; judged as trials without slips are, every planned subtask's last attempt from the cloth before it), {} of them with the end state also matching the nominal chain of B-A-C-E from the start; without recovery {} of the same trials succeeded. Slips the monitor could not see: {}. False alarms: {}.",
+        "Injected grasp slips (the grasp holds nothing) in single-arm subtasks of the test pattern: {} trials, {} slipped, {} detected from the image features and repeated, {} ended in success (recovery rate {}; judged as trials without slips are, every planned subtask's last attempt from the cloth before it), {} by the whole-run verdict (the end state against the nominal chain of B-A-C-E from the start, where the chain's own small errors compound, so it is not a subset); without recovery {} of the same trials succeeded. Slips the monitor could not see: {}. False alarms: {}.",
         v.injected,
         v.slipped,
         v.detected,
@@ -450,9 +452,11 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
     let _ = writeln!(s, "\n## CAE\n");
     let _ = writeln!(
         s,
-        "{} epochs ({:.0} s), best held-out loss {}; held-out reconstruction MSE {}. Fold stage from the features (nearest centroid fitted on training frames): {}% of {} held-out start-of-subtask frames; {}% of {} with the final frames of each sequence.",
+        "{} epochs ({:.0} s) on {} frames ({} extra positions demonstrated for the CAE alone), best held-out loss {}; held-out reconstruction MSE {}. Fold stage from the features (nearest centroid fitted on training frames): {}% of {} held-out start-of-subtask frames; {}% of {} with the final frames of each sequence.",
         r.cae.epochs_run,
         r.cae.seconds,
+        r.cae.train_frames,
+        i.config.cae.extra_positions,
         f(r.cae.best_val_loss, 5),
         f(r.cae_reconstruction_mse, 5),
         f(100.0 * r.cae_start_stage_accuracy, 1),

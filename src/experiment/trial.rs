@@ -121,9 +121,11 @@ pub struct TrialRun {
     pub subtask_success: Vec<(Subtask, bool)>,
     /// Why it failed, when it did.
     pub reason: Option<String>,
-    /// For a recovering trial, the stricter whole-run verdict: does the end
-    /// state match the nominal demonstrator's chain of the planned
-    /// subtasks from the same start (errors of every subtask compound)?
+    /// For a recovering trial, the whole-run verdict: does the end state
+    /// match the nominal demonstrator's chain of the planned subtasks from
+    /// the same start? Usually stricter than `success` (errors of every
+    /// subtask compound), but a last attempt that misses its own reference
+    /// can still end near the chain's.
     pub outcome_success: Option<bool>,
     /// The subtask attempts (recovering trials show repeats here).
     pub attempts: Vec<Attempt>,
