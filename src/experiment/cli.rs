@@ -237,15 +237,6 @@ where
     Ok(Some(report))
 }
 
-const STAGES: [&str; 6] = [
-    "flat",
-    "after A",
-    "after B",
-    "after A and B",
-    "after C",
-    "folded (after D or E)",
-];
-
 /// The interactive run: prompts on standard error, reads standard input.
 fn interactive(experiment: &Experiment, args: &Args) -> Result<()> {
     use std::io::BufRead;
@@ -264,7 +255,11 @@ fn interactive(experiment: &Experiment, args: &Args) -> Result<()> {
     );
     let run = runner.run_interactive(&position, args.cycles, |cycle, stage| loop {
         let seen = stage.map_or("unknown".to_string(), |s| {
-            STAGES.get(s).copied().unwrap_or("?").to_string()
+            super::trial::STAGE_NAMES
+                .get(s)
+                .copied()
+                .unwrap_or("?")
+                .to_string()
         });
         eprint!(
             "cycle {}: the camera sees the shirt {seen}. Instruction? ",
@@ -299,7 +294,8 @@ fn interactive(experiment: &Experiment, args: &Args) -> Result<()> {
             "cycle {}: {} (before it: {})",
             c + 1,
             i,
-            s.and_then(|s| STAGES.get(s).copied()).unwrap_or("unknown")
+            s.and_then(|s| super::trial::STAGE_NAMES.get(s).copied())
+                .unwrap_or("unknown")
         );
     }
     println!("wrote {}", out.join("interactive.gif").display());

@@ -364,18 +364,19 @@ impl Experiment {
         let (ff, fl) = pick_features(&f_train, dim, train.steps(), &at_train);
         let monitor = StageMonitor::fit(&ff, dim, &fl).map_err(|e| anyhow::anyhow!(e.0))?;
         let (ef, el) = pick_features(&f_test, dim, test.steps(), &at_test);
-        let mut stage_confusion = vec![vec![0usize; 6]; 6];
+        let stages = trial::STAGE_NAMES.len();
+        let mut stage_confusion = vec![vec![0usize; stages]; stages];
         let (mut start_ok, mut start_n) = (0usize, 0usize);
         for ((row, &l), at) in ef.chunks_exact(dim).zip(&el).zip(&at_test) {
             let seen = monitor.classify(row).map_err(|e| anyhow::anyhow!(e.0))?.0;
-            stage_confusion[l.min(5)][seen.min(5)] += 1;
+            stage_confusion[l.min(stages - 1)][seen.min(stages - 1)] += 1;
             if at.3 {
                 start_ok += (seen == l) as usize;
                 start_n += 1;
             }
         }
-        let stage_accuracy =
-            (0..6).map(|k| stage_confusion[k][k]).sum::<usize>() as f64 / el.len().max(1) as f64;
+        let stage_accuracy = (0..stages).map(|k| stage_confusion[k][k]).sum::<usize>() as f64
+            / el.len().max(1) as f64;
         let start_stage_accuracy = start_ok as f64 / start_n.max(1) as f64;
         atomic_write(
             &out.join("monitor.json"),

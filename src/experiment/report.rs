@@ -114,7 +114,9 @@ pub struct Report {
     /// The same on the start-of-subtask frames alone (issue 5's measure).
     pub cae_start_stage_accuracy: f64,
     /// `[true stage][seen stage]` counts behind `cae_stage_accuracy`
-    /// (stages: flat, after A, after B, after A+B, after C, after D or E).
+    /// (stages: [`super::trial::STAGE_NAMES`]; "after D" and "after E" are
+    /// separate centroids, and telling them apart counts, which is stricter
+    /// than one "after D or E" stage).
     pub cae_stage_confusion: Vec<Vec<usize>>,
     /// The CAE stage.
     pub cae: CaeOutcome,
@@ -452,7 +454,7 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
     let _ = writeln!(s, "\n## CAE\n");
     let _ = writeln!(
         s,
-        "{} epochs ({:.0} s) on {} frames ({} extra positions demonstrated for the CAE alone), best held-out loss {}; held-out reconstruction MSE {}. Fold stage from the features (nearest centroid fitted on training frames): {}% of {} held-out start-of-subtask frames; {}% of {} with the final frames of each sequence.",
+        "{} epochs ({:.0} s) on {} frames ({} extra positions demonstrated for the CAE alone), best held-out loss {}; held-out reconstruction MSE {}. Fold stage from the features (nearest centroid fitted on training frames, seven stages with after D and after E apart): {}% of {} held-out start-of-subtask frames; {}% of {} with the final frames of each sequence.",
         r.cae.epochs_run,
         r.cae.seconds,
         r.cae.train_frames,
@@ -465,7 +467,7 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
         i.stage_frames
     );
     let _ = writeln!(s, "\nConfusion (rows: true stage, columns: seen):\n");
-    let names = ["flat", "A", "B", "A+B", "C", "D/E"];
+    let names = super::trial::STAGE_NAMES;
     let _ = writeln!(s, "| | {} |", names.join(" | "));
     let _ = writeln!(s, "|---|{}", "---|".repeat(names.len()));
     for (k, row) in r.cae_stage_confusion.iter().enumerate() {

@@ -25,9 +25,23 @@ use serde::Serialize;
 
 use crate::dynamics::Segment;
 
+/// Names of the fold stages [`stage_after`] numbers.
+pub const STAGE_NAMES: [&str; 7] = [
+    "flat",
+    "after A",
+    "after B",
+    "after A+B",
+    "after C",
+    "after D",
+    "after E",
+];
+
 /// The fold stage reached after doing `done` (in any order): 0 flat, 1
-/// after A, 2 after B, 3 after A and B, 4 after C, 5 after D or E. `None`
-/// for combinations the task never shows.
+/// after A, 2 after B, 3 after A and B, 4 after C, 5 after D, 6 after E
+/// ([`STAGE_NAMES`]). D and E, the two last folds, are told apart: they
+/// fold opposite halves, mirror images on camera, so one "after D or E"
+/// centroid would lie between them, near "after C". `None` for
+/// combinations the task never shows.
 pub fn stage_after(done: &[Subtask]) -> Option<usize> {
     let has = |s: Subtask| done.contains(&s);
     Some(
@@ -35,14 +49,16 @@ pub fn stage_after(done: &[Subtask]) -> Option<usize> {
             has(Subtask::A),
             has(Subtask::B),
             has(Subtask::C),
-            has(Subtask::D) || has(Subtask::E),
+            has(Subtask::D),
+            has(Subtask::E),
         ) {
-            (false, false, false, false) => 0,
-            (true, false, false, false) => 1,
-            (false, true, false, false) => 2,
-            (true, true, false, false) => 3,
-            (true, true, true, false) => 4,
-            (true, true, true, true) => 5,
+            (false, false, false, false, false) => 0,
+            (true, false, false, false, false) => 1,
+            (false, true, false, false, false) => 2,
+            (true, true, false, false, false) => 3,
+            (true, true, true, false, false) => 4,
+            (true, true, true, true, false) => 5,
+            (true, true, true, false, true) => 6,
             _ => return None,
         },
     )
@@ -683,4 +699,26 @@ pub fn check_encoder(encoder: &CaeEncoder, world: &WorldConfig) -> Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stages_follow_the_folds_in_any_order_with_d_and_e_apart() {
+        use Subtask::*;
+        assert_eq!(stage_after(&[]), Some(0));
+        assert_eq!(stage_after(&[A]), Some(1));
+        assert_eq!(stage_after(&[B]), Some(2));
+        assert_eq!(stage_after(&[A, B]), stage_after(&[B, A]));
+        assert_eq!(stage_after(&[B, A]), Some(3));
+        assert_eq!(stage_after(&[A, B, C]), Some(4));
+        assert_eq!(stage_after(&[A, B, C, D]), Some(5));
+        assert_eq!(stage_after(&[B, A, C, E]), Some(6));
+        // Orders the task never shows.
+        assert_eq!(stage_after(&[C]), None);
+        assert_eq!(stage_after(&[A, B, C, D, E]), None);
+        assert_eq!(STAGE_NAMES[6], "after E");
+    }
 }
