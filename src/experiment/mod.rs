@@ -209,6 +209,18 @@ pub struct Results {
     pub blind: Vec<TrialRun>,
 }
 
+impl Results {
+    /// Every trial: test, training, recovery, no-recovery, blind.
+    pub fn all(&self) -> impl Iterator<Item = &TrialRun> {
+        self.test
+            .iter()
+            .chain(&self.train)
+            .chain(&self.recovery)
+            .chain(&self.no_recovery)
+            .chain(&self.blind)
+    }
+}
+
 impl Experiment {
     /// An experiment with the given settings.
     pub fn new(config: ExperimentConfig, options: RunOptions) -> Self {
@@ -298,9 +310,8 @@ impl Experiment {
                 "cae: training (up to {} epochs x {} batches of {})",
                 c.cae.epochs, c.cae.steps_per_epoch, c.cae.batch_size
             );
-            let t_extra = Instant::now();
+            let t = Instant::now();
             let extra = if c.cae.extra_positions > 0 {
-                let t = Instant::now();
                 let n = (c.cae.extra_positions * self.tasks.patterns_with_role(Role::Train).count())
                     as u64;
                 let b = bar(n, "CAE-only demonstrations", show);
@@ -332,14 +343,14 @@ impl Experiment {
                 show,
             )?;
             drop(extra);
-            let extra_s = t_extra.elapsed().as_secs_f64() - outcome.seconds;
+            // The stage's wall time: the CAE-only demonstrations and training.
+            times.cae_s = t.elapsed().as_secs_f64();
             cae.save(&cae_path)?;
             atomic_write(
                 &out.join("cae_outcome.json"),
                 serde_json::to_string_pretty(&outcome)?.as_bytes(),
             )?;
             atomic_write(&out.join("cae.key.json"), key.as_bytes())?;
-            times.cae_s = outcome.seconds + extra_s;
             println!(
                 "cae: {} epochs in {:.1} s, best held-out loss {:.5}",
                 outcome.epochs_run, outcome.seconds, outcome.best_val_loss

@@ -229,13 +229,7 @@ pub fn build(i: &Inputs<'_>) -> Result<Report> {
     let p50 = percentile(&mut steps, 0.5);
     let p99 = percentile(&mut steps, 0.99);
     let mut faults = controller::Faults::default();
-    for t in test
-        .iter()
-        .chain(&r.train)
-        .chain(&r.recovery)
-        .chain(&r.no_recovery)
-        .chain(&r.blind)
-    {
+    for t in r.all() {
         let f = &t.faults;
         faults.frames_reused += f.frames_reused;
         faults.commands_rejected += f.commands_rejected;
@@ -483,15 +477,7 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
     let _ = writeln!(s, "\n## Trials\n");
     let _ = writeln!(s, "| trial | result | MSE | tip (cm) | note |");
     let _ = writeln!(s, "|---|---|---|---|---|");
-    for t in i
-        .results
-        .test
-        .iter()
-        .chain(&i.results.train)
-        .chain(&i.results.recovery)
-        .chain(&i.results.no_recovery)
-        .chain(&i.results.blind)
-    {
+    for t in i.results.all() {
         let _ = writeln!(
             s,
             "| {} ({}) | {} | {} | {} | {} |",
@@ -523,15 +509,7 @@ pub fn write(r: &Report, i: &Inputs<'_>, out: &Path) -> Result<()> {
         serde_json::to_string_pretty(r)?.as_bytes(),
     )?;
     atomic_write(&out.join("report.md"), markdown(r, i).as_bytes())?;
-    let all: Vec<&TrialRun> = i
-        .results
-        .test
-        .iter()
-        .chain(&i.results.train)
-        .chain(&i.results.recovery)
-        .chain(&i.results.no_recovery)
-        .chain(&i.results.blind)
-        .collect();
+    let all: Vec<&TrialRun> = i.results.all().collect();
     atomic_write(
         &out.join("trials.json"),
         serde_json::to_string_pretty(&all)?.as_bytes(),

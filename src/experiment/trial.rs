@@ -369,14 +369,8 @@ impl TrialRunner<'_> {
             let index = vocabulary.index_of(&instruction)?;
             tx.send(instruction.clone())
                 .context("the instruction channel closed")?;
-            run.segments.push(Segment {
-                subtask: instruction.name().to_string(),
-                instruction: index,
-                start: t,
-                onset: t + self.tasks.window().start,
-                behaviour: t + seg0.instruction_steps,
-                end: t + period,
-            });
+            run.segments
+                .push(self.segment(instruction.name(), index, t, &seg0));
             for _ in 0..period {
                 ctl.step()?;
                 t += 1;
@@ -396,6 +390,24 @@ impl TrialRunner<'_> {
             image: l.range(ChannelLayout::IMAGE)?,
             instruction: l.range(ChannelLayout::INSTRUCTION)?,
         })
+    }
+
+    /// The steps of one subtask (phases as `seg0`) starting at step `t`.
+    fn segment(
+        &self,
+        subtask: &str,
+        instruction: usize,
+        t: usize,
+        seg0: &sequencer::Segment,
+    ) -> Segment {
+        Segment {
+            subtask: subtask.to_string(),
+            instruction,
+            start: t,
+            onset: t + self.tasks.window().start,
+            behaviour: t + seg0.instruction_steps,
+            end: t + seg0.instruction_steps + seg0.behaviour_steps,
+        }
     }
 
     /// Runs one trial.
@@ -514,14 +526,12 @@ impl TrialRunner<'_> {
                 check: None,
                 success: None,
             });
-            segments.push(Segment {
-                subtask: subtask.name().to_string(),
-                instruction: vocabulary.index_of(&instruction)?,
-                start: t,
-                onset: t + self.tasks.window().start,
-                behaviour: t + seg0.instruction_steps,
-                end: t + period,
-            });
+            segments.push(self.segment(
+                subtask.name(),
+                vocabulary.index_of(&instruction)?,
+                t,
+                &seg0,
+            ));
             for _ in 0..period {
                 ctl.step()?;
                 t += 1;

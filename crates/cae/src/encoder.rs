@@ -1626,10 +1626,8 @@ mod tests {
         assert!(!c.prefer_helper);
     }
 
-    /// The shared stages under repetition: bit-identical to one thread,
-    /// frame after frame.
-    #[test]
-    fn helper_results_are_bit_identical() {
+    /// A 32 x 32 CAE with 5 features, small enough for many frames.
+    fn small_cae(seed: u64) -> Cae {
         let config = CaeConfig {
             height: 32,
             width: 32,
@@ -1638,7 +1636,14 @@ mod tests {
             features: 5,
             ..CaeConfig::default()
         };
-        let cae = Cae::new(config, 2).unwrap();
+        Cae::new(config, seed).unwrap()
+    }
+
+    /// The shared stages under repetition: bit-identical to one thread,
+    /// frame after frame.
+    #[test]
+    fn helper_results_are_bit_identical() {
+        let cae = small_cae(2);
         let pixels: Vec<u8> = (0..4 * 32 * 32 * 3).map(|i| (i * 13 % 253) as u8).collect();
         let frames = Frames::new(&pixels, 32, 32, 3).unwrap();
         let mut alone = FrameEncoder::with_options(&cae, Isa::detect(), Sharing::Off).unwrap();
@@ -1659,15 +1664,7 @@ mod tests {
     /// encoder redo the stage alone and stop sharing.
     #[test]
     fn a_panicking_chunk_leaves_a_working_encoder() {
-        let config = CaeConfig {
-            height: 32,
-            width: 32,
-            conv_channels: vec![16, 32, 8],
-            hidden: 64,
-            features: 5,
-            ..CaeConfig::default()
-        };
-        let cae = Cae::new(config, 3).unwrap();
+        let cae = small_cae(3);
         let pixels: Vec<u8> = (0..3 * 32 * 32 * 3).map(|i| (i * 7 % 251) as u8).collect();
         let frames = Frames::new(&pixels, 32, 32, 3).unwrap();
         let mut alone = FrameEncoder::with_options(&cae, Isa::detect(), Sharing::Off).unwrap();
