@@ -129,7 +129,8 @@ pub(crate) fn meta<'a>(path: &Path, st: &'a Parsed<'_>, key: &str) -> Result<&'a
         })
 }
 
-/// The f32 values of a tensor view.
+/// The f32 values of a tensor view, all finite: a NaN or an infinity is an
+/// [`Error::Corrupt`] naming the file and the tensor.
 pub(crate) fn f32s(path: &Path, name: &str, view: &TensorView<'_>) -> Result<Vec<f32>> {
     if view.dtype() != Dtype::F32 {
         return Err(Error::CheckpointMismatch {
@@ -137,11 +138,21 @@ pub(crate) fn f32s(path: &Path, name: &str, view: &TensorView<'_>) -> Result<Vec
             reason: format!("tensor `{name}` has dtype {:?}, expected F32", view.dtype()),
         });
     }
-    Ok(view
+    let values: Vec<f32> = view
         .data()
         .chunks_exact(4)
         .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect())
+        .collect();
+    if let Some(i) = values.iter().position(|x| !x.is_finite()) {
+        return Err(Error::Corrupt {
+            path: path.to_path_buf(),
+            reason: format!(
+                "tensor `{name}` holds a non-finite value ({}) at flat index {i}",
+                values[i]
+            ),
+        });
+    }
+    Ok(values)
 }
 
 /// Little-endian bytes of an f32 tensor.
@@ -166,7 +177,9 @@ pub(crate) struct Entry {
     pub bytes: Vec<u8>,
 }
 
-/// Serialises entries plus string metadata to safetensors bytes.
+/// Serialises entries plus string metadata to safetensors bytes, with the
+/// header in canonical order (see [`canonical_header`]): the same contents
+/// give the same bytes.
 pub(crate) fn serialize(
     path: &Path,
     entries: &[Entry],
@@ -185,10 +198,39 @@ pub(crate) fn serialize(
             path: path.to_path_buf(),
             reason: format!("cannot serialise: {e}"),
         })?;
-    safetensors::serialize(views, Some(metadata)).map_err(|e| Error::Corrupt {
-        path: path.to_path_buf(),
-        reason: format!("cannot serialise: {e}"),
-    })
+    safetensors::serialize(views, Some(metadata))
+        .map_err(|e| e.to_string())
+        .and_then(|mut b| canonical_header(&mut b).map(|()| b))
+        .map_err(|e| Error::Corrupt {
+            path: path.to_path_buf(),
+            reason: format!("cannot serialise: {e}"),
+        })
+}
+
+/// Rewrites the JSON header of the safetensors buffer `bytes` in place with
+/// its keys sorted at every level, so that a file's bytes are a function of
+/// its contents (`safetensors::serialize` writes `__metadata__` in
+/// `HashMap` order). Only the order changes, so the header keeps its padded
+/// length and the data section and its offsets stay as they are.
+fn canonical_header(bytes: &mut [u8]) -> std::result::Result<(), String> {
+    let n = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
+        .ok_or("no header length")?;
+    let header = usize::try_from(n)
+        .ok()
+        .and_then(|n| bytes.get_mut(8..n.checked_add(8)?))
+        .ok_or("header length past the end")?;
+    let mut value: serde_json::Value =
+        serde_json::from_slice(header).map_err(|e| format!("header: {e}"))?;
+    value.sort_all_objects();
+    let mut canonical = serde_json::to_vec(&value).map_err(|e| format!("header: {e}"))?;
+    if canonical.len() > header.len() {
+        return Err("the sorted header is longer than the original".into());
+    }
+    canonical.resize(header.len(), b' ');
+    header.copy_from_slice(&canonical);
+    Ok(())
 }
 
 /// A CPU tensor from f32 values.

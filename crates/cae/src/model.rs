@@ -728,7 +728,9 @@ impl Cae {
     }
 
     /// Loads a model written by [`Cae::save`] (its configuration comes from
-    /// the file).
+    /// the file). A file that ends early is [`Error::Truncated`]; a damaged
+    /// or foreign one, or one holding a NaN or an infinity, is
+    /// [`Error::Corrupt`] naming the file (and the tensor).
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
         let bytes = io::read(path)?;
@@ -744,7 +746,9 @@ impl Cae {
     }
 
     /// Loads weights written by [`Cae::save`] into this model, which must
-    /// have the same configuration ([`Error::CheckpointMismatch`] otherwise).
+    /// have the same configuration ([`Error::CheckpointMismatch`] otherwise);
+    /// damaged files and non-finite values are errors as for [`Cae::load`],
+    /// and leave the model as it was.
     pub fn load_weights(&mut self, path: impl AsRef<Path>) -> Result<()> {
         let path = path.as_ref();
         let bytes = io::read(path)?;

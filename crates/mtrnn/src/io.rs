@@ -48,6 +48,12 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;
+        // The usual mode of a published file, whatever the umask.
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            f.set_permissions(std::fs::Permissions::from_mode(0o644))?;
+        }
         f.sync_all()?;
         std::fs::rename(&tmp, path)
     })();
@@ -93,11 +99,40 @@ pub(crate) fn write_tensors(
             path: path.to_path_buf(),
             reason: format!("cannot build tensor: {e}"),
         })?;
-    let bytes = safetensors::serialize(views, Some(metadata)).map_err(|e| MtrnnError::Format {
-        path: path.to_path_buf(),
-        reason: format!("cannot serialise: {e}"),
-    })?;
+    let bytes = safetensors::serialize(views, Some(metadata))
+        .map_err(|e| e.to_string())
+        .and_then(|mut b| canonical_header(&mut b).map(|()| b))
+        .map_err(|e| MtrnnError::Format {
+            path: path.to_path_buf(),
+            reason: format!("cannot serialise: {e}"),
+        })?;
     atomic_write(path, &bytes)
+}
+
+/// Rewrites the JSON header of the safetensors buffer `bytes` in place with
+/// its keys sorted at every level, so that a file's bytes are a function of
+/// its contents (`safetensors::serialize` writes `__metadata__` in
+/// `HashMap` order). Only the order changes, so the header keeps its padded
+/// length and the data section and its offsets stay as they are.
+fn canonical_header(bytes: &mut [u8]) -> std::result::Result<(), String> {
+    let n = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
+        .ok_or("no header length")?;
+    let header = usize::try_from(n)
+        .ok()
+        .and_then(|n| bytes.get_mut(8..n.checked_add(8)?))
+        .ok_or("header length past the end")?;
+    let mut value: serde_json::Value =
+        serde_json::from_slice(header).map_err(|e| format!("header: {e}"))?;
+    value.sort_all_objects();
+    let mut canonical = serde_json::to_vec(&value).map_err(|e| format!("header: {e}"))?;
+    if canonical.len() > header.len() {
+        return Err("the sorted header is longer than the original".into());
+    }
+    canonical.resize(header.len(), b' ');
+    header.copy_from_slice(&canonical);
+    Ok(())
 }
 
 /// Reads a whole file.

@@ -9,7 +9,9 @@ use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::io::{f32_from_le, f32_to_le, write_atomic_via_path, write_bytes_atomic};
+use crate::io::{
+    canonical_header, f32_from_le, f32_to_le, write_atomic_via_path, write_bytes_atomic,
+};
 use crate::layout::{ChannelGroup, ChannelLayout};
 use crate::normaliser::{Normaliser, NormaliserConfig};
 use crate::npy::NpyArray;
@@ -555,11 +557,17 @@ impl Dataset {
     /// [`Error::Invalid`] if safetensors refuses the data.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
         let meta = self.metadata_map();
-        self.with_tensors(|t| safetensors::serialize(t, Some(meta)))
-            .map_err(|e| Error::invalid("dataset", format!("safetensors: {e}")))
+        let mut bytes = self
+            .with_tensors(|t| safetensors::serialize(t, Some(meta)))
+            .map_err(|e| Error::invalid("dataset", format!("safetensors: {e}")))?;
+        canonical_header(&mut std::io::Cursor::new(&mut bytes[..]))
+            .map_err(|e| Error::invalid("dataset", format!("safetensors header: {e}")))?;
+        Ok(bytes)
     }
 
-    /// Writes the dataset as a safetensors file, atomically.
+    /// Writes the dataset as a safetensors file, atomically, with mode 0644
+    /// on unix. The bytes are those of [`Dataset::to_bytes`]: the same
+    /// dataset always gives the same file.
     ///
     /// # Errors
     /// [`Error::Io`] when the file cannot be written.
@@ -571,16 +579,23 @@ impl Dataset {
                 .map_err(|e| match e {
                     safetensors::SafeTensorError::IoError(io) => Error::io(path, io),
                     other => Error::invalid("dataset", format!("safetensors: {other}")),
-                })
+                })?;
+            std::fs::OpenOptions::new()
+                .read(true)
+                .write(true)
+                .open(tmp)
+                .and_then(|mut f| canonical_header(&mut f))
+                .map_err(|e| Error::io(path, e))
         })
     }
 
     /// Reads a dataset written by [`Dataset::save`].
     ///
     /// # Errors
-    /// [`Error::Io`] when it cannot be read; [`Error::Corrupt`] when it is
-    /// truncated, not a dataset, or inconsistent with its metadata;
-    /// [`Error::NonFinite`] when it holds NaN.
+    /// [`Error::Io`] when it cannot be read; [`Error::Corrupt`], naming the
+    /// file, when it is truncated, not a dataset, inconsistent with its
+    /// metadata, or holds a NaN or an infinity (with the tensor, sequence,
+    /// step and channel).
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
@@ -643,6 +658,20 @@ impl Dataset {
             ));
         }
         let values = f32_from_le(v.data());
+        if let Some(k) = values.iter().position(|x| !x.is_finite()) {
+            let (row, c) = (k / d.max(1), k % d.max(1));
+            return Err(corrupt(
+                path,
+                format!(
+                    "tensor 'values' holds a non-finite value {} at sequence {}, step {}, \
+                     channel {c} ({})",
+                    values[k],
+                    row / t.max(1),
+                    row % t.max(1),
+                    meta.layout.label(c).unwrap_or_default()
+                ),
+            ));
+        }
         let images = match st.tensor("images") {
             Ok(img) => {
                 let s = img.shape();
@@ -663,10 +692,7 @@ impl Dataset {
             Err(safetensors::SafeTensorError::TensorNotFound(_)) => None,
             Err(e) => return Err(corrupt(path, format!("tensor 'images': {e}"))),
         };
-        Dataset::new(meta, values, images).map_err(|e| match e {
-            e @ Error::NonFinite { .. } => e,
-            other => corrupt(path, other.to_string()),
-        })
+        Dataset::new(meta, values, images).map_err(|e| corrupt(path, e.to_string()))
     }
 
     /// Exports EIPL-style arrays into directory `dir` (created if needed):

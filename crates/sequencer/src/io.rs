@@ -2,7 +2,7 @@
 //! flushed and synced, then renamed over the destination.
 
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::{BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::Path;
 
 use tempfile::NamedTempFile;
@@ -76,12 +76,42 @@ where
     let tmp = temp_beside(path)?;
     write(tmp.path())?;
     // The writer may have replaced the file at the temporary path (e.g. by
-    // its own rename), so sync what the path names now.
+    // its own rename), so publish and sync what the path names now.
     File::open(tmp.path())
-        .and_then(|f| f.sync_all())
+        .and_then(|f| {
+            publishable(&f)?;
+            f.sync_all()
+        })
         .map_err(|e| Error::io(path, e))?;
     tmp.persist(path).map_err(|e| Error::io(path, e.error))?;
     Ok(())
+}
+
+/// Rewrites the JSON header of the safetensors data in `file` (a buffer in
+/// a `Cursor` or an open file) in place with its keys sorted at every level,
+/// so that the bytes are a function of the contents (`safetensors` writes
+/// `__metadata__` in `HashMap` order). Only the order changes, so the header
+/// keeps its padded length and the data and its offsets stay as they are.
+pub(crate) fn canonical_header<F: Read + Write + Seek>(file: &mut F) -> std::io::Result<()> {
+    let bad = |reason: &str| std::io::Error::new(std::io::ErrorKind::InvalidData, reason);
+    let mut n8 = [0u8; 8];
+    file.seek(SeekFrom::Start(0))?;
+    file.read_exact(&mut n8)?;
+    let n = usize::try_from(u64::from_le_bytes(n8))
+        .ok()
+        .filter(|&n| n <= 100_000_000)
+        .ok_or_else(|| bad("implausible header length"))?;
+    let mut header = vec![0; n];
+    file.read_exact(&mut header)?;
+    let mut value: serde_json::Value = serde_json::from_slice(&header)?;
+    value.sort_all_objects();
+    let mut canonical = serde_json::to_vec(&value)?;
+    if canonical.len() > n {
+        return Err(bad("the sorted header is longer than the original"));
+    }
+    canonical.resize(n, b' ');
+    file.seek(SeekFrom::Start(8))?;
+    file.write_all(&canonical)
 }
 
 /// Little-endian bytes of `f32` values.

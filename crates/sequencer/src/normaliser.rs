@@ -8,7 +8,7 @@ use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::io::{f32_from_le, f32_to_le, write_bytes_atomic};
+use crate::io::{canonical_header, f32_from_le, f32_to_le, write_bytes_atomic};
 use crate::layout::ChannelLayout;
 
 /// Format tag stored in a normaliser file's metadata.
@@ -449,7 +449,8 @@ impl Normaliser {
         serde_json::from_str(text).map_err(|e| Error::json("normaliser", e))
     }
 
-    /// The normaliser as a safetensors buffer.
+    /// The normaliser as a safetensors buffer, its header in canonical
+    /// order: the same normaliser always gives the same bytes.
     pub fn to_bytes(&self) -> Vec<u8> {
         let (min, max) = (f32_to_le(&self.min), f32_to_le(&self.max));
         let d = self.width();
@@ -474,7 +475,11 @@ impl Normaliser {
             "target".to_string(),
             serde_json::to_string(&self.target).expect("an array always serialises"),
         );
-        safetensors::serialize(tensors, Some(meta)).expect("small F32 tensors always serialise")
+        let mut bytes = safetensors::serialize(tensors, Some(meta))
+            .expect("small F32 tensors always serialise");
+        canonical_header(&mut std::io::Cursor::new(&mut bytes[..]))
+            .expect("a header just written always parses");
+        bytes
     }
 
     /// A normaliser from a safetensors buffer written by
@@ -524,13 +529,22 @@ impl Normaliser {
                     layout.width()
                 )));
             }
-            Ok(f32_from_le(t.data()))
+            let v = f32_from_le(t.data());
+            match v.iter().position(|x| !x.is_finite()) {
+                Some(c) => Err(corrupt(format!(
+                    "tensor '{name}' holds a non-finite value {} at channel {c} ({})",
+                    v[c],
+                    layout.label(c).unwrap_or_default()
+                ))),
+                None => Ok(v),
+            }
         };
         let (min, max) = (read("min")?, read("max")?);
         Normaliser::from_bounds(layout, min, max, target).map_err(|e| corrupt(e.to_string()))
     }
 
-    /// Writes the normaliser as a safetensors file, atomically.
+    /// Writes the normaliser as a safetensors file (the bytes of
+    /// [`Normaliser::to_bytes`]), atomically, with mode 0644 on unix.
     ///
     /// # Errors
     /// [`Error::Io`] when the file cannot be written.
@@ -542,8 +556,9 @@ impl Normaliser {
     /// Reads a normaliser file written by [`Normaliser::save`].
     ///
     /// # Errors
-    /// [`Error::Io`] when it cannot be read; [`Error::Corrupt`] when it is
-    /// not a valid normaliser file.
+    /// [`Error::Io`] when it cannot be read; [`Error::Corrupt`], naming the
+    /// file, when it is not a valid normaliser file (a NaN or infinite
+    /// bound included: the error names the tensor and channel).
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
