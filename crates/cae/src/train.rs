@@ -51,7 +51,10 @@ pub struct TrainConfig {
     pub eval_batch: usize,
     /// Show a progress bar (on stderr).
     pub progress: bool,
-    /// Where to write the loss log (CSV, rewritten atomically every epoch).
+    /// Where to write the loss log (CSV, rewritten atomically from the
+    /// trainer's history when [`Trainer::fit`] starts and after every
+    /// epoch, so a fresh run starts a fresh log and a resumed one holds
+    /// exactly the checkpoint's epochs and its own).
     pub log_csv: Option<PathBuf>,
     /// Where to write a checkpoint after every epoch (atomically).
     pub checkpoint: Option<PathBuf>,
@@ -395,6 +398,12 @@ impl Trainer {
         } else {
             ProgressBar::hidden()
         };
+        // Replace what a previous run left (a retrain's old rows, or rows a
+        // killed run wrote after its last checkpoint) before the first
+        // epoch, which can take a while.
+        if let Some(path) = &cfg.log_csv {
+            self.write_csv(path)?;
+        }
         let mut run = 0;
         for epoch in first..first + remaining {
             let t0 = Instant::now();
@@ -570,5 +579,82 @@ mod erased {
         fn json(&self) -> serde_json::Result<String> {
             serde_json::to_string(self)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::CaeConfig;
+    use crate::synthetic::Scene;
+
+    fn epochs_in(path: &Path) -> Vec<usize> {
+        let text = std::fs::read_to_string(path).unwrap();
+        assert!(text.ends_with('\n'), "{text}");
+        let mut lines = text.lines();
+        assert_eq!(
+            lines.next(),
+            Some("epoch,step,train_loss,val_loss,best_loss,improved,seconds")
+        );
+        lines
+            .map(|l| {
+                assert_eq!(l.split(',').count(), 7, "{text}");
+                l.split(',').next().unwrap().parse().unwrap()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_csv_log_holds_each_epoch_of_this_run_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let (px, _) = Scene::new(16, 16).stage_frames(2, 1);
+        let frames = Frames::new(&px, 16, 16, 3).unwrap();
+        let split = Split::all(frames.len());
+        let new_cae = || {
+            let c = CaeConfig {
+                height: 16,
+                width: 16,
+                conv_channels: vec![4, 4],
+                hidden: 8,
+                features: 3,
+                ..CaeConfig::default()
+            };
+            Cae::new(c, 0).unwrap()
+        };
+        let log = dir.path().join("cae_loss.csv");
+        let ck = dir.path().join("cae.ck");
+        let cfg = |epochs| TrainConfig {
+            epochs,
+            batch_size: 4,
+            patience: None,
+            progress: false,
+            log_csv: Some(log.clone()),
+            checkpoint: Some(ck.clone()),
+            steps_per_epoch: Some(1),
+            ..TrainConfig::default()
+        };
+        // A fresh run over an old log (a retrain) starts it afresh.
+        for _ in 0..2 {
+            let cae = new_cae();
+            Trainer::new(&cae, cfg(3))
+                .unwrap()
+                .fit(&cae, &frames, &split)
+                .unwrap();
+            assert_eq!(epochs_in(&log), [1, 2, 3]);
+        }
+        // A kill after the checkpoint of epoch 3 left rows past it and half a
+        // line: a resume continues from the checkpoint.
+        let mut text = std::fs::read_to_string(&log).unwrap();
+        text.push_str("4,4,0.1,,0.1,1,0.1\n5,5,0.0");
+        std::fs::write(&log, &text).unwrap();
+        let mut cae = new_cae();
+        let mut t = Trainer::resume(&mut cae, &ck, cfg(3)).unwrap();
+        t.fit(&cae, &frames, &split).unwrap();
+        assert_eq!(epochs_in(&log), [1, 2, 3], "nothing left to run");
+        std::fs::write(&log, &text).unwrap();
+        let mut cae = new_cae();
+        let mut t = Trainer::resume(&mut cae, &ck, cfg(5)).unwrap();
+        t.fit(&cae, &frames, &split).unwrap();
+        assert_eq!(epochs_in(&log), [1, 2, 3, 4, 5]);
     }
 }

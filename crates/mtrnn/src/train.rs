@@ -117,7 +117,15 @@ pub struct TrainConfig {
     pub threads: usize,
     /// Show a progress bar.
     pub progress: bool,
-    /// Append one CSV line per epoch to this file.
+    /// The CSV loss log, `epoch,train_loss,val_loss,grad_norm,elapsed_s`:
+    /// one line per epoch, written and flushed as the epoch ends (`epoch`
+    /// counts from 0, so the row after a checkpoint at `K` completed epochs
+    /// is epoch `K`). [`Trainer::fit`] on a fresh trainer (epoch 0) starts
+    /// the file afresh; on one at epoch `K` (resumed, or fitted before) it
+    /// keeps the header and the complete rows of epochs before `K`, drops
+    /// every other line (rows a killed run wrote after its last checkpoint,
+    /// a half-written last line), and appends. `elapsed_s` continues from
+    /// the last kept row.
     pub log_csv: Option<PathBuf>,
     /// Save a checkpoint here every `checkpoint_every` epochs and at the end.
     pub checkpoint: Option<PathBuf>,
@@ -783,7 +791,7 @@ impl<T: Float> Trainer<T> {
         };
         let mut history = Vec::new();
         let mut log = match &self.cfg.log_csv {
-            Some(p) => Some(CsvLog::open(p)?),
+            Some(p) => Some(CsvLog::open(p, self.state.epoch)?),
             None => None,
         };
         while self.state.epoch < self.cfg.epochs && !self.state.stopped {
@@ -952,50 +960,116 @@ impl<T: Float> Trainer<T> {
             workspaces: Vec::new(),
             grads: Vec::new(),
         };
-        t.check_config()?;
+        t.check_config()
+            .map_err(|e| file.err(format!("the training settings are invalid: {e}")))?;
         Ok(t)
     }
 }
 
+/// The header line of the MTRNN loss log.
+const CSV_HEADER: &str = "epoch,train_loss,val_loss,grad_norm,elapsed_s";
+
+/// The epoch and elapsed seconds of a complete, well-formed log row.
+fn parse_row(line: &str) -> Option<(usize, f64)> {
+    let f: Vec<&str> = line.split(',').collect();
+    let [epoch, train, val, grad, elapsed] = f.as_slice() else {
+        return None;
+    };
+    let num = |x: &str| x.parse::<f64>().ok();
+    num(train)?;
+    num(grad)?;
+    if !val.is_empty() {
+        num(val)?;
+    }
+    Some((epoch.parse().ok()?, num(elapsed)?))
+}
+
+/// The rows of an existing log to keep when training continues at `epoch`
+/// (epochs `0..epoch` are done): complete rows of earlier epochs, where a
+/// row that goes back in epoch (a rerun appended by an older version)
+/// replaces the rows it repeats. Returns the rows and the last one's time.
+fn kept_rows(text: &str, epoch: usize) -> (Vec<&str>, f64) {
+    // Only lines ended by a newline are complete: a kill can leave half a
+    // line at the end.
+    let complete = match text.rfind('\n') {
+        Some(end) => &text[..end],
+        None => "",
+    };
+    let mut kept: Vec<(usize, f64, &str)> = Vec::new();
+    for line in complete.split('\n') {
+        let line = line.strip_suffix('\r').unwrap_or(line);
+        let Some((e, elapsed)) = parse_row(line) else {
+            continue;
+        };
+        if e >= epoch {
+            continue;
+        }
+        while kept.last().is_some_and(|k| k.0 >= e) {
+            kept.pop();
+        }
+        kept.push((e, elapsed, line));
+    }
+    let offset = kept.last().map_or(0.0, |k| k.1);
+    (kept.into_iter().map(|k| k.2).collect(), offset)
+}
+
+/// The MTRNN loss log (see [`TrainConfig::log_csv`]).
 struct CsvLog {
     file: std::fs::File,
     path: PathBuf,
+    /// Seconds of training before this run (from the last kept row).
+    elapsed_before: f64,
 }
 
 impl CsvLog {
-    fn open(path: &Path) -> Result<Self> {
+    /// Opens the log for a run that starts at `epoch` (epochs `0..epoch`
+    /// done): rewrites it atomically as the header and the kept rows of
+    /// earlier epochs, then opens it for appending.
+    fn open(path: &Path, epoch: usize) -> Result<Self> {
         let io = |source| MtrnnError::Io {
             path: path.to_path_buf(),
             source,
         };
-        let exists = path.metadata().map(|m| m.len() > 0).unwrap_or(false);
-        let mut file = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(path)
-            .map_err(io)?;
-        if !exists {
-            writeln!(file, "epoch,train_loss,val_loss,grad_norm,elapsed_s").map_err(io)?;
+        let old = if epoch == 0 {
+            String::new()
+        } else {
+            match std::fs::read(path) {
+                Ok(bytes) => String::from_utf8_lossy(&bytes).into_owned(),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+                Err(e) => return Err(io(e)),
+            }
+        };
+        let (rows, elapsed_before) = kept_rows(&old, epoch);
+        let mut text = String::with_capacity(old.len() + CSV_HEADER.len() + 1);
+        for line in std::iter::once(CSV_HEADER).chain(rows) {
+            text.push_str(line);
+            text.push('\n');
         }
+        crate::io::atomic_write(path, text.as_bytes())?;
+        let file = OpenOptions::new().append(true).open(path).map_err(io)?;
         Ok(Self {
             file,
             path: path.to_path_buf(),
+            elapsed_before,
         })
     }
 
+    /// Appends the row of one epoch, as one write, and flushes it.
     fn write(&mut self, s: &EpochStats, elapsed: f64) -> Result<()> {
-        writeln!(
-            self.file,
-            "{},{:e},{},{:e},{:.3}",
+        let line = format!(
+            "{},{:e},{},{:e},{:.3}\n",
             s.epoch,
             s.train_loss,
             s.val_loss.map_or(String::new(), |v| format!("{v:e}")),
             s.grad_norm,
-            elapsed
-        )
-        .map_err(|source| MtrnnError::Io {
-            path: self.path.clone(),
-            source,
-        })
+            self.elapsed_before + elapsed
+        );
+        self.file
+            .write_all(line.as_bytes())
+            .and_then(|()| self.file.flush())
+            .map_err(|source| MtrnnError::Io {
+                path: self.path.clone(),
+                source,
+            })
     }
 }
