@@ -25,7 +25,9 @@
 //! demonstrator) as JSON in the form `config.json` is written;
 //! `--train-position` / `--test-position` (`label:x,y` or `x,y`, metres in
 //! WAIST, repeatable) replace the standard positions; `--eipl` also exports
-//! EIPL-style `.npy` files.
+//! EIPL-style `.npy` files. `--gif-pattern` / `--gif-position` pick the
+//! GIF's demonstration (a pattern and one of the positions of its role).
+//! Every option is checked before anything is recorded or written.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -112,7 +114,35 @@ fn main() -> Result<()> {
         args.test_positions.clone()
     };
 
+    // Everything that can be checked is checked before the (seconds-long)
+    // recording starts, so that a bad option writes nothing.
     let tasks = TaskSet::table_one();
+    let gif_role = tasks
+        .pattern(&args.gif_pattern)
+        .with_context(|| format!("--gif-pattern {}", args.gif_pattern))?
+        .role;
+    let gif_positions = match gif_role {
+        Role::Train => &train_positions,
+        Role::Test => &test_positions,
+    };
+    if !gif_positions.iter().any(|p| p.label == args.gif_position) {
+        bail!(
+            "--gif-position {}: {} is a {} pattern, recorded at the {} positions {}",
+            args.gif_position,
+            args.gif_pattern,
+            role_name(gif_role),
+            role_name(gif_role),
+            gif_positions
+                .iter()
+                .map(|p| p.label.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    if args.out.exists() && !args.out.is_dir() {
+        bail!("--out {} exists and is not a directory", args.out.display());
+    }
+
     let mut world = World::new(config.clone(), &train_positions[0])
         .with_context(|| format!("training position '{}'", train_positions[0].label))?;
     let (sets, judged) = record_sets(
@@ -143,10 +173,7 @@ fn main() -> Result<()> {
     let mut files = Vec::new();
     for set in &sets {
         let dataset = build_dataset(set, &tasks, &config, "foldsim (examples/make_dataset.rs)")?;
-        let name = match set.role {
-            Role::Train => "train",
-            Role::Test => "test",
-        };
+        let name = role_name(set.role);
         let path = args.out.join(format!("{name}.safetensors"));
         dataset.save(&path)?;
         println!(
@@ -225,6 +252,14 @@ fn main() -> Result<()> {
         bail!("some demonstrations do not match the nominal fold (see the warnings)");
     }
     Ok(())
+}
+
+/// `train` or `test`: the file name stem of a role's dataset.
+fn role_name(role: Role) -> &'static str {
+    match role {
+        Role::Train => "train",
+        Role::Test => "test",
+    }
 }
 
 /// Camera frames at the start and end of every subtask: one row per

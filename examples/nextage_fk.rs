@@ -14,10 +14,12 @@
 //! With no angles and no `--pose`, a JSON document is read from stdin: either
 //! an array of 12, 13 or 15 numbers (as on the command line) or an object with
 //! `rarm` and `larm` (6 numbers each) or `arms` (12), and optional `chest`
-//! and `head` (2 numbers). `--urdf PATH` loads another model file (default:
-//! the project fixture). The output is JSON: tool frame and wrist
-//! (`*ARM_JOINT5_Link`) of both arms and the head camera, each as a position
-//! in metres and a 3 x 3 rotation matrix (rows), in WAIST.
+//! and `head` (2 numbers). The model is the one compiled into the `nextage`
+//! crate (`nextage::BUNDLED_URDF`), so the binary runs from anywhere;
+//! `--urdf PATH` loads another model file instead. The output is JSON: tool
+//! frame and wrist (`*ARM_JOINT5_Link`) of both arms and the head camera,
+//! each as a position in metres and a 3 x 3 rotation matrix (rows), in
+//! WAIST.
 
 use std::io::Read;
 use std::path::PathBuf;
@@ -35,7 +37,8 @@ use serde_json::{json, Value};
     allow_negative_numbers = true
 )]
 struct Args {
-    /// URDF model file (default: fixtures/nextage/nextage_open.urdf).
+    /// Another URDF model file (default: the bundled Nextage Open model,
+    /// compiled in from fixtures/nextage/nextage_open.urdf).
     #[arg(long)]
     urdf: Option<PathBuf>,
     /// Use a named pose instead of angles: initial, off or zero.
@@ -129,8 +132,16 @@ fn frame(t: &Isometry3<f64>) -> Value {
 }
 
 fn run(args: Args) -> Result<Value> {
-    let path = args.urdf.unwrap_or_else(Nextage::bundled_urdf_path);
-    let robot = Nextage::from_urdf_file(&path)?;
+    let (robot, urdf) = match &args.urdf {
+        Some(path) => (
+            Nextage::from_urdf_file(path).with_context(|| format!("--urdf {}", path.display()))?,
+            path.display().to_string(),
+        ),
+        None => (
+            Nextage::bundled()?,
+            "bundled (fixtures/nextage/nextage_open.urdf)".to_string(),
+        ),
+    };
     let joints = if let Some(name) = &args.pose {
         name.parse::<NamedPose>()?.joints()
     } else if !args.angles.is_empty() {
@@ -152,7 +163,7 @@ fn run(args: Args) -> Result<Value> {
     let f = robot.forward(&joints)?;
     let (chest, head, rarm, larm) = joints.to_degrees();
     Ok(json!({
-        "urdf": path.display().to_string(),
+        "urdf": urdf,
         "frame": "WAIST (x forward, y left, z up; m)",
         "joints_deg": { "rarm": rarm, "larm": larm, "chest": chest, "head": head },
         "within_limits": within_limits,

@@ -92,7 +92,8 @@ struct Args {
     /// Seed for weights, shuffling and augmentation.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Continue from `checkpoint.safetensors` in the output directory.
+    /// Continue from `checkpoint.safetensors` in the output directory
+    /// (without one, say so and start from scratch).
     #[arg(long)]
     resume: bool,
     /// Hide the progress bar.
@@ -319,10 +320,17 @@ fn main() -> Result<()> {
     };
     let mut cae = Cae::new(config, args.seed)?;
     let mut trainer = if args.resume && checkpoint.exists() {
-        let t = Trainer::resume(&mut cae, &checkpoint, train_config.clone())?;
+        let t = Trainer::resume(&mut cae, &checkpoint, train_config.clone())
+            .with_context(|| format!("--resume: loading {}", checkpoint.display()))?;
         println!("resuming after epoch {}", t.epoch());
         t
     } else {
+        if args.resume {
+            eprintln!(
+                "train_cae: --resume: no checkpoint at {}; starting from scratch",
+                checkpoint.display()
+            );
+        }
         Trainer::new(&cae, train_config.clone())?
     };
     let t0 = Instant::now();
