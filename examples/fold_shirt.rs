@@ -29,9 +29,9 @@ extern "C" {
 /// `mi_option_purge_delay` in mimalloc v3's `mi_option_t`.
 const MI_OPTION_PURGE_DELAY: i32 = 15;
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
     // SAFETY: a plain option setter of the global allocator. Keeping freed
     // memory makes the CAE's training steps avoid fresh page faults.
     unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
-    motion_switching::experiment::cli::main_with_args(std::env::args_os()).map(|_| ())
+    motion_switching::experiment::cli::run_cli(std::env::args_os()).into()
 }

@@ -3,7 +3,10 @@
 use std::ffi::OsString;
 use std::path::PathBuf;
 
+use std::io::BufRead;
+
 use anyhow::{bail, Context, Result};
+use clap::error::ErrorKind;
 use clap::Parser;
 use foldsim::ShirtPosition;
 
@@ -13,6 +16,7 @@ use super::{Experiment, ExperimentConfig, Report, RunOptions};
 #[derive(Parser, Debug)]
 #[command(
     name = "fold_shirt",
+    version,
     about = "The folding experiment end to end: demonstrations, CAE, MTRNN, closed-loop trials, report"
 )]
 pub struct Args {
@@ -26,8 +30,8 @@ pub struct Args {
     #[arg(long)]
     pub retrain: bool,
     /// Settings as JSON (the form of `config.json` in a run directory);
-    /// the flags below override it.
-    #[arg(long)]
+    /// the flags below override it. Not with `--quick`.
+    #[arg(long, conflicts_with = "quick")]
     pub config: Option<PathBuf>,
     /// A training shirt position, `label:x,y` or `x,y` (m); repeatable.
     #[arg(long = "train-position", value_parser = parse_position)]
@@ -92,12 +96,13 @@ pub struct Args {
     #[arg(long)]
     pub interactive: bool,
     /// Shirt position of the interactive run (default: the first test
-    /// position).
-    #[arg(long, value_parser = parse_position)]
+    /// position). Only with `--interactive`.
+    #[arg(long, value_parser = parse_position, requires = "interactive")]
     pub position: Option<ShirtPosition>,
-    /// Most cycles of the interactive run.
-    #[arg(long, default_value_t = 8)]
-    pub cycles: usize,
+    /// Most cycles of the interactive run (default 8). Only with
+    /// `--interactive`.
+    #[arg(long, requires = "interactive")]
+    pub cycles: Option<usize>,
 }
 
 /// Parses `label:x,y` or `x,y` (metres).
@@ -135,7 +140,12 @@ impl Args {
             Some(p) => serde_json::from_str(
                 &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
             )
-            .with_context(|| format!("parsing the settings in {}", p.display()))?,
+            .with_context(|| {
+                format!(
+                    "parsing the settings in {} (the form of a run directory's config.json)",
+                    p.display()
+                )
+            })?,
             None if self.quick => ExperimentConfig::quick(),
             None => ExperimentConfig::default(),
         };
@@ -184,28 +194,46 @@ impl Args {
             c.cae.steps_per_epoch => self.cae_steps,
             c.cae.extra_positions => self.cae_positions,
         }
-        if c.data.train_positions.is_empty() || c.data.test_positions.is_empty() {
-            bail!("give at least one training and one test position");
+        c.validate()?;
+        if let Some(p) = &self.position {
+            c.check_positions(&[("--position", p)])?;
         }
-        if c.mtrnn.cf == 0 || c.mtrnn.cs == 0 {
-            bail!("--cf and --cs must be at least 1");
-        }
-        c.data.world.validate()?;
         Ok(c)
     }
 }
 
 /// Parses `args` (the first is the program name) and runs the experiment;
-/// the report, or `None` after an interactive run.
+/// the report, or `None` after `--help`, `--version` or an interactive run
+/// (which reads standard input).
 ///
 /// # Errors
-/// Bad options, and as [`Experiment::run`].
+/// Bad options (a [`clap::Error`] for those the parser rejects), and as
+/// [`Experiment::run`].
 pub fn main_with_args<I, T>(args: I) -> Result<Option<Report>>
 where
     I: IntoIterator<Item = T>,
     T: Into<OsString> + Clone,
 {
-    let args = Args::try_parse_from(args)?;
+    main_with_input(args, &mut std::io::stdin().lock())
+}
+
+/// [`main_with_args`] with the interactive mode reading `input`.
+///
+/// # Errors
+/// As [`main_with_args`].
+pub fn main_with_input<I, T>(args: I, input: &mut dyn BufRead) -> Result<Option<Report>>
+where
+    I: IntoIterator<Item = T>,
+    T: Into<OsString> + Clone,
+{
+    let args = match Args::try_parse_from(args) {
+        Ok(a) => a,
+        Err(e) if matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion) => {
+            print!("{e}");
+            return Ok(None);
+        }
+        Err(e) => return Err(e.into()),
+    };
     let config = args.config()?;
     let options = RunOptions {
         out: args.out.clone(),
@@ -215,7 +243,7 @@ where
     };
     let experiment = Experiment::new(config, options);
     if args.interactive {
-        interactive(&experiment, &args)?;
+        interactive(&experiment, &args, input)?;
         return Ok(None);
     }
     let report = experiment.run()?;
@@ -237,9 +265,36 @@ where
     Ok(Some(report))
 }
 
-/// The interactive run: prompts on standard error, reads standard input.
-fn interactive(experiment: &Experiment, args: &Args) -> Result<()> {
-    use std::io::BufRead;
+/// The program's exit status for `args`: 0 after a run, `--help` or
+/// `--version`; 2 for options the parser rejects (with its message); 1 for
+/// every other error, printed with its causes.
+pub fn run_cli<I, T>(args: I) -> u8
+where
+    I: IntoIterator<Item = T>,
+    T: Into<OsString> + Clone,
+{
+    match main_with_args(args) {
+        Ok(_) => 0,
+        Err(e) => match e.downcast_ref::<clap::Error>() {
+            Some(c) => {
+                let _ = c.print();
+                2
+            }
+            None => {
+                eprintln!("Error: {e:#}");
+                1
+            }
+        },
+    }
+}
+
+/// The interactive run: prompts on standard error, reads `input`.
+fn interactive(experiment: &Experiment, args: &Args, input: &mut dyn BufRead) -> Result<()> {
+    let cycles = args.cycles.unwrap_or(8);
+    if cycles == 0 {
+        println!("--cycles 0: nothing to run");
+        return Ok(());
+    }
     let prepared = experiment.prepare()?;
     let runner = experiment.runner(&prepared)?;
     let position = match &args.position {
@@ -247,13 +302,11 @@ fn interactive(experiment: &Experiment, args: &Args) -> Result<()> {
         None => experiment.config().data.test_positions[0].clone(),
     };
     let vocabulary = sequencer::Vocabulary::right_left_up();
-    let stdin = std::io::stdin();
-    let mut lines = stdin.lock().lines();
     eprintln!(
         "Interactive run at {} ({:.3}, {:.3}): at each instruction phase type R (Right), L (Left) or U (Up); q stops.",
         position.label, position.x, position.y
     );
-    let run = runner.run_interactive(&position, args.cycles, |cycle, stage| loop {
+    let run = runner.run_interactive(&position, cycles, |cycle, stage| loop {
         let seen = stage.map_or("unknown".to_string(), |s| {
             super::trial::STAGE_NAMES
                 .get(s)
@@ -265,18 +318,27 @@ fn interactive(experiment: &Experiment, args: &Args) -> Result<()> {
             "cycle {}: the camera sees the shirt {seen}. Instruction? ",
             cycle + 1
         );
-        let Some(line) = lines.next() else {
+        let mut bytes = Vec::new();
+        if input.read_until(b'\n', &mut bytes)? == 0 {
+            eprintln!();
             return Ok(None);
+        }
+        let Ok(line) = std::str::from_utf8(&bytes) else {
+            eprintln!("that is not text (invalid UTF-8): type R, L, U or q");
+            continue;
         };
-        let line = line?;
         if line.trim().eq_ignore_ascii_case("q") {
             return Ok(None);
         }
-        match vocabulary.parse(&line) {
+        match vocabulary.parse(line.trim()) {
             Ok(i) => return Ok(Some(i)),
             Err(e) => eprintln!("{e}"),
         }
     })?;
+    if run.cycles.is_empty() {
+        println!("stopped before the first cycle: nothing run, nothing written");
+        return Ok(());
+    }
     let out = &args.out;
     let (h, w) = {
         let c = &experiment.config().data.world.camera;

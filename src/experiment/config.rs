@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 /// `config.json`; each stage's part decides whether a cached result of that
 /// stage can be reused.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ExperimentConfig {
     /// The data stage.
     pub data: DataConfig,
@@ -21,6 +22,7 @@ pub struct ExperimentConfig {
 
 /// Simulated cell and demonstrations.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct DataConfig {
     /// The cell: shirt, table, camera, demonstrator.
     pub world: WorldConfig,
@@ -34,6 +36,7 @@ pub struct DataConfig {
 
 /// CAE training.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct CaeStage {
     /// Largest number of epochs.
     pub epochs: usize,
@@ -72,6 +75,7 @@ fn is_zero(n: &usize) -> bool {
 
 /// MTRNN training.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct MtrnnStage {
     /// Fast-context neurons (the paper: 80).
     pub cf: usize,
@@ -98,6 +102,7 @@ pub struct MtrnnStage {
 
 /// Closed-loop trials.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TrialConfig {
     /// Trials of the test pattern (spread evenly over the test positions).
     pub test_trials: usize,
@@ -193,4 +198,108 @@ impl ExperimentConfig {
         c.trials.recovery_trials = 1;
         c
     }
+}
+
+/// Most trials of any kind, and most CAE-only positions: far above any
+/// sensible run, low enough that a typo cannot start a run without end.
+pub const MAX_TRIALS: usize = 10_000;
+
+impl ExperimentConfig {
+    /// Checks every setting, naming the first that is out of range, so that
+    /// a bad value stops the run before any stage does work. Shirt positions
+    /// are checked against the demonstrator's reach.
+    ///
+    /// # Errors
+    /// A message naming the setting, its value and the range it must be in.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        use anyhow::bail;
+        let d = &self.data;
+        d.world.validate()?;
+        if d.train_positions.is_empty() || d.test_positions.is_empty() {
+            bail!("give at least one training and one test position");
+        }
+        let mut positions = Vec::new();
+        for (what, list) in [
+            ("data.train_positions", &d.train_positions),
+            ("data.test_positions", &d.test_positions),
+        ] {
+            positions.extend(list.iter().map(|p| (what, p)));
+        }
+        self.check_positions(&positions)?;
+        let c = &self.cae;
+        check_count("cae.epochs", c.epochs, 0, 100_000)?;
+        check_count("cae.steps_per_epoch", c.steps_per_epoch, 1, 1_000_000)?;
+        check_count("cae.batch_size", c.batch_size, 1, 4096)?;
+        check_real("cae.lr", c.lr, 0.0, 1.0, false)?;
+        check_count("cae.patience", c.patience, 1, 100_000)?;
+        check_count("cae.features", c.features, 1, 4096)?;
+        check_count("cae.extra_positions", c.extra_positions, 0, MAX_TRIALS)?;
+        let m = &self.mtrnn;
+        check_count("mtrnn.cf", m.cf, 1, 4096)?;
+        check_count("mtrnn.cs", m.cs, 1, 4096)?;
+        for (k, &tau) in m.tau.iter().enumerate() {
+            if !(tau.is_finite() && (1.0..=1e6).contains(&tau)) {
+                bail!("mtrnn.tau[{k}] = {tau}: a time constant must be between 1 and 1e6");
+            }
+        }
+        check_count("mtrnn.epochs", m.epochs, 0, 10_000_000)?;
+        check_real("mtrnn.lr", m.lr, 0.0, 1.0, false)?;
+        check_real("mtrnn.clip_grad_norm", m.clip_grad_norm, 0.0, 1e9, false)?;
+        check_real("mtrnn.input_noise_std", m.input_noise_std, 0.0, 1.0, true)?;
+        check_real("mtrnn.train_mix_motor", m.train_mix_motor, 0.0, 1.0, true)?;
+        check_real("mtrnn.train_mix_image", m.train_mix_image, 0.0, 1.0, true)?;
+        let t = &self.trials;
+        check_count("trials.test_trials", t.test_trials, 1, MAX_TRIALS)?;
+        check_count(
+            "trials.train_trials_per_sequence",
+            t.train_trials_per_sequence,
+            0,
+            100,
+        )?;
+        check_count("trials.recovery_trials", t.recovery_trials, 0, MAX_TRIALS)?;
+        check_real("trials.position_jitter", t.position_jitter, 0.0, 0.05, true)?;
+        check_real("trials.mix_motor", t.mix_motor.into(), 0.0, 1.0, true)?;
+        check_real("trials.mix_image", t.mix_image.into(), 0.0, 1.0, true)?;
+        check_real("trials.max_joint_step", t.max_joint_step, 0.0, 1.0, false)?;
+        Ok(())
+    }
+}
+
+impl ExperimentConfig {
+    /// Checks that the demonstrator can fold the shirt at each position
+    /// (on the table, every nominal fold within reach); `what` names the
+    /// setting in the error.
+    ///
+    /// # Errors
+    /// A message naming the setting, the position and what is wrong.
+    pub fn check_positions(&self, positions: &[(&str, &ShirtPosition)]) -> anyhow::Result<()> {
+        use anyhow::Context;
+        let robot = std::sync::Arc::new(foldsim::nextage::Nextage::bundled()?);
+        let demo = foldsim::Demonstrator::new(robot, &self.data.world)?;
+        for (what, p) in positions {
+            p.validate()
+                .and_then(|()| demo.check_position(p))
+                .with_context(|| format!("{what}: shirt position '{}'", p.label))?;
+        }
+        Ok(())
+    }
+}
+
+/// `name = v` must lie in `lo..=hi`.
+fn check_count(name: &str, v: usize, lo: usize, hi: usize) -> anyhow::Result<()> {
+    if !(lo..=hi).contains(&v) {
+        anyhow::bail!("{name} = {v} is outside {lo}..={hi}");
+    }
+    Ok(())
+}
+
+/// `name = v` must be finite and lie in `lo..=hi`, or in `lo<..=hi` when
+/// `lo` is not allowed.
+fn check_real(name: &str, v: f64, lo: f64, hi: f64, lo_allowed: bool) -> anyhow::Result<()> {
+    let above = if lo_allowed { v >= lo } else { v > lo };
+    if !(v.is_finite() && above && v <= hi) {
+        let open = if lo_allowed { "[" } else { "(" };
+        anyhow::bail!("{name} = {v} is outside {open}{lo}, {hi}]");
+    }
+    Ok(())
 }

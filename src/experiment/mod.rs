@@ -19,6 +19,7 @@ pub mod config;
 pub mod data;
 pub mod models;
 pub mod report;
+pub mod rundir;
 pub mod trial;
 
 use std::path::{Path, PathBuf};
@@ -35,9 +36,8 @@ use serde::Serialize;
 
 pub use config::{CaeStage, DataConfig, ExperimentConfig, MtrnnStage, TrialConfig};
 pub use report::Report;
+use rundir::{Reuse, RunDir};
 use trial::{Models, SlipPlan, TrialRun, TrialRunner, TrialSpec};
-
-use crate::plot::atomic_write;
 
 /// How to run (not part of the results' settings).
 #[derive(Clone, Debug)]
@@ -70,14 +70,40 @@ pub struct Experiment {
     tasks: TaskSet,
 }
 
-/// A cached stage's key: the settings it was made from.
-fn stage_key<T: Serialize>(settings: &T) -> Result<String> {
-    Ok(serde_json::to_string_pretty(settings)?)
+/// The files of the report stage, besides `config.json`.
+pub const REPORT_FILES: [&str; 7] = [
+    "report.json",
+    "report.md",
+    "trials.json",
+    "fig4_joints.png",
+    "fig5_cf_pca.png",
+    "fig6_subtask_means.png",
+    "test_trial.gif",
+];
+
+/// An error from a cached file, naming it and the way out.
+fn cached_file(e: impl Into<anyhow::Error>, path: &Path) -> anyhow::Error {
+    e.into().context(format!(
+        "the cached {} cannot be used; rerun with --retrain to remake it",
+        path.display()
+    ))
 }
 
-fn cached(dir: &Path, name: &str, key: &str, files: &[&str]) -> bool {
-    std::fs::read_to_string(dir.join(format!("{name}.key.json"))).is_ok_and(|k| k == key)
-        && files.iter().all(|f| dir.join(f).is_file())
+/// Reads a cached JSON file.
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|e| cached_file(e, path))?;
+    serde_json::from_str(&text).map_err(|e| cached_file(e, path))
+}
+
+/// The fold-stage monitor and how well it reads the test frames.
+struct StageCheck {
+    monitor: StageMonitor,
+    accuracy: f64,
+    frames: usize,
+    start_accuracy: f64,
+    start_frames: usize,
+    confusion: Vec<Vec<usize>>,
+    separation: Vec<(String, f64)>,
 }
 
 fn bar(len: u64, what: &str, show: bool) -> ProgressBar {
@@ -237,132 +263,29 @@ impl Experiment {
     }
 
     /// Runs the stages up to the trained models (data, CAE, features,
-    /// normaliser, stage monitor, MTRNN), reusing cached ones.
+    /// normaliser, stage monitor, MTRNN), reusing cached ones whose key
+    /// still describes their files (see [`rundir`]).
     ///
     /// # Errors
-    /// When a stage fails or a file cannot be written.
+    /// When the settings are invalid, a stage fails, or a file cannot be
+    /// written.
     pub fn prepare(&self) -> Result<Prepared> {
-        let out = &self.options.out;
-        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-        let c = &self.config;
-        atomic_write(
-            &out.join("config.json"),
-            serde_json::to_string_pretty(c)?.as_bytes(),
-        )?;
+        self.config.validate()?;
+        let rd = RunDir::create(&self.options.out)?;
         let mut times = StageTimes::default();
-        let show = self.options.progress;
-
-        // 1. Data.
-        let key = stage_key(&c.data)?;
-        let (mut train, mut test) = if !self.options.retrain
-            && cached(
-                out,
-                "data",
-                &key,
-                &["train.safetensors", "test.safetensors"],
-            ) {
-            println!("data: reusing {}", out.join("train.safetensors").display());
-            (
-                Dataset::load(out.join("train.safetensors"))?,
-                Dataset::load(out.join("test.safetensors"))?,
-            )
-        } else {
-            let t = Instant::now();
-            let n = (c.data.train_positions.len() * 3 + c.data.test_positions.len()) as u64;
-            let b = bar(n, "demonstrations", show);
-            let ds = data::generate(&c.data, &self.tasks, |_, _| b.inc(1))?;
-            b.finish();
-            if ds.judged.successful != ds.judged.total {
-                anyhow::bail!(
-                    "{} of {} demonstrated subtasks do not match the nominal fold",
-                    ds.judged.total - ds.judged.successful,
-                    ds.judged.total
-                );
-            }
-            ds.train.save(out.join("train.safetensors"))?;
-            ds.test.save(out.join("test.safetensors"))?;
-            atomic_write(&out.join("data.key.json"), key.as_bytes())?;
-            times.data_s = t.elapsed().as_secs_f64();
-            println!(
-                "data: {} training and {} test sequences of {} steps in {:.1} s ({} of {} demonstrated subtasks judged successful)",
-                ds.train.len(),
-                ds.test.len(),
-                ds.train.steps(),
-                times.data_s,
-                ds.judged.successful,
-                ds.judged.total
-            );
-            (ds.train, ds.test)
-        };
-
-        // 2. CAE.
-        let key = stage_key(&(&c.data, &c.cae))?;
-        let cae_path = out.join("cae.safetensors");
-        let (cae, cae_outcome) = if !self.options.retrain
-            && cached(out, "cae", &key, &["cae.safetensors", "cae_outcome.json"])
-        {
-            println!("cae: reusing {}", cae_path.display());
-            let outcome: models::CaeOutcome =
-                serde_json::from_str(&std::fs::read_to_string(out.join("cae_outcome.json"))?)?;
-            (cae::Cae::load(&cae_path)?, outcome)
-        } else {
-            println!(
-                "cae: training (up to {} epochs x {} batches of {})",
-                c.cae.epochs, c.cae.steps_per_epoch, c.cae.batch_size
-            );
-            let t = Instant::now();
-            let extra = if c.cae.extra_positions > 0 {
-                let n = (c.cae.extra_positions * self.tasks.patterns_with_role(Role::Train).count())
-                    as u64;
-                let b = bar(n, "CAE-only demonstrations", show);
-                let (ds, judged) = data::cae_demonstrations(
-                    &c.data,
-                    c.cae.extra_positions,
-                    &self.tasks,
-                    |_, _| b.inc(1),
-                )?;
-                b.finish();
-                println!(
-                    "cae: {} extra demonstrations at {} positions around the training ones, for the CAE alone, in {:.1} s ({} of {} subtasks judged successful)",
-                    ds.len(),
-                    c.cae.extra_positions,
-                    t.elapsed().as_secs_f64(),
-                    judged.successful,
-                    judged.total
-                );
-                Some(ds)
-            } else {
-                None
-            };
-            let (cae, outcome) = models::train_cae(
-                &c.cae,
-                &train,
-                extra.as_ref(),
-                &test,
-                Some(out.join("cae_loss.csv")),
-                show,
-            )?;
-            drop(extra);
-            // The stage's wall time: the CAE-only demonstrations and training.
-            times.cae_s = t.elapsed().as_secs_f64();
-            cae.save(&cae_path)?;
-            atomic_write(
-                &out.join("cae_outcome.json"),
-                serde_json::to_string_pretty(&outcome)?.as_bytes(),
-            )?;
-            atomic_write(&out.join("cae.key.json"), key.as_bytes())?;
-            println!(
-                "cae: {} epochs in {:.1} s, best held-out loss {:.5}",
-                outcome.epochs_run, outcome.seconds, outcome.best_val_loss
-            );
-            (cae, outcome)
-        };
-
-        // 3. Features, the 27-channel datasets, the normaliser, the monitor.
+        let (mut train, mut test) = self.data_stage(&rd, &mut times)?;
+        let (cae, cae_outcome) = self.cae_stage(&rd, &train, &test, &mut times)?;
         let t = Instant::now();
         let dim = cae.config().features;
-        let f_train = models::features(&cae, &train)?;
-        let f_test = models::features(&cae, &test)?;
+        let cae_file = rd.path("cae.safetensors");
+        let f_train = models::features(&cae, &train).map_err(|e| cached_file(e, &cae_file))?;
+        let f_test = models::features(&cae, &test).map_err(|e| cached_file(e, &cae_file))?;
+        if let Some(i) = f_train.iter().chain(&f_test).position(|v| !v.is_finite()) {
+            anyhow::bail!(
+                "the CAE in {} gives a non-finite image feature (value {i}); rerun with --retrain, or with other CAE settings",
+                cae_file.display()
+            );
+        }
         times.features_s = t.elapsed().as_secs_f64();
         let recon_mse = {
             let img = test.images().context("test frames")?;
@@ -370,35 +293,269 @@ impl Experiment {
             let idx: Vec<usize> = (0..frames.len()).step_by(8).collect();
             cae.reconstruction_mse(&frames, Some(&idx), 64)?
         };
-        let at_train = stage_frames(&train)?;
-        let at_test = stage_frames(&test)?;
-        let (ff, fl) = pick_features(&f_train, dim, train.steps(), &at_train);
+        let check = self.stage_check(&train, &test, &f_train, &f_test, dim)?;
+        rd.write(
+            "monitor.json",
+            serde_json::to_string_pretty(&check.monitor)?.as_bytes(),
+        )?;
+        println!(
+            "cae: held-out reconstruction MSE {recon_mse:.5}; fold stage from features (nearest centroid) on held-out start-of-subtask frames {:.1}% ({} frames), with the final frames {:.1}% ({} frames)",
+            100.0 * check.start_accuracy,
+            check.start_frames,
+            100.0 * check.accuracy,
+            check.frames
+        );
+        models::add_features(&mut train, dim, &f_train)?;
+        models::add_features(&mut test, dim, &f_test)?;
+        let normaliser = models::fit_normaliser(&train)?;
+        normaliser.save(rd.path("normaliser.safetensors"))?;
+        rd.wrote("normaliser.safetensors");
+        let (mtrnn, mtrnn_outcome) = self.mtrnn_stage(&rd, &train, &normaliser, &mut times)?;
+        Ok(Prepared {
+            train,
+            test,
+            cae,
+            cae_outcome,
+            mtrnn,
+            mtrnn_outcome,
+            normaliser,
+            monitor: check.monitor,
+            recon_mse,
+            stage_accuracy: check.accuracy,
+            stage_frames: check.frames,
+            start_stage_accuracy: check.start_accuracy,
+            start_stage_frames: check.start_frames,
+            stage_confusion: check.confusion,
+            separation: check.separation,
+            times,
+        })
+    }
+
+    /// Whether a cached stage is reused; prints why not.
+    fn reusable<T: Serialize>(
+        &self,
+        rd: &RunDir,
+        stage: &str,
+        settings: &T,
+        inputs: &[&str],
+    ) -> Result<bool> {
+        if self.options.retrain {
+            return Ok(false);
+        }
+        Ok(match rd.check(stage, settings, inputs)? {
+            Reuse::Valid => true,
+            Reuse::Stale(why) => {
+                if rd.key(stage).is_some() || !why.starts_with("no ") {
+                    println!("{stage}: not reusing the cached stage: {why}");
+                }
+                false
+            }
+        })
+    }
+
+    /// Stage 1, the demonstrations: `train.safetensors` and
+    /// `test.safetensors`.
+    fn data_stage(&self, rd: &RunDir, times: &mut StageTimes) -> Result<(Dataset, Dataset)> {
+        let c = &self.config;
+        if self.reusable(rd, "data", &c.data, &[])? {
+            println!("data: reusing {}", rd.path("train.safetensors").display());
+            let load = |f: &str| Dataset::load(rd.path(f)).map_err(|e| cached_file(e, &rd.path(f)));
+            return Ok((load("train.safetensors")?, load("test.safetensors")?));
+        }
+        rd.begin("data")?;
+        let t = Instant::now();
+        let n = (c.data.train_positions.len() * 3 + c.data.test_positions.len()) as u64;
+        let b = bar(n, "demonstrations", self.options.progress);
+        let ds = data::generate(&c.data, &self.tasks, |_, _| b.inc(1))?;
+        b.finish();
+        if ds.judged.successful != ds.judged.total {
+            anyhow::bail!(
+                "{} of {} demonstrated subtasks do not match the nominal fold",
+                ds.judged.total - ds.judged.successful,
+                ds.judged.total
+            );
+        }
+        for (set, f) in [
+            (&ds.train, "train.safetensors"),
+            (&ds.test, "test.safetensors"),
+        ] {
+            set.save(rd.path(f))?;
+            rd.wrote(f);
+        }
+        rd.finish(
+            "data",
+            &c.data,
+            &[],
+            &["train.safetensors", "test.safetensors"],
+        )?;
+        times.data_s = t.elapsed().as_secs_f64();
+        println!(
+            "data: {} training and {} test sequences of {} steps in {:.1} s ({} of {} demonstrated subtasks judged successful)",
+            ds.train.len(),
+            ds.test.len(),
+            ds.train.steps(),
+            times.data_s,
+            ds.judged.successful,
+            ds.judged.total
+        );
+        Ok((ds.train, ds.test))
+    }
+
+    /// Stage 2, the CAE: `cae.safetensors`, `cae_outcome.json` and
+    /// `cae_loss.csv`.
+    fn cae_stage(
+        &self,
+        rd: &RunDir,
+        train: &Dataset,
+        test: &Dataset,
+        times: &mut StageTimes,
+    ) -> Result<(cae::Cae, models::CaeOutcome)> {
+        let c = &self.config;
+        let files = ["cae.safetensors", "cae_outcome.json", "cae_loss.csv"];
+        if self.reusable(rd, "cae", &c.cae, &["data"])? {
+            println!("cae: reusing {}", rd.path(files[0]).display());
+            let cae = cae::Cae::load(rd.path(files[0]))
+                .map_err(|e| cached_file(e, &rd.path(files[0])))?;
+            return Ok((cae, read_json(&rd.path(files[1]))?));
+        }
+        rd.begin("cae")?;
+        println!(
+            "cae: training (up to {} epochs x {} batches of {})",
+            c.cae.epochs, c.cae.steps_per_epoch, c.cae.batch_size
+        );
+        let t = Instant::now();
+        let extra = self.cae_extra_demonstrations(t)?;
+        // A fresh log: the trainer rewrites it from its history each epoch.
+        let log = rd.path(files[2]);
+        rd.write(files[2], b"")?;
+        let (cae, outcome) = models::train_cae(
+            &c.cae,
+            train,
+            extra.as_ref(),
+            test,
+            Some(log),
+            self.options.progress,
+        )?;
+        drop(extra);
+        // The stage's wall time: the CAE-only demonstrations and training.
+        times.cae_s = t.elapsed().as_secs_f64();
+        cae.save(rd.path(files[0]))?;
+        rd.wrote(files[0]);
+        rd.write(files[1], serde_json::to_string_pretty(&outcome)?.as_bytes())?;
+        rd.finish("cae", &c.cae, &["data"], &files)?;
+        println!(
+            "cae: {} epochs in {:.1} s, best held-out loss {}",
+            outcome.epochs_run,
+            outcome.seconds,
+            outcome
+                .best_val_loss
+                .map_or_else(|| "- (no epoch ran)".to_string(), |l| format!("{l:.5}"))
+        );
+        Ok((cae, outcome))
+    }
+
+    /// The training patterns at extra positions, for the CAE alone.
+    fn cae_extra_demonstrations(&self, t: Instant) -> Result<Option<Dataset>> {
+        let c = &self.config;
+        if c.cae.extra_positions == 0 {
+            return Ok(None);
+        }
+        let n = (c.cae.extra_positions * self.tasks.patterns_with_role(Role::Train).count()) as u64;
+        let b = bar(n, "CAE-only demonstrations", self.options.progress);
+        let (ds, judged) =
+            data::cae_demonstrations(&c.data, c.cae.extra_positions, &self.tasks, |_, _| b.inc(1))?;
+        b.finish();
+        println!(
+            "cae: {} extra demonstrations at {} positions around the training ones, for the CAE alone, in {:.1} s ({} of {} subtasks judged successful)",
+            ds.len(),
+            c.cae.extra_positions,
+            t.elapsed().as_secs_f64(),
+            judged.successful,
+            judged.total
+        );
+        Ok(Some(ds))
+    }
+
+    /// Stage 4, the MTRNN: `mtrnn.safetensors`, `mtrnn_outcome.json` and
+    /// `mtrnn_loss.csv`.
+    fn mtrnn_stage(
+        &self,
+        rd: &RunDir,
+        train: &Dataset,
+        normaliser: &Normaliser,
+        times: &mut StageTimes,
+    ) -> Result<(Mtrnn<f32>, models::MtrnnOutcome)> {
+        let c = &self.config;
+        let files = ["mtrnn.safetensors", "mtrnn_outcome.json", "mtrnn_loss.csv"];
+        if self.reusable(rd, "mtrnn", &c.mtrnn, &["cae"])? {
+            println!("mtrnn: reusing {}", rd.path(files[0]).display());
+            let m = Mtrnn::<f32>::load(rd.path(files[0]))
+                .map_err(|e| cached_file(e, &rd.path(files[0])))?;
+            return Ok((m, read_json(&rd.path(files[1]))?));
+        }
+        rd.begin("mtrnn")?;
+        let seqs = models::sequences(train, normaliser)?;
+        println!(
+            "mtrnn: training {}/{}/{} on {} sequences for {} epochs",
+            train.width(),
+            c.mtrnn.cf,
+            c.mtrnn.cs,
+            seqs.len(),
+            c.mtrnn.epochs
+        );
+        // A fresh log (an earlier run's rows never mix with this one's).
+        rd.write(files[2], b"")?;
+        let (m, outcome) = models::train_mtrnn(
+            &c.mtrnn,
+            train.layout(),
+            &seqs,
+            Some(rd.path(files[2])),
+            self.options.progress,
+        )?;
+        m.save(rd.path(files[0]))?;
+        rd.wrote(files[0]);
+        rd.write(files[1], serde_json::to_string_pretty(&outcome)?.as_bytes())?;
+        rd.finish("mtrnn", &c.mtrnn, &["cae"], &files)?;
+        times.mtrnn_s = outcome.seconds;
+        println!(
+            "mtrnn: {} epochs in {:.1} s, final loss {}",
+            outcome.epochs,
+            outcome.seconds,
+            outcome
+                .final_loss
+                .map_or_else(|| "- (no epoch ran)".to_string(), |l| format!("{l:.2e}"))
+        );
+        Ok((m, outcome))
+    }
+
+    /// Stage 3's check: the fold-stage monitor, fitted on the training
+    /// frames' features and checked on the test frames'.
+    fn stage_check(
+        &self,
+        train: &Dataset,
+        test: &Dataset,
+        f_train: &[f32],
+        f_test: &[f32],
+        dim: usize,
+    ) -> Result<StageCheck> {
+        let at_train = stage_frames(train)?;
+        let at_test = stage_frames(test)?;
+        let (ff, fl) = pick_features(f_train, dim, train.steps(), &at_train);
         let monitor = StageMonitor::fit(&ff, dim, &fl).map_err(|e| anyhow::anyhow!(e.0))?;
-        let (ef, el) = pick_features(&f_test, dim, test.steps(), &at_test);
+        let (ef, el) = pick_features(f_test, dim, test.steps(), &at_test);
         let stages = trial::STAGE_NAMES.len();
-        let mut stage_confusion = vec![vec![0usize; stages]; stages];
+        let mut confusion = vec![vec![0usize; stages]; stages];
         let (mut start_ok, mut start_n) = (0usize, 0usize);
         for ((row, &l), at) in ef.chunks_exact(dim).zip(&el).zip(&at_test) {
             let seen = monitor.classify(row).map_err(|e| anyhow::anyhow!(e.0))?.0;
-            stage_confusion[l.min(stages - 1)][seen.min(stages - 1)] += 1;
+            confusion[l.min(stages - 1)][seen.min(stages - 1)] += 1;
             if at.3 {
                 start_ok += (seen == l) as usize;
                 start_n += 1;
             }
         }
-        let stage_accuracy = (0..stages).map(|k| stage_confusion[k][k]).sum::<usize>() as f64
-            / el.len().max(1) as f64;
-        let start_stage_accuracy = start_ok as f64 / start_n.max(1) as f64;
-        atomic_write(
-            &out.join("monitor.json"),
-            serde_json::to_string_pretty(&monitor)?.as_bytes(),
-        )?;
-        println!(
-            "cae: held-out reconstruction MSE {recon_mse:.5}; fold stage from features (nearest centroid) on held-out start-of-subtask frames {:.1}% ({start_n} frames), with the final frames {:.1}% ({} frames)",
-            100.0 * start_stage_accuracy,
-            100.0 * stage_accuracy,
-            el.len()
-        );
+        let accuracy =
+            (0..stages).map(|k| confusion[k][k]).sum::<usize>() as f64 / el.len().max(1) as f64;
         let mut separation = Vec::new();
         if let Some(pat) = self.tasks.patterns_with_role(Role::Test).next() {
             let subtasks = data::subtasks_of(pat)?;
@@ -412,73 +569,14 @@ impl Experiment {
                 }
             }
         }
-        models::add_features(&mut train, dim, &f_train)?;
-        models::add_features(&mut test, dim, &f_test)?;
-        let normaliser = models::fit_normaliser(&train)?;
-        normaliser.save(out.join("normaliser.safetensors"))?;
-
-        // 4. MTRNN.
-        let key = stage_key(&(&c.data, &c.cae, &c.mtrnn))?;
-        let mtrnn_path = out.join("mtrnn.safetensors");
-        let (mtrnn, mtrnn_outcome) = if !self.options.retrain
-            && cached(
-                out,
-                "mtrnn",
-                &key,
-                &["mtrnn.safetensors", "mtrnn_outcome.json"],
-            ) {
-            println!("mtrnn: reusing {}", mtrnn_path.display());
-            let outcome: models::MtrnnOutcome =
-                serde_json::from_str(&std::fs::read_to_string(out.join("mtrnn_outcome.json"))?)?;
-            (Mtrnn::<f32>::load(&mtrnn_path)?, outcome)
-        } else {
-            let seqs = models::sequences(&train, &normaliser)?;
-            println!(
-                "mtrnn: training {}/{}/{} on {} sequences for {} epochs",
-                train.width(),
-                c.mtrnn.cf,
-                c.mtrnn.cs,
-                seqs.len(),
-                c.mtrnn.epochs
-            );
-            let (m, outcome) = models::train_mtrnn(
-                &c.mtrnn,
-                train.layout(),
-                &seqs,
-                Some(out.join("mtrnn_loss.csv")),
-                show,
-            )?;
-            m.save(&mtrnn_path)?;
-            atomic_write(
-                &out.join("mtrnn_outcome.json"),
-                serde_json::to_string_pretty(&outcome)?.as_bytes(),
-            )?;
-            atomic_write(&out.join("mtrnn.key.json"), key.as_bytes())?;
-            times.mtrnn_s = outcome.seconds;
-            println!(
-                "mtrnn: {} epochs in {:.1} s, final loss {:.2e}",
-                outcome.epochs, outcome.seconds, outcome.final_loss
-            );
-            (m, outcome)
-        };
-
-        Ok(Prepared {
-            train,
-            test,
-            cae,
-            cae_outcome,
-            mtrnn,
-            mtrnn_outcome,
-            normaliser,
+        Ok(StageCheck {
             monitor,
-            recon_mse,
-            stage_accuracy,
-            stage_frames: el.len(),
-            start_stage_accuracy,
-            start_stage_frames: start_n,
-            stage_confusion,
+            accuracy,
+            frames: el.len(),
+            start_accuracy: start_ok as f64 / start_n.max(1) as f64,
+            start_frames: start_n,
+            confusion,
             separation,
-            times,
         })
     }
 
@@ -511,13 +609,21 @@ impl Experiment {
     /// When a stage fails or a file cannot be written.
     pub fn run(&self) -> Result<Report> {
         let t_all = Instant::now();
+        self.config.validate()?;
         let out = &self.options.out;
         let c = &self.config;
+        // The report of an earlier run goes first, then `config.json`
+        // describes this run: a kill leaves no report beside settings it
+        // does not come from.
+        let rd = RunDir::create(out)?;
+        rd.discard("report", &REPORT_FILES)?;
+        rd.write("config.json", serde_json::to_string_pretty(c)?.as_bytes())?;
         let p = self.prepare()?;
         let mut times = p.times.clone();
         // 5. Trials.
         let t = Instant::now();
         let runner = self.runner(&p)?;
+        rundir::fault_point("trials");
         let results = self.trials(&runner)?;
         times.trials_s = t.elapsed().as_secs_f64();
 
@@ -546,6 +652,11 @@ impl Experiment {
         report.stage_times = times;
         report.wall_s = t_all.elapsed().as_secs_f64();
         report::write(&report, &inputs, out)?;
+        let written: Vec<&str> = std::iter::once("config.json")
+            .chain(REPORT_FILES)
+            .filter(|f| rd.path(f).is_file())
+            .collect();
+        rd.finish("report", c, &["mtrnn"], &written)?;
         Ok(report)
     }
 

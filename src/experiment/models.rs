@@ -22,8 +22,10 @@ pub struct CaeOutcome {
     pub epochs_run: usize,
     /// Whether early stopping ended it.
     pub stopped_early: bool,
-    /// Best validation loss (MSE on held-out test frames).
-    pub best_val_loss: f64,
+    /// Best validation loss (MSE on held-out test frames); `None` when no
+    /// epoch ran.
+    #[serde(default)]
+    pub best_val_loss: Option<f64>,
     /// Training wall time (s).
     pub seconds: f64,
 }
@@ -100,7 +102,7 @@ pub fn train_cae(
             train_frames: n_train,
             epochs_run: report.epochs_run,
             stopped_early: report.stopped_early,
-            best_val_loss: report.best_loss,
+            best_val_loss: Some(report.best_loss).filter(|l| l.is_finite()),
             seconds: t.elapsed().as_secs_f64(),
         },
     ))
@@ -186,8 +188,9 @@ pub fn mtrnn_config(stage: &MtrnnStage, layout: &ChannelLayout) -> MtrnnConfig {
 pub struct MtrnnOutcome {
     /// Epochs run.
     pub epochs: usize,
-    /// Final training loss.
-    pub final_loss: f64,
+    /// Final training loss; `None` when no epoch ran.
+    #[serde(default)]
+    pub final_loss: Option<f64>,
     /// Training wall time (s).
     pub seconds: f64,
 }
@@ -232,7 +235,7 @@ pub fn train_mtrnn(
     };
     let mut trainer = Trainer::new(model, tc)?;
     let report = trainer.fit(data, None)?;
-    let final_loss = report.history.last().map_or(f64::NAN, |s| s.train_loss);
+    let final_loss = report.history.last().map(|s| s.train_loss);
     Ok((
         trainer.into_model(),
         MtrnnOutcome {

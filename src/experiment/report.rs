@@ -453,7 +453,7 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
         r.cae.seconds,
         r.cae.train_frames,
         i.config.cae.extra_positions,
-        f(r.cae.best_val_loss, 5),
+        r.cae.best_val_loss.map_or_else(|| "- (no epoch ran)".into(), |l| f(l, 5)),
         f(r.cae_reconstruction_mse, 5),
         f(100.0 * r.cae_start_stage_accuracy, 1),
         i.start_stage_frames,
@@ -471,8 +471,12 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
     let _ = writeln!(s, "\n## MTRNN\n");
     let _ = writeln!(
         s,
-        "{} epochs ({:.0} s), final training loss {:.3e}.",
-        r.mtrnn.epochs, r.mtrnn.seconds, r.mtrnn.final_loss
+        "{} epochs ({:.0} s), final training loss {}.",
+        r.mtrnn.epochs,
+        r.mtrnn.seconds,
+        r.mtrnn
+            .final_loss
+            .map_or_else(|| "- (no epoch ran)".into(), |l| format!("{l:.3e}"))
     );
     let _ = writeln!(s, "\n## Trials\n");
     let _ = writeln!(s, "| trial | result | MSE | tip (cm) | note |");

@@ -9,6 +9,7 @@ use crate::error::{Error, Result};
 /// The table in front of the robot and the reachable region on it (WAIST
 /// frame, metres).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct CellConfig {
     /// Height of the tabletop (m, WAIST z). Default -0.16: 0.16 m below
     /// WAIST, inside the 0.10-0.20 m the Nextage reaches pointing down, and
@@ -53,6 +54,7 @@ impl Default for CellConfig {
 
 /// When a closing gripper takes hold of the cloth.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct GraspConfig {
     /// A gripper grasps when, at the step it closes, a cloth particle lies
     /// within this horizontal distance of its tool point (m). It then holds

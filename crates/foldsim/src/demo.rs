@@ -21,6 +21,7 @@ use crate::world::WorldConfig;
 /// the first step is the home pose and each phase ends where the next
 /// starts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PhaseSteps {
     /// Home to above the grasp point (joint-space, minimum jerk).
     pub approach: usize,
@@ -102,6 +103,7 @@ impl PhaseSteps {
 
 /// Human-like variation of the demonstrations (uniform, seeded).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct JitterConfig {
     /// Grasp and release points move by up to this much along x and y (m).
     /// Default 0.003.
@@ -126,6 +128,7 @@ impl Default for JitterConfig {
 
 /// How the demonstrator moves.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct DemoConfig {
     /// Steps of the behaviour phase. Default 132.
     pub behaviour_steps: usize,

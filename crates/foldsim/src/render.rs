@@ -19,6 +19,7 @@ use crate::error::{Error, Result};
 
 /// Head camera settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct CameraConfig {
     /// Image width (px). Default 112.
     pub width: u32,

@@ -20,6 +20,7 @@ use crate::error::{Error, Result};
 /// must be a multiple of it, so that seams and the body's centre lines are
 /// grid lines and folds along them are exact.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ShirtSpec {
     /// Body width across (m). Default 0.16.
     pub body_width: f64,
@@ -129,6 +130,7 @@ impl ShirtSpec {
 /// Where the shirt lies: the centre of its body in WAIST (m) and its
 /// rotation about the vertical (rad, 0 = collar pointing forward, +x).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ShirtPosition {
     /// A name, e.g. `"p1"` or `"p12"` (between p1 and p2).
     pub label: String,

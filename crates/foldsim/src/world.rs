@@ -18,6 +18,7 @@ use crate::shirt::{ShirtPosition, ShirtSpec};
 /// Everything that defines the cell: shirt, table and grasp rule, camera
 /// and the demonstrator's motion.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct WorldConfig {
     /// The shirt's dimensions.
     pub shirt: ShirtSpec,
