@@ -207,8 +207,20 @@ fn the_loss_log_holds_one_training_run() {
     let log = out.join("mtrnn_loss.csv");
     quick(&out, &[]);
     assert_one_run(&log_epochs(&log), 20);
+    let files = [
+        "cae.safetensors",
+        "normaliser.safetensors",
+        "mtrnn.safetensors",
+    ];
+    let before: Vec<String> = files.iter().map(|f| sha(&out.join(f))).collect();
     quick(&out, &["--retrain"]);
     assert_one_run(&log_epochs(&log), 20);
+    // Training is deterministic, and so are the files' bytes.
+    let after: Vec<String> = files.iter().map(|f| sha(&out.join(f))).collect();
+    assert_eq!(
+        after, before,
+        "a retrain with the same settings wrote other bytes"
+    );
     // A long run killed (SIGKILL, by a timer) in the middle of training.
     let mut child = child_command(
         &[
