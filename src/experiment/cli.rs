@@ -10,7 +10,7 @@ use clap::error::ErrorKind;
 use clap::Parser;
 use foldsim::ShirtPosition;
 
-use super::{Experiment, ExperimentConfig, Report, RunOptions};
+use super::{sweep, Experiment, ExperimentConfig, Report, RunOptions};
 
 /// Command-line options of the folding experiment.
 #[derive(Parser, Debug)]
@@ -103,6 +103,46 @@ pub struct Args {
     /// `--interactive`.
     #[arg(long, requires = "interactive")]
     pub cycles: Option<usize>,
+    /// Run a seed sweep instead of one run: every MTRNN seed with every CAE
+    /// seed (default 5 x 2: the settings' MTRNN seed and the next 4, its CAE
+    /// seed and the next), one run after another, each an ordinary run
+    /// directory OUT/cae{C}/mtrnn{M}/, and OUT/sweep.json, sweep.md and
+    /// sweep_successes.png. The other options give the settings every run
+    /// starts from. The data are made once and each CAE once, and shared by
+    /// hard links. A restarted sweep skips the runs already finished;
+    /// --retrain redoes them all. Not with --interactive.
+    #[arg(long, conflicts_with = "interactive")]
+    pub sweep: bool,
+    /// The sweep's MTRNN seeds, comma-separated (e.g. 7,8,9,10,11), in
+    /// place of --mtrnn-seed and --sweep-mtrnn. Only with --sweep.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        value_name = "SEEDS",
+        requires = "sweep",
+        conflicts_with_all = ["mtrnn_seed", "sweep_mtrnn"]
+    )]
+    pub sweep_mtrnn_seeds: Vec<u64>,
+    /// How many MTRNN seeds the sweep runs: the MTRNN seed of the settings
+    /// (--mtrnn-seed, else the config's, 7 by default) and the next N-1
+    /// (default 5). Only with --sweep.
+    #[arg(long, value_name = "N", requires = "sweep")]
+    pub sweep_mtrnn: Option<usize>,
+    /// The sweep's CAE seeds, comma-separated (e.g. 1,2), in place of
+    /// --cae-seed and --sweep-cae. Only with --sweep.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        value_name = "SEEDS",
+        requires = "sweep",
+        conflicts_with_all = ["cae_seed", "sweep_cae"]
+    )]
+    pub sweep_cae_seeds: Vec<u64>,
+    /// How many CAE seeds the sweep runs: the CAE seed of the settings
+    /// (--cae-seed, else the config's, 1 by default) and the next M-1
+    /// (default 2). Only with --sweep.
+    #[arg(long, value_name = "M", requires = "sweep")]
+    pub sweep_cae: Option<usize>,
 }
 
 /// Parses `label:x,y` or `x,y` (metres).
@@ -203,8 +243,9 @@ impl Args {
 }
 
 /// Parses `args` (the first is the program name) and runs the experiment;
-/// the report, or `None` after `--help`, `--version` or an interactive run
-/// (which reads standard input).
+/// the report, or `None` after `--help`, `--version`, an interactive run
+/// (which reads standard input) or a sweep (`--sweep`, see
+/// [`super::sweep`]).
 ///
 /// # Errors
 /// Bad options (a [`clap::Error`] for those the parser rejects), and as
@@ -241,6 +282,25 @@ where
         progress: !args.quiet,
         figures: !args.no_figures,
     };
+    if args.sweep {
+        let cae = sweep::seeds(
+            ("--sweep-cae-seeds", "--sweep-cae"),
+            config.cae.seed,
+            &args.sweep_cae_seeds,
+            args.sweep_cae,
+            sweep::DEFAULT_CAE_SEEDS,
+        )?;
+        let mtrnn = sweep::seeds(
+            ("--sweep-mtrnn-seeds", "--sweep-mtrnn"),
+            config.mtrnn.seed,
+            &args.sweep_mtrnn_seeds,
+            args.sweep_mtrnn,
+            sweep::DEFAULT_MTRNN_SEEDS,
+        )?;
+        let plan = sweep::SweepPlan::new(config, cae, mtrnn)?;
+        sweep::run(&plan, &options)?;
+        return Ok(None);
+    }
     let experiment = Experiment::new(config, options);
     if args.interactive {
         interactive(&experiment, &args, input)?;

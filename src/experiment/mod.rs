@@ -20,6 +20,7 @@ pub mod data;
 pub mod models;
 pub mod report;
 pub mod rundir;
+pub mod sweep;
 pub mod trial;
 
 use std::path::{Path, PathBuf};
