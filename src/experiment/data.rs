@@ -294,6 +294,30 @@ pub fn cae_demonstrations(
     Ok((build_dataset(&sets[0], tasks, &config.world, gen)?, judged))
 }
 
+/// Held-out demonstrations for the CAE's validation (early stopping and
+/// the best epoch kept): every training pattern at every training position
+/// once more, seeded apart from the training, test and CAE-only
+/// demonstrations, so the demonstrator's jitter differs. Nothing of the
+/// test pattern or the test positions is in them: no choice in training
+/// is made on the test set.
+///
+/// # Errors
+/// As [`record_sets`] and [`build_dataset`].
+pub fn cae_validation_demonstrations(
+    config: &DataConfig,
+    tasks: &TaskSet,
+    on_sequence: impl FnMut(Role, &SequenceRecord),
+) -> Result<Dataset> {
+    let seed = mix_seed(config.seed, 0x7a11d);
+    let positions = &config.train_positions;
+    let first = positions.first().context("no training positions")?;
+    let mut world = World::new(config.world.clone(), first)
+        .with_context(|| format!("training position '{}'", first.label))?;
+    let (sets, _) = record_sets(&mut world, tasks, positions, &[], seed, true, on_sequence)?;
+    let gen = "foldsim (motion_switching::experiment, CAE validation frames)";
+    build_dataset(&sets[0], tasks, &config.world, gen)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -275,7 +275,7 @@ impl Experiment {
         let rd = RunDir::create(&self.options.out)?;
         let mut times = StageTimes::default();
         let (mut train, mut test) = self.data_stage(&rd, &mut times)?;
-        let (cae, cae_outcome) = self.cae_stage(&rd, &train, &test, &mut times)?;
+        let (cae, cae_outcome) = self.cae_stage(&rd, &train, &mut times)?;
         let t = Instant::now();
         let dim = cae.config().features;
         let cae_file = rd.path("cae.safetensors");
@@ -408,7 +408,6 @@ impl Experiment {
         &self,
         rd: &RunDir,
         train: &Dataset,
-        test: &Dataset,
         times: &mut StageTimes,
     ) -> Result<(cae::Cae, models::CaeOutcome)> {
         let c = &self.config;
@@ -426,6 +425,17 @@ impl Experiment {
         );
         let t = Instant::now();
         let extra = self.cae_extra_demonstrations(t)?;
+        let b = bar(
+            (c.data.train_positions.len() * 3) as u64,
+            "CAE validation demonstrations",
+            self.options.progress,
+        );
+        let val = data::cae_validation_demonstrations(&c.data, &self.tasks, |_, _| b.inc(1))?;
+        b.finish();
+        println!(
+            "cae: {} held-out demonstrations at the training positions, to validate on",
+            val.len()
+        );
         // A fresh log: the trainer rewrites it from its history each epoch.
         let log = rd.path(files[2]);
         rd.write(files[2], b"")?;
@@ -433,11 +443,11 @@ impl Experiment {
             &c.cae,
             train,
             extra.as_ref(),
-            test,
+            &val,
             Some(log),
             self.options.progress,
         )?;
-        drop(extra);
+        drop((extra, val));
         // The stage's wall time: the CAE-only demonstrations and training.
         times.cae_s = t.elapsed().as_secs_f64();
         cae.save(rd.path(files[0]))?;

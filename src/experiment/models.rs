@@ -8,8 +8,10 @@ use sequencer::{ChannelLayout, Dataset, Normaliser, NormaliserConfig};
 
 use super::config::{CaeStage, MtrnnStage};
 
-/// Every `k`-th test frame goes into the CAE's validation set.
-const VAL_STRIDE: usize = 4;
+/// Every `k`-th frame of the held-out demonstrations goes into the CAE's
+/// validation set (8: as many frames as every 4th of the test sequences
+/// gave before, at the default layout).
+const VAL_STRIDE: usize = 8;
 
 /// What the CAE stage did.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -22,8 +24,8 @@ pub struct CaeOutcome {
     pub epochs_run: usize,
     /// Whether early stopping ended it.
     pub stopped_early: bool,
-    /// Best validation loss (MSE on held-out test frames); `None` when no
-    /// epoch ran.
+    /// Best validation loss (MSE on the held-out demonstrations' frames at
+    /// the training positions); `None` when no epoch ran.
     #[serde(default)]
     pub best_val_loss: Option<f64>,
     /// Training wall time (s).
@@ -31,9 +33,11 @@ pub struct CaeOutcome {
 }
 
 /// Trains the CAE on the training frames (and those of `extra`, the
-/// CAE-only demonstrations, if any), validating on every
-/// [`VAL_STRIDE`]-th frame of the test sequences (positions and a pattern
-/// it never saw).
+/// CAE-only demonstrations, if any), validating (early stopping, best
+/// epoch kept) on every [`VAL_STRIDE`]-th frame of `val`, held-out
+/// demonstrations of the training patterns at the training positions
+/// ([`super::data::cae_validation_demonstrations`]): nothing is chosen on
+/// the test pattern or the test positions.
 ///
 /// # Errors
 /// When the datasets have no frames, their frame sizes differ, or training
@@ -42,13 +46,20 @@ pub fn train_cae(
     stage: &CaeStage,
     train: &Dataset,
     extra: Option<&Dataset>,
-    test: &Dataset,
+    val: &Dataset,
     log_csv: Option<std::path::PathBuf>,
     progress: bool,
 ) -> Result<(Cae, CaeOutcome)> {
     let ti = train.images().context("the training set has no frames")?;
-    let vi = test.images().context("the test set has no frames")?;
+    let vi = val.images().context("the validation set has no frames")?;
     let (h, w) = (ti.height(), ti.width());
+    if (vi.height(), vi.width()) != (h, w) {
+        anyhow::bail!(
+            "the CAE's validation frames are {}x{}, the training frames {h}x{w}",
+            vi.height(),
+            vi.width()
+        );
+    }
     let mut pixels = ti.data().to_vec();
     if let Some(extra) = extra {
         let xi = extra
