@@ -397,53 +397,19 @@ pub fn run(plan: &SweepPlan, options: &RunOptions) -> Result<Vec<SweepRow>> {
             let (row, how) = match finished {
                 Some(row) => (row, "resumed: its report.key.json is valid, not rerun"),
                 None => {
-                    let mut run_options = RunOptions {
-                        out: rd.root().to_path_buf(),
-                        ..options.clone()
+                    let sources = Sources {
+                        data: data_source.as_ref(),
+                        cae: cae_source.as_ref(),
                     };
-                    // The first run of a retraining sweep remakes every
-                    // stage; the others get the shared ones and remake the
-                    // rest by deleting their keys.
-                    let mut shared = Vec::new();
-                    if !(options.retrain && data_source.is_none()) {
-                        run_options.retrain = false;
-                        if let Some(src) = &data_source {
-                            share(src, &rd, "data")?;
-                            shared.push(("data", src));
-                        }
-                        if let Some(src) = &cae_source {
-                            share(src, &rd, "cae")?;
-                            shared.push(("CAE", src));
-                        } else if options.retrain {
-                            rd.begin("cae")?;
-                        }
-                        if options.retrain {
-                            rd.begin("mtrnn")?;
-                        }
-                    }
-                    let from: Vec<String> = shared
-                        .iter()
-                        .map(|(what, src)| {
-                            format!("{what} from {}", relative(src.root(), root.root()))
-                        })
-                        .collect();
-                    println!(
-                        "\nsweep [{k}/{}]: CAE seed {cae_seed}, MTRNN seed {mtrnn_seed} in {}{}",
-                        plan.len(),
-                        rd.root().display(),
-                        if from.is_empty() {
-                            String::new()
-                        } else {
-                            format!(" (linked: {})", from.join(", "))
-                        }
-                    );
-                    let report = Experiment::new(config.clone(), run_options)
-                        .run()
-                        .with_context(|| format!("the sweep's run {name}"))?;
-                    let row = SweepRow::from_report(
-                        cae_seed,
-                        mtrnn_seed,
-                        &serde_json::to_value(&report)?,
+                    let at = (k, plan.len());
+                    let row = run_one(
+                        &root,
+                        &rd,
+                        &config,
+                        (cae_seed, mtrnn_seed),
+                        sources,
+                        at,
+                        options,
                     )?;
                     (row, "ran")
                 }
@@ -469,6 +435,69 @@ pub fn run(plan: &SweepPlan, options: &RunOptions) -> Result<Vec<SweepRow>> {
     );
     println!("sweep: wrote {}", root.path(SWEEP_FILES[1]).display());
     Ok(rows)
+}
+
+/// The run directories that made the stages a run shares.
+#[derive(Clone, Copy)]
+struct Sources<'a> {
+    data: Option<&'a RunDir>,
+    cae: Option<&'a RunDir>,
+}
+
+/// Runs one run of the sweep in `rd`, sharing the stages `sources` made;
+/// `at` is its place in the sweep, `(k, of)`, for the progress line.
+fn run_one(
+    root: &RunDir,
+    rd: &RunDir,
+    config: &ExperimentConfig,
+    (cae_seed, mtrnn_seed): (u64, u64),
+    sources: Sources<'_>,
+    at: (usize, usize),
+    options: &RunOptions,
+) -> Result<SweepRow> {
+    let mut run_options = RunOptions {
+        out: rd.root().to_path_buf(),
+        ..options.clone()
+    };
+    // The first run of a retraining sweep remakes every stage; the others
+    // get the shared ones and remake the rest by deleting their keys.
+    let mut shared = Vec::new();
+    if !(options.retrain && sources.data.is_none()) {
+        run_options.retrain = false;
+        if let Some(src) = sources.data {
+            share(src, rd, "data")?;
+            shared.push(("data", src));
+        }
+        if let Some(src) = sources.cae {
+            share(src, rd, "cae")?;
+            shared.push(("CAE", src));
+        } else if options.retrain {
+            rd.begin("cae")?;
+        }
+        if options.retrain {
+            rd.begin("mtrnn")?;
+        }
+    }
+    let from: Vec<String> = shared
+        .iter()
+        .map(|(what, src)| format!("{what} from {}", relative(src.root(), root.root())))
+        .collect();
+    println!(
+        "\nsweep [{}/{}]: CAE seed {cae_seed}, MTRNN seed {mtrnn_seed} in {}{}",
+        at.0,
+        at.1,
+        rd.root().display(),
+        if from.is_empty() {
+            String::new()
+        } else {
+            format!(" (linked: {})", from.join(", "))
+        }
+    );
+    let name = run_dir_name(cae_seed, mtrnn_seed);
+    let report = Experiment::new(config.clone(), run_options)
+        .run()
+        .with_context(|| format!("the sweep's run {name}"))?;
+    SweepRow::from_report(cae_seed, mtrnn_seed, &serde_json::to_value(&report)?)
 }
 
 /// The row of a run that is already finished: its report key valid for
