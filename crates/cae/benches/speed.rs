@@ -9,15 +9,30 @@
 //! the model's candle path with this crate's kernels (`Cae::encode` of a
 //! ready `[1, 3, 112, 112]` tensor), and that path on stock candle ops.
 //!
+//! The `FrameEncoder` figures (one frame, and the batched encode, whose
+//! conv stacks run the same kernels) are measured under every kernel set
+//! the CPU has (`cae::set_isa`); the training step is measured once, under
+//! the default, as it runs the same code in every setting (its GEMMs
+//! follow the `gemm` crate's own CPU detection). The machine's fp32 GEMM
+//! peak is measured in the same run (`benches-common/peak.rs`).
+//!
 //! `cargo bench -p cae --bench speed` (optionally `-- --runs N` to scale
 //! the run counts, `--no-stock` to skip the stock-candle comparison). The
-//! last line is `train_step_s=<median> encode_ms=<median> batch_encode_fps=<median>`,
+//! last lines, one per kernel set, the default (`MOTION_SWITCHING_ISA`,
+//! else detected) last, are `train_step_s=<median> encode_ms=<median>
+//! batch_encode_fps=<median> isa=<set> peak_gflops=<all cores>
+//! train_peak_frac=<train step / all-core peak> encode_peak_frac=<one
+//! frame / the peak of the threads it runs on> peak1_gflops=<1 core>`,
 //! `encode_ms` being the `FrameEncoder` figure.
+
+#[path = "../../../benches-common/peak.rs"]
+mod peak;
 
 use std::time::Instant;
 
+use cae::model::{KERNEL, STRIDE};
 use cae::synthetic::Scene;
-use cae::{Cae, CaeConfig, FrameEncoder, Frames, Kernels, TrainConfig, Trainer};
+use cae::{Cae, CaeConfig, FrameEncoder, Frames, Isa, Kernels, TrainConfig, Trainer};
 use candle_core::Tensor;
 use candle_nn::Optimizer;
 
@@ -73,7 +88,7 @@ fn summary(name: &str, v: &[f64], unit: f64, suffix: &str) {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     println!(
-        "{name:<34} median {:>9.3}{suffix}  min {:>9.3}{suffix}  max {:>9.3}{suffix}  ({} runs)",
+        "{name:<44} median {:>9.3}{suffix}  min {:>9.3}{suffix}  max {:>9.3}{suffix}  ({} runs)",
         median(v.to_vec()) * unit,
         s[0] * unit,
         s[s.len() - 1] * unit,
@@ -91,9 +106,102 @@ struct Numbers {
     train_step_s: f64,
     /// Through the model's candle path.
     encode_ms: f64,
-    /// With `FrameEncoder` (fast kernels only).
-    frame_encoder_ms: Option<f64>,
+    /// With `FrameEncoder` (fast kernels only): median ms, and the threads
+    /// the encoder can use.
+    frame_encoder: Option<(f64, usize)>,
     batch_encode_fps: f64,
+}
+
+/// Multiply-adds of one frame's matrix products, from the conv and fc
+/// shapes: `(encoder forward, decoder forward, first conv)`.
+///
+/// - a `K x K` convolution (stride 2) from `c_in` to `c_out` channels with
+///   an `oh x ow` output: each output value sums `K^2 c_in` products,
+///   `oh ow c_out c_in K^2`;
+/// - a transposed convolution with an `ih x iw` input: each input value
+///   scatters into `K^2 c_out` outputs, `ih iw c_in c_out K^2`;
+/// - a linear layer: `n_in n_out`.
+///
+/// Table II: 40.08 M for the encoder (conv 9.63 M + 25.69 M + 1.61 M, fc
+/// 3.14 M + 0.01 M), the same for the decoder. Not counted: biases,
+/// activations, batch norm, the loss and Adam (element-wise, under 1%),
+/// and the kernels' extra work on their wide grids (each row of a conv
+/// output computed one or two columns wider, 2 to 7% per layer).
+fn macs(c: &CaeConfig) -> (f64, f64, f64) {
+    let k2 = (KERNEL * KERNEL) as f64;
+    let (mut h, mut w, mut cin) = (c.height, c.width, c.channels);
+    let (mut enc, mut first) = (0.0, 0.0);
+    for (i, &cout) in c.conv_channels.iter().enumerate() {
+        (h, w) = (h / STRIDE, w / STRIDE);
+        let m = (h * w * cout * cin) as f64 * k2;
+        if i == 0 {
+            first = m;
+        }
+        enc += m;
+        cin = cout;
+    }
+    let (flat, hidden, z) = (c.flat_len(), c.hidden, c.features);
+    enc += (flat * hidden + hidden * z) as f64;
+    // Decoder: fc z -> hidden -> flat, then the transposed convs from the
+    // bottleneck (h x w) up, each doubling the size.
+    let mut dec = (z * hidden + hidden * flat) as f64;
+    for pair in c.decoder_channels().windows(2) {
+        dec += (h * w * pair[0] * pair[1]) as f64 * k2;
+        (h, w) = (h * STRIDE, w * STRIDE);
+    }
+    (enc, dec, first)
+}
+
+/// Floating-point operations of one training step on `batch` frames:
+/// forward (encoder + decoder), then for every layer the weight gradient
+/// and the input gradient, each as many multiply-adds as its forward,
+/// except the first conv's input gradient (the frames need none):
+/// `2 batch (3 (enc + dec) - first)`, 14.77 GFLOP for Table II at 32.
+fn train_step_flops(c: &CaeConfig, batch: usize) -> f64 {
+    let (enc, dec, first) = macs(c);
+    2.0 * batch as f64 * (3.0 * (enc + dec) - first)
+}
+
+/// Floating-point operations of encoding one frame (the encoder forward,
+/// dense: the `FrameEncoder` skips fc1's zero inputs, about half of
+/// them, so it does up to 4% fewer): 80.15 MFLOP for Table II.
+fn encode_flops(c: &CaeConfig) -> f64 {
+    2.0 * macs(c).0
+}
+
+/// `FrameEncoder` on one `u8` frame: median ms, and the encoder's threads.
+fn frame_encoder(cae: &Cae, frames: &Frames<'_>, scale: usize, label: &str) -> (f64, usize) {
+    let mut encoder = FrameEncoder::new(cae).expect("frame encoder");
+    let frame = frames.frame(0).expect("frame");
+    let mut z = vec![0f32; encoder.dim()];
+    let runs = time(20, 1000 * scale, || {
+        encoder.encode_rgb8(frame, &mut z).expect("encode");
+        std::hint::black_box(&z);
+    });
+    summary(
+        &format!("{label} encode 1 frame, FrameEncoder"),
+        &runs,
+        1e3,
+        " ms",
+    );
+    (median(runs) * 1e3, encoder.threads())
+}
+
+/// 256 frames, from `u8` frames to features: median frames per second.
+fn batched(cae: &Cae, frames: &Frames<'_>, runs: usize, label: &str) -> f64 {
+    let view = frames.range(0, BATCH_FRAMES).expect("256 frames");
+    let many = time(1, runs, || {
+        std::hint::black_box(cae.features(&view, ENCODE_CHUNK).expect("features"));
+    });
+    let fps: Vec<f64> = many.iter().map(|s| BATCH_FRAMES as f64 / s).collect();
+    summary(&format!("{label} encode 256 frames"), &many, 1e3, " ms");
+    let fps = median(fps);
+    println!(
+        "{:<44} median {:>9.1} frames/s",
+        format!("{label} batched encode"),
+        fps
+    );
+    fps
 }
 
 fn measure(cae: &Cae, frames: &Frames<'_>, scale: usize, label: &str) -> Numbers {
@@ -147,40 +255,14 @@ fn measure(cae: &Cae, frames: &Frames<'_>, scale: usize, label: &str) -> Numbers
         " ms",
     );
     // One frame with FrameEncoder, from the u8 frame.
-    let frame_encoder_ms = (!stock).then(|| {
-        let mut encoder = FrameEncoder::new(cae).expect("frame encoder");
-        let frame = frames.frame(0).expect("frame");
-        let mut z = vec![0f32; encoder.dim()];
-        let runs = time(20, 1000 * scale, || {
-            encoder.encode_rgb8(frame, &mut z).expect("encode");
-            std::hint::black_box(&z);
-        });
-        summary(
-            &format!("{label} encode 1 frame, FrameEncoder"),
-            &runs,
-            1e3,
-            " ms",
-        );
-        median(runs) * 1e3
-    });
-    // 256 frames, from u8 frames to features.
+    let frame_encoder = (!stock).then(|| frame_encoder(cae, frames, scale, label));
     let batch_runs = if stock { 3 * scale } else { 15 * scale };
-    let view = frames.range(0, BATCH_FRAMES).expect("256 frames");
-    let many = time(1, batch_runs, || {
-        std::hint::black_box(cae.features(&view, ENCODE_CHUNK).expect("features"));
-    });
-    let fps: Vec<f64> = many.iter().map(|s| BATCH_FRAMES as f64 / s).collect();
-    summary(&format!("{label} encode 256 frames"), &many, 1e3, " ms");
-    println!(
-        "{:<34} median {:>9.1} frames/s",
-        format!("{label} batched encode"),
-        median(fps.clone())
-    );
+    let batch_encode_fps = batched(cae, frames, batch_runs, label);
     Numbers {
         train_step_s: median(steps),
         encode_ms: median(enc) * 1e3,
-        frame_encoder_ms,
-        batch_encode_fps: median(fps),
+        frame_encoder,
+        batch_encode_fps,
     }
 }
 
@@ -208,8 +290,25 @@ fn main() {
     let scene = Scene::new(112, 112);
     let (pixels, _) = scene.stage_frames(BATCH_FRAMES.div_ceil(6), 1);
     let frames = Frames::new(&pixels, 112, 112, 3).expect("frames");
+    let peak = peak::Peak::measure();
+    let (train_flops, encode) = (train_step_flops(&config, BATCH), encode_flops(&config));
     let fast_model = Cae::new(config.clone(), 0).expect("model");
-    let fast = measure(&fast_model, &frames, scale, "fast");
+    // The FrameEncoder kernels under every other kernel set the CPU has,
+    // then everything under the default.
+    let default = cae::set_isa(None);
+    let others: Vec<(Isa, (f64, usize), f64)> = Isa::available()
+        .into_iter()
+        .filter(|&l| l != default)
+        .map(|level| {
+            cae::set_isa(Some(level));
+            let label = format!("fast ({level})");
+            let one = frame_encoder(&fast_model, &frames, scale, &label);
+            let fps = batched(&fast_model, &frames, 15 * scale, &label);
+            (level, one, fps)
+        })
+        .collect();
+    cae::set_isa(None);
+    let fast = measure(&fast_model, &frames, scale, &format!("fast ({default})"));
     {
         // For reference (not a target): the paper's configuration, with batch norm.
         let bn = Cae::new(CaeConfig::default(), 0).expect("model");
@@ -236,7 +335,7 @@ fn main() {
         println!(
             "speed-up over stock candle: train step {:.1}x, encode (FrameEncoder) {:.1}x, encode (candle path) {:.1}x, batched encode {:.1}x",
             stock.train_step_s / fast.train_step_s,
-            stock.encode_ms / fast.frame_encoder_ms.unwrap_or(f64::NAN),
+            stock.encode_ms / fast.frame_encoder.map_or(f64::NAN, |f| f.0),
             stock.encode_ms / fast.encode_ms,
             fast.batch_encode_fps / stock.batch_encode_fps
         );
@@ -278,10 +377,43 @@ fn main() {
         "max |fast - stock| feature difference on 4 frames: {diff:.2e}, |FrameEncoder - fast|: {enc_diff:.2e}; load average now {}",
         loadavg()
     );
+    let threads = rayon::current_num_threads();
+    let (train_peak, train_name) = peak.for_threads(threads);
+    let train_gflops = peak::gflops(train_flops, fast.train_step_s);
     println!(
-        "train_step_s={:.4} encode_ms={:.3} batch_encode_fps={:.1}",
-        fast.train_step_s,
-        fast.frame_encoder_ms.unwrap_or(f64::NAN),
-        fast.batch_encode_fps
+        "FLOPs (model shapes): train step {:.2} GFLOP ({BATCH} frames), encode {:.2} MFLOP per frame; \
+         train step {train_gflops:.1} GFLOP/s; train_peak_frac against the {train_name} peak \
+         ({threads} rayon threads); the train step is measured under {default} only \
+         (the same code in every kernel set)",
+        train_flops / 1e9,
+        encode / 1e6
     );
+    let default_encoder = fast.frame_encoder.unwrap_or((f64::NAN, 1));
+    let all = others.into_iter().chain(std::iter::once((
+        default,
+        default_encoder,
+        fast.batch_encode_fps,
+    )));
+    let lines: Vec<String> = all
+        .map(|(level, (ms, enc_threads), fps)| {
+            let (enc_peak, enc_name) = peak.for_threads(enc_threads);
+            let enc_gflops = peak::gflops(encode, ms / 1e3);
+            println!(
+                "{level:<8}: encode {enc_gflops:.1} GFLOP/s, encode_peak_frac against the {enc_name} peak \
+                 (FrameEncoder threads: {enc_threads})"
+            );
+            format!(
+                "train_step_s={:.4} encode_ms={ms:.3} batch_encode_fps={fps:.1} isa={level} \
+                 peak_gflops={:.1} train_peak_frac={:.3} encode_peak_frac={:.3} peak1_gflops={:.1}",
+                fast.train_step_s,
+                peak.all,
+                train_gflops / train_peak,
+                enc_gflops / enc_peak,
+                peak.one
+            )
+        })
+        .collect();
+    for line in lines {
+        println!("{line}");
+    }
 }

@@ -19,9 +19,12 @@
 //! half zeros), which halves its memory traffic. The second one (1000 ->
 //! 10) is packed in blocks of 16 outputs (`[block][input][16]`).
 //!
-//! Kernels: AVX-512F intrinsics where the CPU has them (checked once, at
-//! construction), otherwise the same loops in plain Rust (compiled for
-//! AVX2 + FMA as well on x86-64 and picked at run time).
+//! Kernels: AVX-512F intrinsics, or the same loops in plain Rust compiled
+//! for AVX2 + FMA, or those loops for the build's target: the level of
+//! [`crate::isa`] when the encoder is prepared (the highest the CPU has
+//! unless `MOTION_SWITCHING_ISA` or [`crate::set_isa`] says otherwise,
+//! never one it lacks). How far they agree is stated on [`Isa`]: `Avx2`
+//! bit for bit with `Portable`, `Avx512` within 1e-5 on the features.
 //!
 //! Threads: see [`FrameEncoder`]; the sharing protocol is documented on
 //! [`Shared`], the choice on [`Chooser`].
@@ -35,60 +38,11 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::frames::Frames;
-use crate::kernels::{gemm_par, matmul, sigmoid, Strides};
+use crate::kernels::{gemm_par, isa, matmul, sigmoid, Isa, Strides};
 use crate::model::{Cae, KERNEL, PADDING, STRIDE};
 
 /// Lanes of an output vector (one AVX-512 register of `f32`).
 const LANES: usize = 16;
-
-/// Which kernels a [`FrameEncoder`] runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) enum Isa {
-    /// AVX-512F intrinsics.
-    #[cfg(target_arch = "x86_64")]
-    Avx512,
-    /// The plain loops compiled with AVX2 and FMA enabled.
-    #[cfg(target_arch = "x86_64")]
-    Avx2,
-    /// The plain loops for the build's target.
-    Generic,
-}
-
-impl Isa {
-    /// The fastest kernels this CPU runs.
-    pub(crate) fn detect() -> Isa {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Isa::Avx512;
-            }
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                return Isa::Avx2;
-            }
-        }
-        Isa::Generic
-    }
-
-    /// Every kernel set this CPU can run (for tests).
-    #[cfg(test)]
-    pub(crate) fn available() -> Vec<Isa> {
-        let mut v = vec![Isa::Generic];
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                v.push(Isa::Avx2);
-            }
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                v.push(Isa::Avx512);
-            }
-        }
-        v
-    }
-}
 
 /// A `f32` buffer whose first element is 64-byte aligned (a cache line and
 /// an AVX-512 register).
@@ -618,7 +572,8 @@ impl FrameEncoder {
     /// folds the batch-norm running statistics and affine maps into the
     /// convolutions, repacks every weight for the kernels, allocates all
     /// buffers and, on a machine with two or more threads, starts the
-    /// helper thread.
+    /// helper thread. It runs the kernels of [`crate::isa`] at this moment
+    /// ([`FrameEncoder::isa`]).
     ///
     /// The thread count is rayon's (`RAYON_NUM_THREADS`, capped by the
     /// cores). Asking rayon starts its global pool if nothing has yet, so
@@ -632,7 +587,7 @@ impl FrameEncoder {
         } else {
             Sharing::Off
         };
-        Self::with_options(cae, Isa::detect(), sharing)
+        Self::with_options(cae, isa(), sharing)
     }
 
     /// [`FrameEncoder::new`] with the given kernels and sharing (a helper
@@ -714,6 +669,19 @@ impl FrameEncoder {
         (self.shared.plan.height, self.shared.plan.width)
     }
 
+    /// The kernel set this encoder runs: [`crate::isa`] when it was
+    /// prepared (see [`Isa`]).
+    pub fn isa(&self) -> Isa {
+        self.shared.plan.isa
+    }
+
+    /// Threads that can work on one frame: 2 with the helper thread, 1
+    /// without (whether a frame is shared is decided from frame times, as
+    /// described on [`FrameEncoder`]).
+    pub fn threads(&self) -> usize {
+        1 + usize::from(self.helper.is_some())
+    }
+
     /// Encodes one frame into `out`, which must hold [`FrameEncoder::dim`]
     /// values.
     ///
@@ -793,7 +761,7 @@ impl FrameEncoder {
                 let l = &sh.plan.convs[i];
                 let (src, dst) = (sh.bufs[i], sh.bufs[i + 1]);
                 // SAFETY: no stage is published (see above); the plan's
-                // `isa` was detected.
+                // `isa` runs on this CPU.
                 unsafe {
                     let src = std::slice::from_raw_parts(src.ptr, src.len);
                     conv(sh.plan.isa, l, src, dst, 0..l.positions());
@@ -887,7 +855,7 @@ const GEMM_FRAMES: usize = 64;
 /// weights read once per chunk, not once per frame); fc2 and the sigmoid
 /// per frame. `frames` must fit the model (checked by the caller).
 pub(crate) fn features(cae: &Cae, frames: &Frames<'_>) -> Result<Vec<f32>> {
-    let plan = Arc::new(prepare(cae, Isa::detect(), Sharing::Off)?);
+    let plan = Arc::new(prepare(cae, isa(), Sharing::Off)?);
     let (d, fl, n_in, m) = (
         plan.features,
         plan.frame_len(),
@@ -973,7 +941,7 @@ impl Plan {
     /// `z` points to `z.len` floats that are the caller's alone.
     unsafe fn fc2_sigmoid(&self, hidden: &[f32], z: RawBuf, out: &mut [f32]) {
         let d = &self.fc2;
-        // SAFETY: `z` is the caller's alone; the plan's `isa` was detected.
+        // SAFETY: `z` is the caller's alone; the plan's `isa` runs on this CPU.
         unsafe { dense(self.isa, d, hidden, false, 0..d.blocks(), z) };
         // SAFETY: as above, and just written.
         let z = unsafe { std::slice::from_raw_parts(z.ptr, z.len) };
@@ -983,8 +951,11 @@ impl Plan {
     }
 }
 
-/// Folds, packs and plans.
+/// Folds, packs and plans, for the kernels of `isa` or, if the CPU lacks
+/// them, the highest level below.
 pub(crate) fn prepare(cae: &Cae, isa: Isa, sharing: Sharing) -> Result<Plan> {
+    // The unsafe kernel dispatch relies on this clamp.
+    let isa = isa.clamp_to_cpu();
     let config = cae.config();
     config.validate()?;
     let mut values: HashMap<&str, Vec<f32>> = HashMap::new();
@@ -1224,8 +1195,9 @@ fn pack_sparse(
 ///
 /// # Safety
 /// `dst` points to `dst.len` writable floats whose outputs in `range` no
-/// other thread reads or writes meanwhile, and `isa` was detected on this
-/// CPU ([`Isa::detect`], [`Isa::available`]).
+/// other thread reads or writes meanwhile, and this CPU runs `isa`
+/// ([`Isa::is_available`]; [`prepare`] clamps every plan's level to the
+/// CPU).
 unsafe fn conv(isa: Isa, l: &ConvLayer, src: &[f32], dst: RawBuf, range: Range<usize>) {
     assert!(src.len() >= l.in_len() && dst.len >= l.out_len() && range.end <= l.positions());
     if range.is_empty() {
@@ -1253,7 +1225,7 @@ unsafe fn conv(isa: Isa, l: &ConvLayer, src: &[f32], dst: RawBuf, range: Range<u
         // bounds as above.
         Isa::Avx2 => unsafe { conv_avx2(l, src, dst.ptr, range) },
         // SAFETY: bounds as above.
-        Isa::Generic => unsafe { conv_plain(l, src, dst.ptr, range) },
+        _ => unsafe { conv_plain(l, src, dst.ptr, range) },
     }
 }
 
@@ -1273,7 +1245,7 @@ unsafe fn dense(isa: Isa, d: &Dense, x: &[f32], relu: bool, blocks: Range<usize>
         // SAFETY: the CPU has AVX2 and FMA; as above.
         Isa::Avx2 => unsafe { dense_avx2(d, x, relu, blocks, y.ptr) },
         // SAFETY: as above.
-        Isa::Generic => unsafe { dense_plain(d, x, relu, blocks, y.ptr) },
+        _ => unsafe { dense_plain(d, x, relu, blocks, y.ptr) },
     }
 }
 
@@ -1294,7 +1266,7 @@ unsafe fn sparse(isa: Isa, d: &Sparse, x: &[f32], idx: &[u32], vecs: Range<usize
         // SAFETY: the CPU has AVX2 and FMA; as above.
         Isa::Avx2 => unsafe { sparse_avx2(d, x, idx, vecs, y.ptr) },
         // SAFETY: as above.
-        Isa::Generic => unsafe { sparse_plain(d, x, idx, vecs, y.ptr) },
+        _ => unsafe { sparse_plain(d, x, idx, vecs, y.ptr) },
     }
 }
 

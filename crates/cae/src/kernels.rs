@@ -1,14 +1,196 @@
 //! Plain-slice CPU kernels: im2col / col2im gathers, a checked wrapper
-//! around the `gemm` crate, activations, and per-thread scratch buffers.
+//! around the `gemm` crate, activations, and per-thread scratch buffers;
+//! and the choice of kernel set ([`Isa`], [`isa`], [`set_isa`]).
 //!
 //! Everything here works on contiguous `f32` slices in NCHW order, one image
 //! at a time; the callers in [`crate::ops`] parallelise over images.
+//!
+//! The loops here have no per-ISA variants: they are compiled once, for the
+//! build's target, and run the same in every [`Isa`] setting. The GEMMs go
+//! through the `gemm` crate, which picks its own kernels from the CPU
+//! (AVX-512 with this crate's `x86-v4` feature, else AVX2 + FMA, else
+//! scalar) and cannot be told otherwise from outside.
 
 use std::cell::RefCell;
+use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
+use std::sync::OnceLock;
 
 pub(crate) use gemm::Parallelism;
 
 use crate::ops::Activation;
+
+// ------------------------------------------------------ ISA selection --
+
+/// Environment variable that picks the kernels: `avx512`, `avx2` or
+/// `portable` (read once, when the first encoder is prepared or [`isa`] is
+/// first called).
+pub const ISA_ENV: &str = "MOTION_SWITCHING_ISA";
+
+/// Which kernel set this crate's own SIMD code runs, lowest level first.
+///
+/// By default the highest level this CPU has, overridden by [`ISA_ENV`] or
+/// [`set_isa`]; a level the CPU lacks is never used (asking for it gives
+/// the highest level below it). `Display` and `FromStr` use `"avx512"`,
+/// `"avx2"` and `"portable"`.
+///
+/// What follows the setting:
+/// - the [`crate::FrameEncoder`] kernels (and so the conv stacks of
+///   [`crate::Cae::features`]), chosen when the encoder is prepared.
+///   `Avx2` is bit for bit `Portable` (the same loops compiled for AVX2 +
+///   FMA: the same summation order, and Rust never fuses `a * b + c` on
+///   its own); `Avx512` uses FMA intrinsics (one rounding per
+///   multiply-add, and four partial sums in fc2), which keeps every
+///   pre-activation within `2 gamma(k) sum |w x|` of `Portable`
+///   (`gamma(k) = k u / (1 - k u)`, `u = 2^-24`, `k` the terms per output):
+///   features agree within 1e-5;
+/// - nothing in the training ops ([`crate::ops`], [`crate::nn`]): their own
+///   loops have no per-ISA variants, and their GEMMs (and fc1 of
+///   `Cae::features`) run in the `gemm` crate, which follows its own CPU
+///   detection whatever this setting says. A training step gives the same
+///   loss in every setting (up to the order of a parallel `f64` sum in the
+///   MSE, below `f32` resolution).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Isa {
+    /// Plain loops for the build's target.
+    Portable,
+    /// The plain loops compiled with AVX2 and FMA enabled.
+    Avx2,
+    /// AVX-512F intrinsics.
+    Avx512,
+}
+
+impl Isa {
+    /// Every level, lowest first.
+    pub const ALL: [Isa; 3] = [Isa::Portable, Isa::Avx2, Isa::Avx512];
+
+    /// Whether this CPU runs the level (`Avx2`: AVX2 and FMA; `Avx512`:
+    /// AVX-512F as well).
+    pub fn is_available(self) -> bool {
+        match self {
+            Isa::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => {
+                std::arch::is_x86_feature_detected!("avx512f") && Isa::Avx2.is_available()
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// The levels this CPU runs, lowest first (always starts with `Portable`).
+    pub fn available() -> Vec<Isa> {
+        Isa::ALL.into_iter().filter(|i| i.is_available()).collect()
+    }
+
+    /// The highest level this CPU runs.
+    pub fn detect() -> Isa {
+        Isa::Avx512.clamp_to_cpu()
+    }
+
+    /// The highest level this CPU runs that is not above `self`.
+    pub fn clamp_to_cpu(self) -> Isa {
+        Isa::ALL
+            .into_iter()
+            .rev()
+            .find(|&i| i <= self && i.is_available())
+            .unwrap_or(Isa::Portable)
+    }
+}
+
+impl std::fmt::Display for Isa {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(match self {
+            Isa::Portable => "portable",
+            Isa::Avx2 => "avx2",
+            Isa::Avx512 => "avx512",
+        })
+    }
+}
+
+impl std::str::FromStr for Isa {
+    type Err = crate::Error;
+
+    /// Parses `avx512`, `avx2` or `portable` (ASCII case and surrounding
+    /// blanks ignored).
+    fn from_str(s: &str) -> crate::Result<Isa> {
+        let s = s.trim();
+        Isa::ALL
+            .into_iter()
+            .find(|i| s.eq_ignore_ascii_case(&i.to_string()))
+            .ok_or_else(|| {
+                crate::Error::Config(format!(
+                    "unknown kernel set `{s}`: expected avx512, avx2 or portable"
+                ))
+            })
+    }
+}
+
+/// The level given to [`set_isa`] as `level + 1`; 0: the default.
+static CHOSEN: AtomicU8 = AtomicU8::new(0);
+/// The default level: [`ISA_ENV`] clamped to the CPU, else detected.
+static DEFAULT: OnceLock<Isa> = OnceLock::new();
+/// Whether [`set_isa`] has warned about a level the CPU lacks.
+static API_WARNED: AtomicBool = AtomicBool::new(false);
+
+fn default_isa() -> Isa {
+    *DEFAULT.get_or_init(|| {
+        let detected = Isa::detect();
+        let raw = std::env::var(ISA_ENV).unwrap_or_default();
+        if raw.trim().is_empty() {
+            return detected;
+        }
+        match raw.parse::<Isa>() {
+            Ok(want) => {
+                let got = want.clamp_to_cpu();
+                if got != want {
+                    eprintln!("cae: {ISA_ENV}={raw}: this CPU has no {want}; using {got}");
+                }
+                got
+            }
+            Err(_) => {
+                eprintln!(
+                    "cae: {ISA_ENV}={raw} is not avx512, avx2 or portable; using the detected {detected}"
+                );
+                detected
+            }
+        }
+    })
+}
+
+/// The kernel set in use now: the level given to [`set_isa`], else
+/// [`ISA_ENV`] (clamped to the CPU), else the highest level the CPU has.
+pub fn isa() -> Isa {
+    let chosen = usize::from(CHOSEN.load(Ordering::Relaxed));
+    chosen
+        .checked_sub(1)
+        .and_then(|i| Isa::ALL.get(i).copied())
+        .unwrap_or_else(default_isa)
+}
+
+/// Picks the kernel set for every encoder prepared from now on, in this
+/// process (an existing [`crate::FrameEncoder`] keeps its kernels):
+/// `Some(level)` clamps `level` to the CPU (with a one-time warning on
+/// stderr if it had to), `None` goes back to the default ([`ISA_ENV`],
+/// else detected). Returns the level now in use. See [`Isa`] for what
+/// follows the setting and what does not.
+pub fn set_isa(level: Option<Isa>) -> Isa {
+    match level {
+        Some(want) => {
+            let got = want.clamp_to_cpu();
+            if got != want && !API_WARNED.swap(true, Ordering::Relaxed) {
+                eprintln!("cae: set_isa({want}): this CPU has no {want}; using {got}");
+            }
+            CHOSEN.store(got as u8 + 1, Ordering::Relaxed);
+        }
+        None => CHOSEN.store(0, Ordering::Relaxed),
+    }
+    isa()
+}
 
 /// The geometry of a convolution seen from its input image, in phase
 /// (space-to-depth) form.

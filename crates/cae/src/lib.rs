@@ -70,6 +70,7 @@ pub use encoder::FrameEncoder;
 pub use error::{Error, Result};
 pub use eval::{NearestCentroid, Separation};
 pub use frames::Frames;
+pub use kernels::{isa, set_isa, Isa, ISA_ENV};
 pub use model::{Cae, CaeConfig, Param, ParamKind, ParamSpec, FRAME_ENCODER_MIN};
 pub use nn::Kernels;
 pub use ops::Activation;

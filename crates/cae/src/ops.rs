@@ -12,6 +12,14 @@
 //! All ops take `f32` tensors on the CPU device; inputs that are not
 //! contiguous are made contiguous first.
 //!
+//! CPU instruction sets: the GEMMs inside these ops run in the `gemm`
+//! crate, which picks its kernels from its own CPU detection (AVX-512 with
+//! this crate's `x86-v4` feature, else AVX2 + FMA, else scalar); neither
+//! `MOTION_SWITCHING_ISA` nor [`crate::set_isa`] changes that, and the
+//! ops' own loops have no per-ISA variants, so training runs the same in
+//! every setting. The setting picks the [`crate::FrameEncoder`] kernels
+//! ([`crate::Isa`]).
+//!
 //! ```
 //! use candle_core::{Device, Tensor};
 //! use cae::ops::{conv2d, Activation};

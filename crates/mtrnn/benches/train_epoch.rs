@@ -2,16 +2,26 @@
 //! 12 sequences x 608 steps, full BPTT and one Adam step), hand-written
 //! trainer against the candle-autograd reference, in the same run.
 //!
-//! Last line: `hand_ms=<median> candle_ms=<median> ratio=<candle/hand>`.
 //! candle is timed with 1 and with the default number of threads, and the
 //! faster of the two is its headline figure.
+//!
+//! The hand-written trainer runs under every kernel set the CPU has
+//! (`mtrnn::set_isa`), next to the machine's fp32 GEMM peak measured in the
+//! same run (`benches-common/peak.rs`). One line per kernel set, the
+//! default one (`MOTION_SWITCHING_ISA`, else detected) last:
+//! `hand_ms=<median> candle_ms=<median> ratio=<candle/hand> isa=<set>
+//! peak_gflops=<all cores> peak_frac=<hand, all cores / all-core peak>
+//! peak1_gflops=<1 core>`.
 
 #[path = "../tests/oracle/mod.rs"]
 mod oracle;
 
+#[path = "../../../benches-common/peak.rs"]
+mod peak;
+
 use std::time::Instant;
 
-use mtrnn::{MixSchedule, Mtrnn, MtrnnConfig, Optimizer, Sequence, TrainConfig, Trainer};
+use mtrnn::{Isa, MixSchedule, Mtrnn, MtrnnConfig, Optimizer, Sequence, TrainConfig, Trainer};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -84,17 +94,55 @@ fn time_candle(data: &[Sequence<f32>], reps: usize) -> Vec<f64> {
         .collect()
 }
 
+/// Floating-point operations of one training epoch's matrix products,
+/// from the model's weight shape (`N x N`, N = 127 for 27/80/20) and the
+/// data: per sequence and time step (S = len - 1 = 607 transitions), three
+/// `1 x N` by `N x N` products, each `2 N^2` operations: the forward
+/// pre-activation `X(s-1) W^T`, the backward `D(s+1) W`, and the
+/// sequence's share of the weight gradient `sum_s D(s)^T X(s-1)` (one GEMM
+/// of `N x (S B)` by `(S B) x N`). Total `6 B S N^2` (0.705 GFLOP for 12
+/// sequences). Not counted: the padding of the columns to 128 (+0.8%),
+/// the sigmoids and element-wise updates, Adam (all O(N) or O(N^2) per
+/// step or epoch, well under 1%).
+fn epoch_flops(model: &Mtrnn<f32>, data: &[Sequence<f32>]) -> f64 {
+    let n = model.neurons() as f64;
+    let steps: usize = data.iter().map(|s| s.len() - 1).sum();
+    6.0 * steps as f64 * n * n
+}
+
 fn main() {
     let data = data();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    println!("mtrnn train_epoch: 27/80/20, 12 x 608 steps, BPTT + Adam; {cores} cores; f32 kernels: {:?}", mtrnn::kernel_kind());
+    let peak = peak::Peak::measure();
+    let flops = epoch_flops(
+        &Mtrnn::<f32>::new(MtrnnConfig::default(), 1).unwrap(),
+        &data,
+    );
+    let default = mtrnn::set_isa(None);
+    // Every kernel set the CPU has, the default last.
+    let mut levels: Vec<Isa> = Isa::available()
+        .into_iter()
+        .filter(|&l| l != default)
+        .collect();
+    levels.push(default);
+    println!(
+        "mtrnn train_epoch: 27/80/20, 12 x 608 steps, BPTT + Adam; {cores} cores; f32 kernel sets {}, default {default}; {:.3} GFLOP per epoch",
+        levels.iter().map(|l| l.to_string()).collect::<Vec<_>>().join(", "),
+        flops / 1e9
+    );
     let rounds = 5;
-    let (mut hand, mut hand1, mut c1, mut cd) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut hand = vec![Vec::new(); levels.len()];
+    let mut hand1 = vec![Vec::new(); levels.len()];
+    let (mut c1, mut cd) = (Vec::new(), Vec::new());
     // Interleave the variants so that machine noise hits them alike.
     let prev = std::env::var("RAYON_NUM_THREADS").ok();
     for _ in 0..rounds {
-        hand.extend(time_hand(&data, 0, 30));
-        hand1.extend(time_hand(&data, 1, 10));
+        for (i, &level) in levels.iter().enumerate() {
+            mtrnn::set_isa(Some(level));
+            hand[i].extend(time_hand(&data, 0, 30));
+            hand1[i].extend(time_hand(&data, 1, 10));
+        }
+        mtrnn::set_isa(None);
         std::env::set_var("RAYON_NUM_THREADS", "1");
         c1.extend(time_candle(&data, 3));
         match &prev {
@@ -103,14 +151,40 @@ fn main() {
         }
         cd.extend(time_candle(&data, 3));
     }
-    let (h, h1, m1, md) = (median(hand), median(hand1), median(c1), median(cd));
-    println!("hand-written, all cores : median {h:.2} ms");
-    println!("hand-written, 1 thread  : median {h1:.2} ms");
+    let (m1, md) = (median(c1), median(cd));
     println!("candle autograd, 1 thread       : median {m1:.1} ms");
     println!("candle autograd, default threads: median {md:.1} ms");
     let candle = m1.min(md);
+    let rate = |ms: f64| peak::gflops(flops, ms / 1e3);
+    let ((all, all_name), (one, one_name)) = (peak.for_threads(cores), peak.for_threads(1));
+    let lines: Vec<String> = levels
+        .iter()
+        .zip(hand.into_iter().zip(hand1))
+        .map(|(level, (h, h1))| {
+            let (h, h1) = (median(h), median(h1));
+            println!(
+                "hand-written, {level:<8} all cores : median {h:.2} ms, {:.1} GFLOP/s = {:.3} of the {all_name} peak",
+                rate(h),
+                rate(h) / all
+            );
+            println!(
+                "hand-written, {level:<8} 1 thread  : median {h1:.2} ms, {:.1} GFLOP/s = {:.3} of the {one_name} peak",
+                rate(h1),
+                rate(h1) / one
+            );
+            format!(
+                "hand_ms={h:.2} candle_ms={candle:.1} ratio={:.1} isa={level} peak_gflops={:.1} peak_frac={:.3} peak1_gflops={:.1}",
+                candle / h,
+                all,
+                rate(h) / all,
+                one
+            )
+        })
+        .collect();
     println!(
-        "hand_ms={h:.2} candle_ms={candle:.1} ratio={:.1}",
-        candle / h
+        "peak_frac: the all-core epoch (hand_ms) against the {all_name} peak ({cores} cores); peak1_gflops: the 1-core peak"
     );
+    for line in lines {
+        println!("{line}");
+    }
 }

@@ -8,11 +8,15 @@
 //! blocked micro-kernel (6 rows x 64 columns of accumulators); with AVX2+FMA
 //! it uses an auto-vectorised loop compiled for that target; otherwise a
 //! portable loop. The choice is made at run time, so one binary serves every
-//! machine. `f64` always takes the portable loop: it exists for gradient
-//! checking, not speed.
+//! machine: by default the highest level the CPU has, or the one named by
+//! `MOTION_SWITCHING_ISA` (`avx512`, `avx2`, `portable`) or [`set_isa`],
+//! never one the CPU lacks ([`Isa`]). `f64` always takes the portable loop:
+//! it exists for gradient checking, not speed.
 
 use std::fmt::Debug;
 use std::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
+use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
+use std::sync::OnceLock;
 
 mod sealed {
     pub trait Sealed {}
@@ -66,6 +70,10 @@ pub trait Float:
     fn slice_from_le_bytes(bytes: &[u8]) -> Option<Vec<Self>>;
 
     /// In-place logistic sigmoid `x <- 1 / (1 + exp(-x))`.
+    ///
+    /// `f32`: within 5e-7 relative of the exact value; one code path
+    /// compiled per level, with no operation that rounds differently
+    /// between them, so every [`Isa`] gives bit-identical results.
     fn sigmoid_inplace(xs: &mut [Self]);
 
     /// `C[m x n] += A[m x k] * B[k x n]`.
@@ -73,6 +81,19 @@ pub trait Float:
     /// `A(i, p)` is `a[i * rsa + p * csa]`, row `p` of `B` starts at
     /// `b[p * ldb]` and row `i` of `C` at `c[i * ldc]`; columns of `B` and `C`
     /// are contiguous.
+    ///
+    /// Agreement between the `f32` kernel sets ([`Isa`]):
+    /// - `Avx2` is bit for bit `Portable`: the same loop (each element of
+    ///   C summed over `p` in order), and Rust never fuses `a * b + c`
+    ///   into an FMA on its own;
+    /// - `Avx512` (for `n % 16 == 0`; otherwise it runs `Avx2`) fuses each
+    ///   multiply-add into one rounding and sums panels of 256 values of
+    ///   `p` from zero before adding them to C. Both it and `Portable` are
+    ///   within `gamma(k + 1) * (|C| + sum_p |A(i,p) B(p,j)|)` of the exact
+    ///   result, `gamma(q) = q u / (1 - q u)`, `u = 2^-24`, so they differ
+    ///   by at most twice that per element.
+    ///
+    /// `f64` always runs the portable loop.
     ///
     /// # Panics
     /// Panics if a slice is too short for the given dimensions (an internal
@@ -275,30 +296,179 @@ mod x86 {
     }
 }
 
-/// Which f32 kernel set this CPU runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum KernelKind {
-    /// AVX-512 register-blocked micro-kernel.
-    Avx512,
-    /// Auto-vectorised loop compiled for AVX2 + FMA.
-    Avx2,
-    /// Portable loop (whatever the baseline target vectorises to).
+// ------------------------------------------------------ ISA selection --
+
+/// Environment variable that picks the kernels: `avx512`, `avx2` or
+/// `portable` (read once, at the first kernel call or [`isa`]).
+pub const ISA_ENV: &str = "MOTION_SWITCHING_ISA";
+
+/// Which `f32` kernel set the MTRNN runs, lowest level first.
+///
+/// Chosen at run time, one binary serving every machine: by default the
+/// highest level this CPU has, overridden by [`ISA_ENV`] or [`set_isa`].
+/// A level the CPU lacks is never used; asking for it gives the highest
+/// level below it. `Display` and `FromStr` use `"avx512"`, `"avx2"` and
+/// `"portable"`.
+///
+/// How far the levels agree with [`Isa::Portable`] is stated on
+/// [`Float::gemm_acc`] and [`Float::sigmoid_inplace`]: `Avx2` bit for bit,
+/// `Avx512` to within the rounding of a reordered, fused sum.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Isa {
+    /// Portable loops (whatever the build's baseline target vectorises to).
     Portable,
+    /// The portable loops compiled for AVX2 + FMA.
+    Avx2,
+    /// AVX-512 register-blocked GEMM micro-kernel (6 x 64 accumulators).
+    Avx512,
 }
 
-/// The f32 kernel set chosen at run time on this machine.
-pub fn kernel_kind() -> KernelKind {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return KernelKind::Avx512;
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            return KernelKind::Avx2;
+/// The former name of [`Isa`].
+pub type KernelKind = Isa;
+
+impl Isa {
+    /// Every level, lowest first.
+    pub const ALL: [Isa; 3] = [Isa::Portable, Isa::Avx2, Isa::Avx512];
+
+    /// Whether this CPU runs the level (`Avx512` needs AVX-512F and, for
+    /// its fallback, AVX2 and FMA; `Avx2` needs AVX2 and FMA).
+    pub fn is_available(self) -> bool {
+        match self {
+            Isa::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => {
+                std::arch::is_x86_feature_detected!("avx512f") && Isa::Avx2.is_available()
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
         }
     }
-    KernelKind::Portable
+
+    /// The levels this CPU runs, lowest first (always starts with `Portable`).
+    pub fn available() -> Vec<Isa> {
+        Isa::ALL.into_iter().filter(|i| i.is_available()).collect()
+    }
+
+    /// The highest level this CPU runs.
+    pub fn detect() -> Isa {
+        Isa::Avx512.clamp_to_cpu()
+    }
+
+    /// The highest level this CPU runs that is not above `self`.
+    pub fn clamp_to_cpu(self) -> Isa {
+        Isa::ALL
+            .into_iter()
+            .rev()
+            .find(|&i| i <= self && i.is_available())
+            .unwrap_or(Isa::Portable)
+    }
+
+    fn code(self) -> u8 {
+        self as u8 + 1
+    }
+
+    fn from_code(c: u8) -> Option<Isa> {
+        Isa::ALL.get(usize::from(c).checked_sub(1)?).copied()
+    }
+}
+
+impl std::fmt::Display for Isa {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(match self {
+            Isa::Portable => "portable",
+            Isa::Avx2 => "avx2",
+            Isa::Avx512 => "avx512",
+        })
+    }
+}
+
+impl std::str::FromStr for Isa {
+    type Err = crate::MtrnnError;
+
+    /// Parses `avx512`, `avx2` or `portable` (ASCII case and surrounding
+    /// blanks ignored).
+    fn from_str(s: &str) -> crate::Result<Isa> {
+        let s = s.trim();
+        Isa::ALL
+            .into_iter()
+            .find(|i| s.eq_ignore_ascii_case(&i.to_string()))
+            .ok_or_else(|| {
+                crate::MtrnnError::Invalid(format!(
+                    "unknown kernel set `{s}`: expected avx512, avx2 or portable"
+                ))
+            })
+    }
+}
+
+/// The level chosen by [`set_isa`], as [`Isa::code`]; 0: the default.
+static CHOSEN: AtomicU8 = AtomicU8::new(0);
+/// The default level: [`ISA_ENV`] clamped to the CPU, else detected.
+static DEFAULT: OnceLock<Isa> = OnceLock::new();
+/// Whether [`set_isa`] has warned about a level the CPU lacks.
+static API_WARNED: AtomicBool = AtomicBool::new(false);
+
+fn default_isa() -> Isa {
+    *DEFAULT.get_or_init(|| {
+        let detected = Isa::detect();
+        let Ok(raw) = std::env::var(ISA_ENV) else {
+            return detected;
+        };
+        if raw.trim().is_empty() {
+            return detected;
+        }
+        match raw.parse::<Isa>() {
+            Ok(want) => {
+                let got = want.clamp_to_cpu();
+                if got != want {
+                    eprintln!("mtrnn: {ISA_ENV}={raw}: this CPU has no {want}; using {got}");
+                }
+                got
+            }
+            Err(_) => {
+                eprintln!(
+                    "mtrnn: {ISA_ENV}={raw} is not avx512, avx2 or portable; using the detected {detected}"
+                );
+                detected
+            }
+        }
+    })
+}
+
+/// The `f32` kernels in use now: the level given to [`set_isa`], else
+/// [`ISA_ENV`] (clamped to the CPU), else the highest level the CPU has.
+pub fn isa() -> Isa {
+    Isa::from_code(CHOSEN.load(Ordering::Relaxed)).unwrap_or_else(default_isa)
+}
+
+/// Picks the `f32` kernels for every later kernel call in this process
+/// (all threads): `Some(level)` clamps `level` to the CPU (with a one-time
+/// warning on stderr if it had to), `None` goes back to the default
+/// ([`ISA_ENV`], else detected). Returns the level now in use.
+///
+/// Results depend on the level only as [`Isa`] states; a training run
+/// that switches midway stays valid but is not bit-reproducible.
+pub fn set_isa(level: Option<Isa>) -> Isa {
+    match level {
+        Some(want) => {
+            let got = want.clamp_to_cpu();
+            if got != want && !API_WARNED.swap(true, Ordering::Relaxed) {
+                eprintln!("mtrnn: set_isa({want}): this CPU has no {want}; using {got}");
+            }
+            CHOSEN.store(got.code(), Ordering::Relaxed);
+        }
+        None => CHOSEN.store(0, Ordering::Relaxed),
+    }
+    isa()
+}
+
+/// The `f32` kernel set in use now (the same as [`isa`]; the former name).
+pub fn kernel_kind() -> KernelKind {
+    isa()
 }
 
 /// `exp(x)` for f32, written so that a loop over it vectorises: range
@@ -373,12 +543,13 @@ impl Float for f32 {
 
     fn sigmoid_inplace(xs: &mut [Self]) {
         #[cfg(target_arch = "x86_64")]
-        match kernel_kind() {
-            // SAFETY: the CPU feature was detected at run time.
-            KernelKind::Avx512 => return unsafe { x86::sigmoid_avx512(xs) },
-            // SAFETY: as above.
-            KernelKind::Avx2 => return unsafe { x86::sigmoid_avx2(xs) },
-            KernelKind::Portable => {}
+        match isa() {
+            // SAFETY: `isa()` only returns a level the CPU has (every
+            // level passes `Isa::clamp_to_cpu`): here AVX-512F.
+            Isa::Avx512 => return unsafe { x86::sigmoid_avx512(xs) },
+            // SAFETY: as above, AVX2 and FMA.
+            Isa::Avx2 => return unsafe { x86::sigmoid_avx2(xs) },
+            Isa::Portable => {}
         }
         sigmoid_f32_portable(xs)
     }
@@ -400,16 +571,19 @@ impl Float for f32 {
             return;
         }
         #[cfg(target_arch = "x86_64")]
-        match kernel_kind() {
-            KernelKind::Avx512 if n.is_multiple_of(16) => {
-                // SAFETY: avx512f detected; bounds checked above.
+        match isa() {
+            Isa::Avx512 if n.is_multiple_of(16) => {
+                // SAFETY: `isa()` only returns a level the CPU has, and
+                // `Avx512` requires AVX-512F (and AVX2 + FMA); bounds
+                // checked above.
                 return unsafe { x86::gemm_avx512(m, n, k, a, rsa, csa, b, ldb, c, ldc) };
             }
-            KernelKind::Avx512 | KernelKind::Avx2 => {
-                // SAFETY: avx2+fma are implied by avx512f or detected.
+            Isa::Avx512 | Isa::Avx2 => {
+                // SAFETY: both levels require AVX2 and FMA
+                // (`Isa::is_available`), which the CPU then has.
                 return unsafe { x86::gemm_avx2(m, n, k, a, rsa, csa, b, ldb, c, ldc) };
             }
-            KernelKind::Portable => {}
+            Isa::Portable => {}
         }
         gemm_portable(m, n, k, a, rsa, csa, b, ldb, c, ldc)
     }

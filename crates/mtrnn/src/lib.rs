@@ -108,7 +108,7 @@ mod train;
 pub use config::{ChannelGroup, Connection, GroupConfig, InitMode, MtrnnConfig};
 pub use data::{MixSchedule, MixSegment, ResolvedMix, Sequence};
 pub use error::{MtrnnError, Result};
-pub use float::{kernel_kind, Float, KernelKind};
+pub use float::{isa, kernel_kind, set_isa, Float, Isa, KernelKind, ISA_ENV};
 pub use io::{ExtraTensor, Extras};
 pub use model::{Generation, GroupLayout, GroupState, InitialState, Mtrnn, State};
 pub use pca::{pca_group, GroupPca, Pca};
