@@ -633,12 +633,10 @@ fn counted(n: usize, thing: &str) -> String {
     format!("{n} {thing}{}", if n == 1 { "" } else { "s" })
 }
 
-/// One run on one line.
-fn row_line(r: &SweepRow) -> String {
-    format!(
-        "CAE {} MTRNN {}: test {}, training patterns {}, blind {}, MSE {}, tip {} cm, recovery {}, {} s ({})",
-        r.cae_seed,
-        r.mtrnn_seed,
+/// A row's figures as the table and the progress line show them: test,
+/// training patterns, blind, MSE, tool-point error, recovery, wall time.
+fn cells(r: &SweepRow) -> [String; 7] {
+    [
         ratio(r.test_successes, r.test_trials),
         ratio(r.train_successes, r.train_trials),
         ratio(r.blind_successes, r.blind_trials),
@@ -646,7 +644,15 @@ fn row_line(r: &SweepRow) -> String {
         real(r.tip_error_cm, 2),
         ratio(r.recovered, r.slipped),
         real(r.wall_s, 1),
-        r.dir
+    ]
+}
+
+/// One run on one line.
+fn row_line(r: &SweepRow) -> String {
+    let [test, train, blind, mse, tip, recovery, wall] = cells(r);
+    format!(
+        "CAE {} MTRNN {}: test {test}, training patterns {train}, blind {blind}, MSE {mse}, tip {tip} cm, recovery {recovery}, {wall} s ({})",
+        r.cae_seed, r.mtrnn_seed, r.dir
     )
 }
 
@@ -722,16 +728,10 @@ fn markdown(plan: &SweepPlan, machine: &Machine, rows: &[SweepRow]) -> Result<St
     );
     for r in rows {
         md.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | `{}` |\n",
+            "| {} | {} | {} | `{}` |\n",
             r.cae_seed,
             r.mtrnn_seed,
-            ratio(r.test_successes, r.test_trials),
-            ratio(r.train_successes, r.train_trials),
-            ratio(r.blind_successes, r.blind_trials),
-            real(r.mse_per_joint_step, 5),
-            real(r.tip_error_cm, 2),
-            ratio(r.recovered, r.slipped),
-            real(r.wall_s, 1),
+            cells(r).join(" | "),
             r.dir
         ));
     }
