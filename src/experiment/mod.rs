@@ -272,6 +272,11 @@ impl Experiment {
     /// written.
     pub fn prepare(&self) -> Result<Prepared> {
         self.config.validate()?;
+        self.prepare_valid()
+    }
+
+    /// [`Experiment::prepare`] on settings already validated.
+    fn prepare_valid(&self) -> Result<Prepared> {
         let rd = RunDir::create(&self.options.out)?;
         let mut times = StageTimes::default();
         let (mut train, mut test) = self.data_stage(&rd, &mut times)?;
@@ -629,7 +634,7 @@ impl Experiment {
         let rd = RunDir::create(out)?;
         rd.discard("report", &REPORT_FILES)?;
         rd.write("config.json", serde_json::to_string_pretty(c)?.as_bytes())?;
-        let p = self.prepare()?;
+        let p = self.prepare_valid()?;
         let mut times = p.times.clone();
         // 5. Trials.
         let t = Instant::now();
