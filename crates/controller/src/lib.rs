@@ -88,6 +88,7 @@
 
 pub mod adapters;
 mod control;
+mod ensemble;
 mod error;
 mod io;
 pub mod monitor;
@@ -99,6 +100,7 @@ pub use control::{
     Controller, ControllerConfig, Faults, Filtered, Identity, OnSourceEnd, RowLayout, RunReport,
     Safety, Scaling, Timing,
 };
+pub use ensemble::Ensemble;
 pub use error::{ControlError, DeviceError};
 pub use io::atomic_write;
 pub use telemetry::{StepRecord, Telemetry, Timings};
