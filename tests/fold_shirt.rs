@@ -3,7 +3,8 @@
 //! reuse of cached stages on a rerun.
 
 use motion_switching::experiment::cli::main_with_args;
-use motion_switching::experiment::{Experiment, ExperimentConfig, RunOptions};
+use motion_switching::experiment::{Experiment, ExperimentConfig, Layout, RunOptions};
+use motion_switching::foldsim::ShirtPosition;
 use motion_switching::sequencer::Instruction;
 
 #[test]
@@ -52,10 +53,21 @@ fn quick_run_writes_a_complete_run_directory_and_reuses_it() {
         "attractor_radius",
         "step_p99_ms",
         "wall_s",
+        "layout",
+        "image_mix",
+        "blind_trials",
+        "blind_successes",
     ] {
         assert!(json.get(key).is_some(), "report.json lacks {key}");
     }
     assert_eq!(json["trials"], report.trials);
+    assert_eq!(json["layout"], "default");
+    assert_eq!(
+        json["image_mix"],
+        f64::from(ExperimentConfig::quick().trials.mix_image)
+    );
+    // The blind ablation runs the same trials as the sighted loop.
+    assert_eq!(json["blind_trials"], report.trials);
 
     // A rerun reuses every trained stage: the weights are not rewritten.
     let modified = |f: &str| std::fs::metadata(out.join(f)).unwrap().modified().unwrap();
@@ -126,6 +138,91 @@ fn quick_run_writes_a_complete_run_directory_and_reuses_it() {
     assert_eq!(run.cycles[0].1, "Left");
     assert_eq!(run.frames.len(), 1 + 2 * 152);
     assert_eq!(run.segments[1].start, 152);
+}
+
+/// `--layout wide` spreads the positions 1.5x in depth and 2x sideways,
+/// widens the reach box, and says so in the report.
+#[test]
+fn the_wide_layout_runs_end_to_end_and_is_named_in_the_report() {
+    let wide = Layout::Wide;
+    let train = wide.training_positions();
+    let span = |f: fn(&ShirtPosition) -> f64| {
+        let v: Vec<f64> = train.iter().map(f).collect();
+        v.iter().cloned().fold(f64::MIN, f64::max) - v.iter().cloned().fold(f64::MAX, f64::min)
+    };
+    assert!(span(|p| p.x) >= 0.09 - 1e-12 && span(|p| p.y) >= 0.04 - 1e-12);
+    let test = wide.test_positions();
+    assert_eq!(test.len(), 6);
+    assert_eq!(test.iter().filter(|p| train.contains(p)).count(), 4);
+    // The full preset is within reach (every waypoint solved by IK).
+    ExperimentConfig::with_layout(wide).validate().unwrap();
+
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("wide");
+    let args = [
+        "fold_shirt",
+        "--quick",
+        "--layout",
+        "wide",
+        "--quiet",
+        "--no-figures",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let report = main_with_args(args).unwrap().unwrap();
+    assert_eq!(report.layout, "wide");
+    let config: ExperimentConfig =
+        serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config.data.train_positions, train[..2].to_vec());
+    assert_eq!(config.data.world.cell.reach_x, wide.reach_x());
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(json["layout"], "wide");
+    assert_eq!(json["blind_trials"], json["trials"]);
+}
+
+/// `--ensemble 2` trains two MTRNNs (seeds 1000 apart), keys both, runs
+/// the trials on their mean, and reuses both on a rerun.
+#[test]
+fn an_ensemble_is_trained_keyed_and_reused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("ensemble");
+    let args = [
+        "fold_shirt",
+        "--quick",
+        "--ensemble",
+        "2",
+        "--image-mix",
+        "0.5",
+        "--recovery-trials",
+        "0",
+        "--quiet",
+        "--no-figures",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let report = main_with_args(args).unwrap().unwrap();
+    assert_eq!(report.image_mix, 0.5);
+    assert_eq!(report.mtrnn.member_final_losses.len(), 2);
+    let key: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("mtrnn.key.json")).unwrap())
+            .unwrap();
+    for f in [
+        "mtrnn.safetensors",
+        "mtrnn_m1.safetensors",
+        "mtrnn_loss.csv",
+        "mtrnn_m1_loss.csv",
+    ] {
+        assert!(key["files"].get(f).is_some(), "the key lacks {f}");
+    }
+    assert_eq!(key["settings"]["ensemble"], 2);
+    let a = motion_switching::mtrnn::Mtrnn::<f32>::load(out.join("mtrnn.safetensors")).unwrap();
+    let b = motion_switching::mtrnn::Mtrnn::<f32>::load(out.join("mtrnn_m1.safetensors")).unwrap();
+    assert_ne!(a.weights(), b.weights(), "the members differ");
+    let again = main_with_args(args).unwrap().unwrap();
+    assert_eq!(again.stage_times.mtrnn_s, 0.0);
+    assert_eq!(again.successes, report.successes);
+    assert_eq!(again.mse_per_joint_step, report.mse_per_joint_step);
 }
 
 #[test]

@@ -10,7 +10,7 @@ use clap::error::ErrorKind;
 use clap::Parser;
 use foldsim::ShirtPosition;
 
-use super::{sweep, Experiment, ExperimentConfig, Report, RunOptions};
+use super::{sweep, Experiment, ExperimentConfig, Layout, Report, RunOptions};
 
 /// Command-line options of the folding experiment.
 #[derive(Parser, Debug)]
@@ -33,6 +33,12 @@ pub struct Args {
     /// the flags below override it. Not with `--quick`.
     #[arg(long, conflicts_with = "quick")]
     pub config: Option<PathBuf>,
+    /// Where the shirt lies: `default` (the paper's 6 x 2 cm spread) or
+    /// `wide` (9 x 4 cm, where the camera must tell the position). Sets the
+    /// training and test positions and the reach box; `--train-position`
+    /// and `--test-position` override it.
+    #[arg(long, value_enum)]
+    pub layout: Option<Layout>,
     /// A training shirt position, `label:x,y` or `x,y` (m); repeatable.
     #[arg(long = "train-position", value_parser = parse_position)]
     pub train_positions: Vec<ShirtPosition>,
@@ -85,6 +91,14 @@ pub struct Args {
     /// paper's set-up, the CAE sees the MTRNN's training frames only).
     #[arg(long)]
     pub cae_positions: Option<usize>,
+    /// MTRNNs in the ensemble (1: a single MTRNN, as in the paper), trained
+    /// from seeds 1000 apart and averaged in the trials.
+    #[arg(long)]
+    pub ensemble: Option<usize>,
+    /// Share of the network's own prediction in the image channels in the
+    /// trials (0: the camera alone; 1: blind).
+    #[arg(long)]
+    pub image_mix: Option<f32>,
     /// Skip the figures and the GIF.
     #[arg(long)]
     pub no_figures: bool,
@@ -186,9 +200,14 @@ impl Args {
                     p.display()
                 )
             })?,
-            None if self.quick => ExperimentConfig::quick(),
+            None if self.quick => {
+                ExperimentConfig::quick_on(self.layout.unwrap_or(Layout::Default))
+            }
             None => ExperimentConfig::default(),
         };
+        if let (Some(layout), false) = (self.layout, self.quick) {
+            layout.apply(&mut c);
+        }
         if !self.train_positions.is_empty() {
             c.data.train_positions = self.train_positions.clone();
         }
@@ -233,6 +252,8 @@ impl Args {
             c.cae.epochs => self.cae_epochs,
             c.cae.steps_per_epoch => self.cae_steps,
             c.cae.extra_positions => self.cae_positions,
+            c.mtrnn.ensemble => self.ensemble,
+            c.trials.mix_image => self.image_mix,
         }
         c.validate()?;
         if let Some(p) = &self.position {

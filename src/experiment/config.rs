@@ -96,8 +96,35 @@ pub struct MtrnnStage {
     pub train_mix_motor: f64,
     /// Same for the image features.
     pub train_mix_image: f64,
-    /// Seed of weights and noise.
+    /// Seed of weights and noise (of the first ensemble member; member `k`
+    /// has [`MtrnnStage::member_seed`]).
     pub seed: u64,
+    /// Ensemble members: this many MTRNNs trained alike from different
+    /// seeds, run side by side in the trials on the same input, their
+    /// outputs averaged ([`controller::Ensemble`]). 1: a single MTRNN, as
+    /// in the paper. None of them is chosen over another.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub ensemble: usize,
+}
+
+impl MtrnnStage {
+    /// The seed of ensemble member `k` (member 0: [`MtrnnStage::seed`]);
+    /// members lie 1000 apart, so that the seeds of a sweep's runs (which
+    /// are consecutive) never share a member.
+    pub fn member_seed(&self, k: usize) -> u64 {
+        self.seed.wrapping_add(1000 * k as u64)
+    }
+}
+
+/// 1 (the serde default of [`MtrnnStage::ensemble`]).
+fn one() -> usize {
+    1
+}
+
+/// Whether `n` is 1 (settings of a single MTRNN are written as before the
+/// field existed, and their cached stages stay valid).
+fn is_one(n: &usize) -> bool {
+    *n == 1
 }
 
 /// Closed-loop trials.
@@ -120,9 +147,9 @@ pub struct TrialConfig {
     pub max_joint_step: f64,
     /// Trials with an injected grasp slip for the error-recovery study.
     pub recovery_trials: usize,
-    /// Also run the test pattern once per test position blind (image mix
-    /// 1: the camera's features never reach the network), to show what the
-    /// camera contributes.
+    /// Also run every test-pattern trial once more blind (image mix 1: the
+    /// camera's features never reach the network), at the same positions
+    /// and shirt shifts, to show what the camera contributes.
     #[serde(default)]
     pub blind_ablation: bool,
     /// Seed of the trials' jitter and slips.
@@ -160,6 +187,7 @@ impl Default for ExperimentConfig {
                 train_mix_motor: 0.9,
                 train_mix_image: 0.0,
                 seed: 7,
+                ensemble: 1,
             },
             trials: TrialConfig {
                 test_trials: 24,
@@ -176,12 +204,115 @@ impl Default for ExperimentConfig {
     }
 }
 
+/// Where the shirt lies: a preset of training and test positions (and the
+/// reach box they need). The test positions are always the four training
+/// positions and the two between them (`p12`, `p34`), in depth order, as
+/// in the paper's Fig. 3.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Layout {
+    /// The paper's set-up as simulated here ([`training_positions`]):
+    /// 6 cm in depth (x 0.27 to 0.33 m) and 2 cm sideways (y +-0.01 m).
+    /// So close that the task can nearly be done from memory.
+    Default,
+    /// 1.5x the depth and 2x the sideways spread: x 0.255 to 0.345 m (9 cm)
+    /// and y +-0.02 m (4 cm), so that where the shirt lies has to be seen.
+    /// The folds then need the reach box to span x 0.17 to 0.43 m instead
+    /// of 0.20 to 0.40 (the Nextage reaches x 0.15 to 0.45 m pointing down
+    /// near the table's height; every waypoint is still solved by IK).
+    Wide,
+}
+
+impl Layout {
+    /// The name used on the command line and in `report.json`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Layout::Default => "default",
+            Layout::Wide => "wide",
+        }
+    }
+
+    /// The training positions `p1`..`p4`.
+    pub fn training_positions(self) -> Vec<ShirtPosition> {
+        match self {
+            Layout::Default => training_positions(),
+            Layout::Wide => vec![
+                ShirtPosition::new("p1", 0.255, -0.02),
+                ShirtPosition::new("p2", 0.285, 0.02),
+                ShirtPosition::new("p3", 0.315, -0.02),
+                ShirtPosition::new("p4", 0.345, 0.02),
+            ],
+        }
+    }
+
+    /// The test positions: the training ones and `p12`, `p34` halfway
+    /// between p1 and p2, and p3 and p4.
+    pub fn test_positions(self) -> Vec<ShirtPosition> {
+        match self {
+            Layout::Default => test_positions(),
+            Layout::Wide => {
+                let t = self.training_positions();
+                let mid = |label: &str, a: &ShirtPosition, b: &ShirtPosition| {
+                    ShirtPosition::new(label, (a.x + b.x) / 2.0, (a.y + b.y) / 2.0)
+                };
+                vec![
+                    t[0].clone(),
+                    mid("p12", &t[0], &t[1]),
+                    t[1].clone(),
+                    t[2].clone(),
+                    mid("p34", &t[2], &t[3]),
+                    t[3].clone(),
+                ]
+            }
+        }
+    }
+
+    /// The reach box's depth range this layout needs (m).
+    pub fn reach_x(self) -> [f64; 2] {
+        match self {
+            Layout::Default => foldsim::CellConfig::default().reach_x,
+            Layout::Wide => [0.17, 0.43],
+        }
+    }
+
+    /// Sets the positions and the reach box of `c` to this layout.
+    pub fn apply(self, c: &mut ExperimentConfig) {
+        c.data.train_positions = self.training_positions();
+        c.data.test_positions = self.test_positions();
+        c.data.world.cell.reach_x = self.reach_x();
+    }
+
+    /// The layout whose positions `c` uses (every training position one of
+    /// the layout's training positions, every test position one of its test
+    /// positions, as in the smoke configuration's subset), or `None` for
+    /// positions of one's own.
+    pub fn of(c: &ExperimentConfig) -> Option<Layout> {
+        [Layout::Default, Layout::Wide].into_iter().find(|l| {
+            let (train, test) = (l.training_positions(), l.test_positions());
+            c.data.train_positions.iter().all(|p| train.contains(p))
+                && c.data.test_positions.iter().all(|p| test.contains(p))
+        })
+    }
+}
+
 impl ExperimentConfig {
+    /// The default settings on another layout.
+    pub fn with_layout(layout: Layout) -> Self {
+        let mut c = ExperimentConfig::default();
+        layout.apply(&mut c);
+        c
+    }
+
     /// A smoke configuration for CI: every stage runs, on small images,
     /// two training positions, few epochs and few trials. Its numbers mean
     /// nothing; it shows the pipeline holds together.
     pub fn quick() -> Self {
-        let mut c = ExperimentConfig::default();
+        ExperimentConfig::quick_on(Layout::Default)
+    }
+
+    /// The smoke configuration on `layout`'s first two training positions.
+    pub fn quick_on(layout: Layout) -> Self {
+        let mut c = ExperimentConfig::with_layout(layout);
         c.data.world.camera.width = 32;
         c.data.world.camera.height = 32;
         c.data.train_positions.truncate(2);
@@ -248,6 +379,7 @@ impl ExperimentConfig {
         check_real("mtrnn.input_noise_std", m.input_noise_std, 0.0, 1.0, true)?;
         check_real("mtrnn.train_mix_motor", m.train_mix_motor, 0.0, 1.0, true)?;
         check_real("mtrnn.train_mix_image", m.train_mix_image, 0.0, 1.0, true)?;
+        check_count("mtrnn.ensemble", m.ensemble, 1, 64)?;
         let t = &self.trials;
         check_count("trials.test_trials", t.test_trials, 1, MAX_TRIALS)?;
         check_count(

@@ -35,7 +35,7 @@ use mtrnn::Mtrnn;
 use sequencer::{ChannelLayout, Dataset, Normaliser, Role, TaskSet};
 use serde::Serialize;
 
-pub use config::{CaeStage, DataConfig, ExperimentConfig, MtrnnStage, TrialConfig};
+pub use config::{CaeStage, DataConfig, ExperimentConfig, Layout, MtrnnStage, TrialConfig};
 pub use report::Report;
 use rundir::{Reuse, RunDir};
 use trial::{Models, SlipPlan, TrialRun, TrialRunner, TrialSpec};
@@ -196,8 +196,10 @@ pub struct Prepared {
     pub cae: cae::Cae,
     /// What its training did.
     pub cae_outcome: models::CaeOutcome,
-    /// The MTRNN.
+    /// The MTRNN (the first ensemble member).
     pub mtrnn: Mtrnn<f32>,
+    /// The other ensemble members (none for a single MTRNN).
+    pub mtrnn_members: Vec<Mtrnn<f32>>,
     /// What its training did.
     pub mtrnn_outcome: models::MtrnnOutcome,
     /// The normaliser of the 27-channel rows.
@@ -316,13 +318,15 @@ impl Experiment {
         let normaliser = models::fit_normaliser(&train)?;
         normaliser.save(rd.path("normaliser.safetensors"))?;
         rd.wrote("normaliser.safetensors");
-        let (mtrnn, mtrnn_outcome) = self.mtrnn_stage(&rd, &train, &normaliser, &mut times)?;
+        let (mut mtrnns, mtrnn_outcome) = self.mtrnn_stage(&rd, &train, &normaliser, &mut times)?;
+        let mtrnn = mtrnns.remove(0);
         Ok(Prepared {
             train,
             test,
             cae,
             cae_outcome,
             mtrnn,
+            mtrnn_members: mtrnns,
             mtrnn_outcome,
             normaliser,
             monitor: check.monitor,
@@ -493,44 +497,78 @@ impl Experiment {
     }
 
     /// Stage 4, the MTRNN: `mtrnn.safetensors`, `mtrnn_outcome.json` and
-    /// `mtrnn_loss.csv`.
+    /// `mtrnn_loss.csv`; for an ensemble also `mtrnn_m{k}.safetensors` and
+    /// `mtrnn_m{k}_loss.csv` for members k = 1, 2, ... The MTRNNs come
+    /// back member 0 first.
     fn mtrnn_stage(
         &self,
         rd: &RunDir,
         train: &Dataset,
         normaliser: &Normaliser,
         times: &mut StageTimes,
-    ) -> Result<(Mtrnn<f32>, models::MtrnnOutcome)> {
+    ) -> Result<(Vec<Mtrnn<f32>>, models::MtrnnOutcome)> {
         let c = &self.config;
-        let files = ["mtrnn.safetensors", "mtrnn_outcome.json", "mtrnn_loss.csv"];
+        let members = c.mtrnn.ensemble;
+        let weights: Vec<String> = (0..members).map(member_weights).collect();
+        let logs: Vec<String> = (0..members).map(member_log).collect();
+        let outcome_file = "mtrnn_outcome.json";
+        let mut files: Vec<&str> = vec![&weights[0], outcome_file, &logs[0]];
+        for k in 1..members {
+            files.extend([weights[k].as_str(), logs[k].as_str()]);
+        }
         if self.reusable(rd, "mtrnn", &c.mtrnn, &["cae"])? {
-            println!("mtrnn: reusing {}", rd.path(files[0]).display());
-            let m = Mtrnn::<f32>::load(rd.path(files[0]))
-                .map_err(|e| cached_file(e, &rd.path(files[0])))?;
-            return Ok((m, read_json(&rd.path(files[1]))?));
+            println!("mtrnn: reusing {}", rd.path(&weights[0]).display());
+            let models = weights
+                .iter()
+                .map(|w| Mtrnn::<f32>::load(rd.path(w)).map_err(|e| cached_file(e, &rd.path(w))))
+                .collect::<Result<Vec<_>>>()?;
+            return Ok((models, read_json(&rd.path(outcome_file))?));
         }
         rd.begin("mtrnn")?;
         let seqs = models::sequences(train, normaliser)?;
-        println!(
-            "mtrnn: training {}/{}/{} on {} sequences for {} epochs",
-            train.width(),
-            c.mtrnn.cf,
-            c.mtrnn.cs,
-            seqs.len(),
-            c.mtrnn.epochs
-        );
-        // A fresh log (an earlier run's rows never mix with this one's).
-        rd.write(files[2], b"")?;
-        let (m, outcome) = models::train_mtrnn(
-            &c.mtrnn,
-            train.layout(),
-            &seqs,
-            Some(rd.path(files[2])),
-            self.options.progress,
+        let mut trained = Vec::with_capacity(members);
+        let mut outcomes = Vec::with_capacity(members);
+        for k in 0..members {
+            let stage = MtrnnStage {
+                seed: c.mtrnn.member_seed(k),
+                ..c.mtrnn.clone()
+            };
+            println!(
+                "mtrnn: training {}/{}/{} on {} sequences for {} epochs{}",
+                train.width(),
+                c.mtrnn.cf,
+                c.mtrnn.cs,
+                seqs.len(),
+                c.mtrnn.epochs,
+                if members > 1 {
+                    format!(
+                        " (ensemble member {} of {members}, seed {})",
+                        k + 1,
+                        stage.seed
+                    )
+                } else {
+                    String::new()
+                }
+            );
+            // A fresh log (an earlier run's rows never mix with this one's).
+            rd.write(&logs[k], b"")?;
+            let (m, outcome) = models::train_mtrnn(
+                &stage,
+                train.layout(),
+                &seqs,
+                Some(rd.path(&logs[k])),
+                self.options.progress,
+            )?;
+            m.save(rd.path(&weights[k]))?;
+            rd.wrote(&weights[k]);
+            trained.push(m);
+            outcomes.push(outcome);
+        }
+        let outcome = models::MtrnnOutcome::of_members(&outcomes);
+        rd.write(
+            outcome_file,
+            serde_json::to_string_pretty(&outcome)?.as_bytes(),
         )?;
-        m.save(rd.path(files[0]))?;
-        rd.wrote(files[0]);
-        rd.write(files[1], serde_json::to_string_pretty(&outcome)?.as_bytes())?;
         rd.finish("mtrnn", &c.mtrnn, &["cae"], &files)?;
         times.mtrnn_s = outcome.seconds;
         println!(
@@ -541,7 +579,7 @@ impl Experiment {
                 .final_loss
                 .map_or_else(|| "- (no epoch ran)".to_string(), |l| format!("{l:.2e}"))
         );
-        Ok((m, outcome))
+        Ok((trained, outcome))
     }
 
     /// Stage 3's check: the fold-stage monitor, fitted on the training
@@ -606,6 +644,7 @@ impl Experiment {
             models: Models {
                 cae: &p.cae,
                 mtrnn: &p.mtrnn,
+                members: &p.mtrnn_members,
                 normaliser: &p.normaliser,
                 monitor: Some(&p.monitor),
             },
@@ -768,22 +807,18 @@ impl Experiment {
             }
         }
         if c.trials.blind_ablation {
-            if let Some(pat) = test_patterns.first() {
-                for p in pos {
-                    specs.push((
-                        4,
-                        TrialSpec {
-                            label: format!("blind {} at {}", pat.name, p.label),
-                            pattern: pat.name.clone(),
-                            subtasks: data::subtasks_of(pat)?,
-                            position: self.jittered(p, 0, 4),
-                            slip: None,
-                            recover: false,
-                            keep_frames: false,
-                        },
-                    ));
-                }
-            }
+            // The same trials as the test pattern's (same positions, same
+            // shirt shifts, same count), with the camera cut off.
+            let blind: Vec<_> = specs
+                .iter()
+                .filter(|(kind, _)| *kind == 0)
+                .map(|(_, spec)| TrialSpec {
+                    label: spec.label.replacen("test", "blind", 1),
+                    keep_frames: false,
+                    ..spec.clone()
+                })
+                .collect();
+            specs.extend(blind.into_iter().map(|spec| (4, spec)));
         }
         let blind_runner = TrialRunner {
             models: runner.models,
@@ -832,6 +867,25 @@ impl Experiment {
         }
         b.finish();
         Ok(r)
+    }
+}
+
+/// The weights file of MTRNN ensemble member `k` (member 0: the single
+/// MTRNN's `mtrnn.safetensors`).
+pub fn member_weights(k: usize) -> String {
+    if k == 0 {
+        "mtrnn.safetensors".into()
+    } else {
+        format!("mtrnn_m{k}.safetensors")
+    }
+}
+
+/// The loss log of ensemble member `k` (member 0: `mtrnn_loss.csv`).
+pub fn member_log(k: usize) -> String {
+    if k == 0 {
+        "mtrnn_loss.csv".into()
+    } else {
+        format!("mtrnn_m{k}_loss.csv")
     }
 }
 

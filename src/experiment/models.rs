@@ -202,8 +202,35 @@ pub struct MtrnnOutcome {
     /// Final training loss; `None` when no epoch ran.
     #[serde(default)]
     pub final_loss: Option<f64>,
-    /// Training wall time (s).
+    /// Training wall time (s), all members.
     pub seconds: f64,
+    /// Final training loss of each ensemble member (empty for a single
+    /// MTRNN, whose loss is `final_loss`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub member_final_losses: Vec<Option<f64>>,
+}
+
+impl MtrnnOutcome {
+    /// The outcome of an ensemble from its members' (one member: that
+    /// member's). The loss is the members' mean, the time their sum.
+    pub fn of_members(members: &[MtrnnOutcome]) -> MtrnnOutcome {
+        if let [one] = members {
+            return one.clone();
+        }
+        let losses: Vec<Option<f64>> = members.iter().map(|m| m.final_loss).collect();
+        let final_loss = losses
+            .iter()
+            .copied()
+            .collect::<Option<Vec<f64>>>()
+            .filter(|l| !l.is_empty())
+            .map(|l| l.iter().sum::<f64>() / l.len() as f64);
+        MtrnnOutcome {
+            epochs: members.first().map_or(0, |m| m.epochs),
+            final_loss,
+            seconds: members.iter().map(|m| m.seconds).sum(),
+            member_final_losses: losses,
+        }
+    }
 }
 
 /// Trains the MTRNN on the normalised training sequences. The instruction
@@ -253,6 +280,7 @@ pub fn train_mtrnn(
             epochs: report.epochs_completed,
             final_loss,
             seconds: report.seconds,
+            member_final_losses: Vec::new(),
         },
     ))
 }

@@ -67,6 +67,12 @@ pub struct RecoveryReport {
 /// The headline results.
 #[derive(Clone, Debug, Serialize)]
 pub struct Report {
+    /// The shirt positions' preset (`default`, `wide`), or `custom` for
+    /// positions given one by one.
+    pub layout: String,
+    /// Share of the network's own prediction in the image channels at run
+    /// time (`trials.mix_image`): the camera has `1 - image_mix` of the say.
+    pub image_mix: f64,
     /// Test-pattern trials run.
     pub trials: usize,
     /// Of those, successes.
@@ -88,7 +94,8 @@ pub struct Report {
     pub train_successes: usize,
     /// Training-pattern MSE per joint per step.
     pub train_mse_per_joint_step: f64,
-    /// Blind ablation (image mix 1): trials and successes.
+    /// Blind ablation (image mix 1, the same trials as the test pattern's):
+    /// trials.
     pub blind_trials: usize,
     /// Of those, successes.
     pub blind_successes: usize,
@@ -279,6 +286,10 @@ pub fn build(i: &Inputs<'_>) -> Result<Report> {
     };
     let successes = test.iter().filter(|t| t.success).count();
     Ok(Report {
+        layout: super::Layout::of(i.config)
+            .map_or("custom", |l| l.name())
+            .to_string(),
+        image_mix: f64::from(i.config.trials.mix_image),
         trials: test.len(),
         successes,
         success_rate: successes as f64 / test.len().max(1) as f64,

@@ -10,8 +10,8 @@ use controller::adapters::{
 use controller::monitor::{StageCheck, StageMonitor};
 use controller::sim::{SimCamera, SimCell, SimRobot};
 use controller::{
-    Controller, ControllerConfig, Faults, FeatureEncoder, InstructionSource, Policy, RowLayout,
-    SystemClock, Timing,
+    Controller, ControllerConfig, Ensemble, Faults, FeatureEncoder, InstructionSource, Policy,
+    RowLayout, SystemClock, Timing,
 };
 use foldsim::record::record_subtask;
 use foldsim::{
@@ -69,8 +69,10 @@ pub fn stage_after(done: &[Subtask]) -> Option<usize> {
 pub struct Models<'a> {
     /// The CAE (its encoder).
     pub cae: &'a cae::Cae,
-    /// The MTRNN.
+    /// The MTRNN (the first ensemble member).
     pub mtrnn: &'a Mtrnn<f32>,
+    /// The other ensemble members (empty for a single MTRNN).
+    pub members: &'a [Mtrnn<f32>],
     /// The normaliser of the 27-channel rows.
     pub normaliser: &'a Normaliser,
     /// The fold-stage monitor (for error recovery).
@@ -264,7 +266,8 @@ impl InstructionSource for Source {
     }
 }
 
-type SimController = Controller<SimCamera, CaeEncoder, MtrnnPolicy, SimRobot, Source, SystemClock>;
+type SimController =
+    Controller<SimCamera, CaeEncoder, Ensemble<MtrnnPolicy>, SimRobot, Source, SystemClock>;
 
 impl TrialRunner<'_> {
     fn channel(
@@ -281,8 +284,12 @@ impl TrialRunner<'_> {
     }
 
     fn controller(&self, cell: &SimCell, source: Source) -> Result<SimController> {
-        let policy = MtrnnPolicy::new(self.models.mtrnn.clone(), InitialState::Learned(0))
+        let members = std::iter::once(self.models.mtrnn)
+            .chain(self.models.members)
+            .map(|m| MtrnnPolicy::new(m.clone(), InitialState::Learned(0)))
+            .collect::<Result<Vec<_>, _>>()
             .map_err(|e| anyhow::anyhow!(e.0))?;
+        let policy = Ensemble::new(members).map_err(|e| anyhow::anyhow!(e.0))?;
         let encoder = CaeEncoder::new(self.models.cae).map_err(|e| anyhow::anyhow!(e.0))?;
         check_encoder(&encoder, self.world)?;
         let config = ControllerConfig {
