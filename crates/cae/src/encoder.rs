@@ -590,6 +590,13 @@ impl FrameEncoder {
         Self::with_options(cae, isa(), sharing)
     }
 
+    /// An encoder that works on the calling thread alone (no helper
+    /// thread), for callers that run several encoders side by side, one
+    /// per core. Its features equal [`FrameEncoder::new`]'s bit for bit.
+    pub fn single_threaded(cae: &Cae) -> Result<FrameEncoder> {
+        Self::with_options(cae, isa(), Sharing::Off)
+    }
+
     /// [`FrameEncoder::new`] with the given kernels and sharing (a helper
     /// thread when any layer is shared).
     pub(crate) fn with_options(cae: &Cae, isa: Isa, sharing: Sharing) -> Result<FrameEncoder> {

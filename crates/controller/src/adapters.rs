@@ -235,7 +235,21 @@ impl CaeEncoder {
     /// # Errors
     /// When the encoder cannot be prepared from the model.
     pub fn new(cae: &cae::Cae) -> Result<Self, DeviceError> {
-        let encoder = cae::FrameEncoder::new(cae).map_err(|e| DeviceError::new(e.to_string()))?;
+        Self::from_encoder(cae::FrameEncoder::new(cae))
+    }
+
+    /// Like [`CaeEncoder::new`], on the calling thread alone
+    /// ([`cae::FrameEncoder::single_threaded`]), for loops that run side
+    /// by side, one per core. The same features bit for bit.
+    ///
+    /// # Errors
+    /// When the encoder cannot be prepared from the model.
+    pub fn single_threaded(cae: &cae::Cae) -> Result<Self, DeviceError> {
+        Self::from_encoder(cae::FrameEncoder::single_threaded(cae))
+    }
+
+    fn from_encoder(encoder: cae::Result<cae::FrameEncoder>) -> Result<Self, DeviceError> {
+        let encoder = encoder.map_err(|e| DeviceError::new(e.to_string()))?;
         Ok(Self {
             dim: encoder.dim(),
             size: encoder.image_size(),
