@@ -91,6 +91,11 @@ pub struct Args {
     /// paper's set-up, the CAE sees the MTRNN's training frames only).
     #[arg(long)]
     pub cae_positions: Option<usize>,
+    /// Trials run side by side (default: one per core). The results do
+    /// not depend on it; the control-step times do: 1 gives the timing of a
+    /// loop that has the machine to itself.
+    #[arg(long)]
+    pub trial_threads: Option<usize>,
     /// MTRNNs in the ensemble (1: a single MTRNN, as in the paper), trained
     /// from seeds 1000 apart and averaged in the trials.
     #[arg(long)]
@@ -302,6 +307,11 @@ where
         retrain: args.retrain,
         progress: !args.quiet,
         figures: !args.no_figures,
+        trial_threads: match args.trial_threads {
+            Some(0) => bail!("--trial-threads must be at least 1"),
+            Some(n) => n,
+            None => RunOptions::default().trial_threads,
+        },
     };
     if args.sweep {
         let cae = sweep::seeds(

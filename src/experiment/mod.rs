@@ -51,6 +51,11 @@ pub struct RunOptions {
     pub progress: bool,
     /// Write figures and the GIF.
     pub figures: bool,
+    /// Trials run side by side (default: one per core). Results do not
+    /// depend on it; the control-step times do (with several, each frame
+    /// is encoded on its trial's thread alone, and the trials share the
+    /// memory bus).
+    pub trial_threads: usize,
 }
 
 impl Default for RunOptions {
@@ -60,6 +65,7 @@ impl Default for RunOptions {
             retrain: false,
             progress: true,
             figures: true,
+            trial_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
         }
     }
 }
@@ -526,45 +532,86 @@ impl Experiment {
         }
         rd.begin("mtrnn")?;
         let seqs = models::sequences(train, normaliser)?;
-        let mut trained = Vec::with_capacity(members);
-        let mut outcomes = Vec::with_capacity(members);
-        for k in 0..members {
-            let stage = MtrnnStage {
+        let started = Instant::now();
+        let stages: Vec<MtrnnStage> = (0..members)
+            .map(|k| MtrnnStage {
                 seed: c.mtrnn.member_seed(k),
                 ..c.mtrnn.clone()
-            };
-            println!(
-                "mtrnn: training {}/{}/{} on {} sequences for {} epochs{}",
-                train.width(),
-                c.mtrnn.cf,
-                c.mtrnn.cs,
-                seqs.len(),
-                c.mtrnn.epochs,
-                if members > 1 {
-                    format!(
-                        " (ensemble member {} of {members}, seed {})",
-                        k + 1,
-                        stage.seed
-                    )
-                } else {
-                    String::new()
-                }
-            );
-            // A fresh log (an earlier run's rows never mix with this one's).
-            rd.write(&logs[k], b"")?;
-            let (m, outcome) = models::train_mtrnn(
-                &stage,
+            })
+            .collect();
+        println!(
+            "mtrnn: training {}/{}/{} on {} sequences for {} epochs{}",
+            train.width(),
+            c.mtrnn.cf,
+            c.mtrnn.cs,
+            seqs.len(),
+            c.mtrnn.epochs,
+            if members > 1 {
+                let seeds: Vec<String> = stages.iter().map(|s| s.seed.to_string()).collect();
+                format!(
+                    ", an ensemble of {members} (seeds {}), side by side, one thread each",
+                    seeds.join(", ")
+                )
+            } else {
+                String::new()
+            }
+        );
+        // Fresh logs (an earlier run's rows never mix with this one's).
+        for log in &logs {
+            rd.write(log, b"")?;
+        }
+        // One member: the trainer's own threads. Several: the members side
+        // by side, one thread each (the trainer's results do not depend on
+        // its thread count, and whole members in parallel waste no time on
+        // the per-step hand-offs between threads).
+        let results: Vec<Result<(Mtrnn<f32>, models::MtrnnOutcome)>> = if members == 1 {
+            vec![models::train_mtrnn(
+                &stages[0],
                 train.layout(),
                 &seqs,
-                Some(rd.path(&logs[k])),
+                Some(rd.path(&logs[0])),
                 self.options.progress,
-            )?;
+                0,
+            )]
+        } else {
+            let paths: Vec<PathBuf> = logs.iter().map(|l| rd.path(l)).collect();
+            std::thread::scope(|scope| {
+                let handles: Vec<_> = stages
+                    .iter()
+                    .zip(&paths)
+                    .map(|(stage, log)| {
+                        let seqs = &seqs;
+                        scope.spawn(move || {
+                            models::train_mtrnn(
+                                stage,
+                                train.layout(),
+                                seqs,
+                                Some(log.clone()),
+                                false,
+                                1,
+                            )
+                        })
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| {
+                        h.join()
+                            .unwrap_or_else(|_| Err(anyhow::anyhow!("an MTRNN trainer panicked")))
+                    })
+                    .collect()
+            })
+        };
+        let mut trained = Vec::with_capacity(members);
+        let mut outcomes = Vec::with_capacity(members);
+        for (k, r) in results.into_iter().enumerate() {
+            let (m, outcome) = r?;
             m.save(rd.path(&weights[k]))?;
             rd.wrote(&weights[k]);
             trained.push(m);
             outcomes.push(outcome);
         }
-        let outcome = models::MtrnnOutcome::of_members(&outcomes);
+        let outcome = models::MtrnnOutcome::of_members(&outcomes, started.elapsed().as_secs_f64());
         rd.write(
             outcome_file,
             serde_json::to_string_pretty(&outcome)?.as_bytes(),
@@ -655,6 +702,7 @@ impl Experiment {
             mix_image: c.trials.mix_image,
             max_joint_step: c.trials.max_joint_step,
             max_repeats: 2,
+            single_threaded: false,
         })
     }
 
@@ -729,9 +777,10 @@ impl Experiment {
         q
     }
 
-    fn trials(&self, runner: &TrialRunner<'_>) -> Result<Results> {
+    /// Every trial of the run, with its kind: 0 test, 1 training pattern,
+    /// 2 recovery, 3 the same slip without recovery, 4 blind.
+    fn trial_specs(&self) -> Result<Vec<(usize, TrialSpec)>> {
         let c = &self.config;
-        let show = self.options.progress;
         let test_patterns: Vec<_> = self.tasks.patterns_with_role(Role::Test).collect();
         let train_patterns: Vec<_> = self.tasks.patterns_with_role(Role::Train).collect();
         let mut specs = Vec::new();
@@ -820,15 +869,59 @@ impl Experiment {
                 .collect();
             specs.extend(blind.into_iter().map(|spec| (4, spec)));
         }
-        let blind_runner = TrialRunner {
-            models: runner.models,
-            tasks: runner.tasks,
-            world: runner.world,
+        Ok(specs)
+    }
+
+    /// Runs every trial, [`RunOptions::trial_threads`] side by side (each
+    /// trial is independent and deterministic, so the results do not depend
+    /// on the thread count or the order they finish in).
+    fn trials(&self, runner: &TrialRunner<'_>) -> Result<Results> {
+        let specs = self.trial_specs()?;
+        let show = self.options.progress;
+        let threads = self.options.trial_threads.clamp(1, specs.len().max(1));
+        let runner = TrialRunner {
+            single_threaded: threads > 1,
             robot: runner.robot.clone(),
-            mix_image: 1.0,
             ..*runner
         };
+        let blind_runner = TrialRunner {
+            mix_image: 1.0,
+            robot: runner.robot.clone(),
+            ..runner
+        };
         let b = bar(specs.len() as u64, "trials", show);
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let done: std::sync::Mutex<Vec<Option<Result<TrialRun>>>> =
+            std::sync::Mutex::new((0..specs.len()).map(|_| None).collect());
+        std::thread::scope(|scope| {
+            for _ in 0..threads {
+                scope.spawn(|| loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some((kind, spec)) = specs.get(i) else {
+                        break;
+                    };
+                    let run = if *kind == 4 { &blind_runner } else { &runner }
+                        .run(spec)
+                        .with_context(|| format!("trial '{}'", spec.label));
+                    if let Ok(run) = &run {
+                        let line = trial_line(spec, run);
+                        if show {
+                            b.println(line);
+                        } else {
+                            println!("{line}");
+                        }
+                    }
+                    b.inc(1);
+                    let failed = run.is_err();
+                    done.lock()
+                        .expect("no trial thread panics holding the lock")[i] = Some(run);
+                    if failed {
+                        // Stop handing out trials; the first error is returned.
+                        next.store(specs.len(), std::sync::atomic::Ordering::Relaxed);
+                    }
+                });
+            }
+        });
         let mut r = Results {
             test: Vec::new(),
             train: Vec::new(),
@@ -836,27 +929,12 @@ impl Experiment {
             no_recovery: Vec::new(),
             blind: Vec::new(),
         };
-        for (kind, spec) in specs {
-            let run = if kind == 4 { &blind_runner } else { runner }
-                .run(&spec)
-                .with_context(|| format!("trial '{}'", spec.label))?;
-            b.inc(1);
-            let line = format!(
-                "{:<48} {} (MSE {:.5}, tip {:.2} cm){}",
-                spec.label,
-                if run.success { "success" } else { "FAILED " },
-                run.mse_per_joint_step,
-                run.tip_error_cm,
-                run.reason
-                    .as_ref()
-                    .map(|s| format!(" - {s}"))
-                    .unwrap_or_default()
-            );
-            if show {
-                b.println(line);
-            } else {
-                println!("{line}");
-            }
+        let done = done
+            .into_inner()
+            .expect("no trial thread panics holding the lock");
+        for ((kind, _), run) in specs.iter().zip(done) {
+            let Some(run) = run else { continue };
+            let run = run?;
             match kind {
                 0 => r.test.push(run),
                 1 => r.train.push(run),
@@ -865,9 +943,29 @@ impl Experiment {
                 _ => r.blind.push(run),
             }
         }
+        if r.test.len() + r.train.len() + r.recovery.len() + r.no_recovery.len() + r.blind.len()
+            != specs.len()
+        {
+            anyhow::bail!("a trial thread stopped before its trials were run");
+        }
         b.finish();
         Ok(r)
     }
+}
+
+/// A trial's line in the log.
+fn trial_line(spec: &TrialSpec, run: &TrialRun) -> String {
+    format!(
+        "{:<48} {} (MSE {:.5}, tip {:.2} cm){}",
+        spec.label,
+        if run.success { "success" } else { "FAILED " },
+        run.mse_per_joint_step,
+        run.tip_error_cm,
+        run.reason
+            .as_ref()
+            .map(|s| format!(" - {s}"))
+            .unwrap_or_default()
+    )
 }
 
 /// The weights file of MTRNN ensemble member `k` (member 0: the single

@@ -212,8 +212,9 @@ pub struct MtrnnOutcome {
 
 impl MtrnnOutcome {
     /// The outcome of an ensemble from its members' (one member: that
-    /// member's). The loss is the members' mean, the time their sum.
-    pub fn of_members(members: &[MtrnnOutcome]) -> MtrnnOutcome {
+    /// member's). The loss is the members' mean; `seconds` is the wall time
+    /// of the whole stage (the members may have run side by side).
+    pub fn of_members(members: &[MtrnnOutcome], seconds: f64) -> MtrnnOutcome {
         if let [one] = members {
             return one.clone();
         }
@@ -227,7 +228,7 @@ impl MtrnnOutcome {
         MtrnnOutcome {
             epochs: members.first().map_or(0, |m| m.epochs),
             final_loss,
-            seconds: members.iter().map(|m| m.seconds).sum(),
+            seconds,
             member_final_losses: losses,
         }
     }
@@ -238,6 +239,9 @@ impl MtrnnOutcome {
 /// come would make the network keep time instead of resting in the
 /// instruction phase's point attractor.
 ///
+/// `threads` is the trainer's worker count (0: one per core); the result
+/// does not depend on it.
+///
 /// # Errors
 /// When the configuration is invalid.
 pub fn train_mtrnn(
@@ -246,6 +250,7 @@ pub fn train_mtrnn(
     data: &[Sequence<f32>],
     log_csv: Option<std::path::PathBuf>,
     progress: bool,
+    threads: usize,
 ) -> Result<(Mtrnn<f32>, MtrnnOutcome)> {
     let config = mtrnn_config(stage, layout);
     let model = Mtrnn::<f32>::new(config, stage.seed)?;
@@ -269,6 +274,7 @@ pub fn train_mtrnn(
         seed: stage.seed,
         progress,
         log_csv,
+        threads,
         ..Default::default()
     };
     let mut trainer = Trainer::new(model, tc)?;

@@ -244,6 +244,9 @@ pub struct TrialRunner<'a> {
     pub max_joint_step: f64,
     /// Most repeats of one subtask in a recovering trial.
     pub max_repeats: usize,
+    /// Encode each frame on the trial's own thread alone (for trials run
+    /// side by side, one per core); the features are the same bit for bit.
+    pub single_threaded: bool,
 }
 
 enum Source {
@@ -290,7 +293,12 @@ impl TrialRunner<'_> {
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| anyhow::anyhow!(e.0))?;
         let policy = Ensemble::new(members).map_err(|e| anyhow::anyhow!(e.0))?;
-        let encoder = CaeEncoder::new(self.models.cae).map_err(|e| anyhow::anyhow!(e.0))?;
+        let encoder = if self.single_threaded {
+            CaeEncoder::single_threaded(self.models.cae)
+        } else {
+            CaeEncoder::new(self.models.cae)
+        }
+        .map_err(|e| anyhow::anyhow!(e.0))?;
         check_encoder(&encoder, self.world)?;
         let config = ControllerConfig {
             layout: self.layout()?,
