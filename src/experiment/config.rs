@@ -105,6 +105,13 @@ pub struct MtrnnStage {
     /// in the paper. None of them is chosen over another.
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub ensemble: usize,
+    /// Also train on suffixes of the training sequences: for each `k`
+    /// here (0 = the first subtask), every sequence from the instruction
+    /// phase of its `k`-th subtask on, started from the initial state
+    /// ([`crate::experiment::models::training_sequences`]). Empty: the
+    /// whole sequences only, as in the paper.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub suffixes: Vec<usize>,
 }
 
 impl MtrnnStage {
@@ -188,6 +195,7 @@ impl Default for ExperimentConfig {
                 train_mix_image: 0.0,
                 seed: 7,
                 ensemble: 1,
+                suffixes: Vec::new(),
             },
             trials: TrialConfig {
                 test_trials: 24,

@@ -531,7 +531,7 @@ impl Experiment {
             return Ok((models, read_json(&rd.path(outcome_file))?));
         }
         rd.begin("mtrnn")?;
-        let seqs = models::sequences(train, normaliser)?;
+        let seqs = models::training_sequences(train, normaliser, &c.mtrnn.suffixes)?;
         let started = Instant::now();
         let stages: Vec<MtrnnStage> = (0..members)
             .map(|k| MtrnnStage {

@@ -174,6 +174,38 @@ pub fn sequences(dataset: &Dataset, normaliser: &Normaliser) -> Result<Vec<Seque
         .collect()
 }
 
+/// The training sequences and, after them, for each subtask index `k` of
+/// `from` (0 = the first subtask), every sequence's suffix that starts at
+/// the instruction phase of its `k`-th subtask. Each suffix is a stretch of
+/// a training demonstration, so no new data comes in; the network learns
+/// to start that subtask from its initial state, where no history tells it
+/// which subtask comes next and only the instruction and the camera do.
+///
+/// # Errors
+/// When `k` is not a subtask of some sequence, or as [`sequences`].
+pub fn training_sequences(
+    dataset: &Dataset,
+    normaliser: &Normaliser,
+    from: &[usize],
+) -> Result<Vec<Sequence<f32>>> {
+    let full = sequences(dataset, normaliser)?;
+    let mut out = full.clone();
+    let w = dataset.width();
+    for &k in from {
+        for (n, seq) in full.iter().enumerate() {
+            let starts = dataset.sequence_meta(n)?.schedule.subtask_starts();
+            let Some(&s0) = starts.get(k) else {
+                anyhow::bail!(
+                    "mtrnn.suffixes: sequence {n} has {} subtasks, no subtask {k}",
+                    starts.len()
+                );
+            };
+            out.push(Sequence::new(seq.as_slice()[s0 * w..].to_vec(), w)?);
+        }
+    }
+    Ok(out)
+}
+
 /// The MTRNN's configuration for a dataset layout: IO = the layout's width
 /// with its groups as channel groups, `Cf` and `Cs` from the stage.
 pub fn mtrnn_config(stage: &MtrnnStage, layout: &ChannelLayout) -> MtrnnConfig {

@@ -104,7 +104,7 @@ impl<P: Policy> Policy for Ensemble<P> {
             }
             None => {
                 s.push(0.0);
-                s.extend(std::iter::repeat(0.0).take(self.width));
+                s.extend(std::iter::repeat_n(0.0, self.width));
             }
         }
         for m in &self.members {
@@ -120,15 +120,18 @@ impl<P: Policy> Policy for Ensemble<P> {
         if snapshot.len() < 1 + self.width {
             return Err(bad("too short"));
         }
-        let last = match snapshot[0] {
-            v if v == 1.0 => Some(
+        let flag = snapshot[0];
+        let last = if flag == 1.0 {
+            Some(
                 snapshot[1..1 + self.width]
                     .iter()
                     .map(|&v| v as f32)
                     .collect::<Vec<f32>>(),
-            ),
-            v if v == 0.0 => None,
-            _ => return Err(bad("bad flag")),
+            )
+        } else if flag == 0.0 {
+            None
+        } else {
+            return Err(bad("bad flag"));
         };
         let mut at = 1 + self.width;
         let mut parts = Vec::with_capacity(self.members.len());
