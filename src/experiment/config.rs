@@ -102,14 +102,16 @@ pub struct MtrnnStage {
     /// Ensemble members: this many MTRNNs trained alike from different
     /// seeds, run side by side in the trials on the same input, their
     /// outputs averaged ([`controller::Ensemble`]). 1: a single MTRNN, as
-    /// in the paper. None of them is chosen over another.
+    /// in the paper. None of them is chosen over another. Default 3.
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub ensemble: usize,
     /// Also train on suffixes of the training sequences: for each `k`
     /// here (0 = the first subtask), every sequence from the instruction
     /// phase of its `k`-th subtask on, started from the initial state
     /// ([`crate::experiment::models::training_sequences`]). Empty: the
-    /// whole sequences only, as in the paper.
+    /// whole sequences only, as in the paper. Default `[3]`: the last
+    /// subtask (D or E) is also learnt from the initial state, so that the
+    /// instruction, not the order of the folds before it, decides it.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub suffixes: Vec<usize>,
 }
@@ -194,8 +196,8 @@ impl Default for ExperimentConfig {
                 train_mix_motor: 0.9,
                 train_mix_image: 0.0,
                 seed: 7,
-                ensemble: 1,
-                suffixes: Vec::new(),
+                ensemble: 3,
+                suffixes: vec![3],
             },
             trials: TrialConfig {
                 test_trials: 24,
