@@ -62,10 +62,7 @@ fn quick_run_writes_a_complete_run_directory_and_reuses_it() {
     }
     assert_eq!(json["trials"], report.trials);
     assert_eq!(json["layout"], "default");
-    assert_eq!(
-        json["image_mix"],
-        f64::from(ExperimentConfig::quick().trials.mix_image)
-    );
+    assert_eq!(json["image_mix"], 0.5, "the setting as written");
     // The blind ablation runs the same trials as the sighted loop.
     assert_eq!(json["blind_trials"], report.trials);
 

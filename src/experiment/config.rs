@@ -204,7 +204,7 @@ impl Default for ExperimentConfig {
                 train_trials_per_sequence: 1,
                 position_jitter: 0.004,
                 mix_motor: 1.0,
-                mix_image: 0.8,
+                mix_image: 0.5,
                 max_joint_step: 0.1,
                 recovery_trials: 12,
                 blind_ablation: true,

@@ -289,7 +289,14 @@ pub fn build(i: &Inputs<'_>) -> Result<Report> {
         layout: super::Layout::of(i.config)
             .map_or("custom", |l| l.name())
             .to_string(),
-        image_mix: f64::from(i.config.trials.mix_image),
+        // The f32 setting as written (0.8, not 0.800000011920929).
+        image_mix: i
+            .config
+            .trials
+            .mix_image
+            .to_string()
+            .parse()
+            .unwrap_or(f64::from(i.config.trials.mix_image)),
         trials: test.len(),
         successes,
         success_rate: successes as f64 / test.len().max(1) as f64,
