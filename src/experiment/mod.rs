@@ -560,21 +560,17 @@ impl Experiment {
         for log in &logs {
             rd.write(log, b"")?;
         }
-        // One member: the trainer's own threads. Several: the members side
-        // by side, one thread each (the trainer's results do not depend on
-        // its thread count, and whole members in parallel waste no time on
-        // the per-step hand-offs between threads).
-        let results: Vec<Result<(Mtrnn<f32>, models::MtrnnOutcome)>> = if members == 1 {
-            vec![models::train_mtrnn(
-                &stages[0],
-                train.layout(),
-                &seqs,
-                Some(rd.path(&logs[0])),
-                self.options.progress,
-                0,
-            )]
+        // One member: the trainer's own threads and progress bar. Several:
+        // the members side by side, one thread each (the trainer's results
+        // do not depend on its thread count, and whole members in parallel
+        // waste no time on the per-step hand-offs between threads).
+        let (threads, progress) = if members == 1 {
+            (0, self.options.progress)
         } else {
-            let paths: Vec<PathBuf> = logs.iter().map(|l| rd.path(l)).collect();
+            (1, false)
+        };
+        let paths: Vec<PathBuf> = logs.iter().map(|l| rd.path(l)).collect();
+        let results: Vec<Result<(Mtrnn<f32>, models::MtrnnOutcome)>> =
             std::thread::scope(|scope| {
                 let handles: Vec<_> = stages
                     .iter()
@@ -582,14 +578,8 @@ impl Experiment {
                     .map(|(stage, log)| {
                         let seqs = &seqs;
                         scope.spawn(move || {
-                            models::train_mtrnn(
-                                stage,
-                                train.layout(),
-                                seqs,
-                                Some(log.clone()),
-                                false,
-                                1,
-                            )
+                            let log = Some(log.clone());
+                            models::train_mtrnn(stage, train.layout(), seqs, log, progress, threads)
                         })
                     })
                     .collect();
@@ -600,8 +590,7 @@ impl Experiment {
                             .unwrap_or_else(|_| Err(anyhow::anyhow!("an MTRNN trainer panicked")))
                     })
                     .collect()
-            })
-        };
+            });
         let mut trained = Vec::with_capacity(members);
         let mut outcomes = Vec::with_capacity(members);
         for (k, r) in results.into_iter().enumerate() {
@@ -932,9 +921,11 @@ impl Experiment {
         let done = done
             .into_inner()
             .expect("no trial thread panics holding the lock");
-        for ((kind, _), run) in specs.iter().zip(done) {
-            let Some(run) = run else { continue };
-            let run = run?;
+        // In order: every trial handed out before a failing one has
+        // finished, so the first error comes before any trial not run.
+        for ((kind, spec), run) in specs.iter().zip(done) {
+            let run =
+                run.ok_or_else(|| anyhow::anyhow!("trial '{}' was not run", spec.label))??;
             match kind {
                 0 => r.test.push(run),
                 1 => r.train.push(run),
@@ -942,11 +933,6 @@ impl Experiment {
                 3 => r.no_recovery.push(run),
                 _ => r.blind.push(run),
             }
-        }
-        if r.test.len() + r.train.len() + r.recovery.len() + r.no_recovery.len() + r.blind.len()
-            != specs.len()
-        {
-            anyhow::bail!("a trial thread stopped before its trials were run");
         }
         b.finish();
         Ok(r)

@@ -72,7 +72,9 @@ pub struct Report {
     pub layout: String,
     /// Share of the network's own prediction in the image channels at run
     /// time (`trials.mix_image`): the camera has `1 - image_mix` of the say.
-    pub image_mix: f64,
+    /// An `f32` like the setting, so that it is written as set (0.8, not
+    /// 0.800000011920929).
+    pub image_mix: f32,
     /// Test-pattern trials run.
     pub trials: usize,
     /// Of those, successes.
@@ -289,14 +291,7 @@ pub fn build(i: &Inputs<'_>) -> Result<Report> {
         layout: super::Layout::of(i.config)
             .map_or("custom", |l| l.name())
             .to_string(),
-        // The f32 setting as written (0.8, not 0.800000011920929).
-        image_mix: i
-            .config
-            .trials
-            .mix_image
-            .to_string()
-            .parse()
-            .unwrap_or(f64::from(i.config.trials.mix_image)),
+        image_mix: i.config.trials.mix_image,
         trials: test.len(),
         successes,
         success_rate: successes as f64 / test.len().max(1) as f64,
