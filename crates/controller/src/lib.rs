@@ -92,6 +92,7 @@ mod ensemble;
 mod error;
 mod io;
 pub mod monitor;
+#[cfg(feature = "sim")]
 pub mod sim;
 mod telemetry;
 mod traits;

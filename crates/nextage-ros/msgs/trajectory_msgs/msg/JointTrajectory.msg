@@ -1,0 +1,3 @@
+Header header
+string[] joint_names
+JointTrajectoryPoint[] points

@@ -1,0 +1,709 @@
+//! The connection: one ROS node with its subscriptions, publishers and
+//! service clients, and the robot and camera handles the controller takes.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use controller::{Camera, Command, CommandError, DeviceError, Image, Robot, RobotState};
+use roslibrust::ros1::{NodeHandle, Publisher, ServiceClient};
+use roslibrust::GraphProvider;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{RosConfig, Sync};
+use crate::error::{Error, Fault, Result};
+use crate::msg::{motion_switching_msgs, sensor_msgs, std_msgs, std_srvs, trajectory_msgs};
+
+/// A fault as the bridge logged it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FaultRecord {
+    /// Seconds since the bridge connected.
+    pub t_s: f64,
+    /// The fault.
+    #[serde(flatten)]
+    pub fault: Fault,
+    /// Whether the last safe command was published once more to hold the
+    /// robot (false in a dry run or before any command).
+    pub held: bool,
+}
+
+/// One received joint state, by name.
+#[derive(Clone, Debug)]
+struct JointSample {
+    at: Instant,
+    names: Vec<String>,
+    by_name: HashMap<String, f64>,
+}
+
+#[derive(Default)]
+struct Shared {
+    joints: Option<JointSample>,
+    joint_count: u64,
+    image: Option<(Instant, std::result::Result<Image, Fault>)>,
+    image_count: u64,
+    /// Lockstep: the counts a read and a capture must exceed.
+    joint_after: u64,
+    image_after: u64,
+    master_error: Option<String>,
+}
+
+struct Inner {
+    config: RosConfig,
+    origin: Instant,
+    shared: Mutex<Shared>,
+    arrived: Condvar,
+    latched: Mutex<Option<Fault>>,
+    faults: Mutex<Vec<FaultRecord>>,
+    dry_log: Mutex<Vec<String>>,
+    interrupted: AtomicBool,
+    last_command: Mutex<Option<Command>>,
+    grippers: Mutex<[f64; 2]>,
+    closed: Mutex<[Option<bool>; 2]>,
+    publishers: Vec<Publisher<trajectory_msgs::JointTrajectory>>,
+    gripper_clients: Mutex<HashMap<String, ServiceClient<std_srvs::Empty>>>,
+    sim: Option<ServiceClient<motion_switching_msgs::Json>>,
+    node: NodeHandle,
+    tasks: Mutex<Vec<tokio::task::JoinHandle<()>>>,
+    // Last, so that it is dropped after everything that lives on it.
+    runtime: tokio::runtime::Runtime,
+}
+
+/// A connection to the robot over ROS 1. Cheap handles for the controller
+/// come from [`Bridge::robot`] and [`Bridge::camera`]; they share it.
+///
+/// Every wait is bounded by the configuration; every failure on the wire
+/// is a [`Fault`], logged ([`Bridge::faults`]) and latched: the last safe
+/// command is published once more so that the robot holds, and everything
+/// after fails with the same fault.
+#[derive(Clone)]
+pub struct Bridge {
+    inner: Arc<Inner>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn ros(e: impl std::fmt::Display) -> Error {
+    Error::Ros(e.to_string())
+}
+
+fn device(f: Fault) -> DeviceError {
+    DeviceError::new(f.to_string())
+}
+
+impl Bridge {
+    /// Connects to the master and sets up every topic and service of
+    /// `config`; the gripper services are looked up on first use.
+    ///
+    /// # Errors
+    /// [`Error::Config`] for a bad config, [`Error::Ros`] when the master
+    /// cannot be reached or a topic cannot be set up.
+    pub fn connect(config: RosConfig) -> Result<Bridge> {
+        config.validate()?;
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .thread_name("nextage-ros")
+            .build()
+            .map_err(ros)?;
+        let master = config.master();
+        let name = config.node_name.clone();
+        let node = runtime
+            .block_on(async {
+                tokio::time::timeout(
+                    Duration::from_secs_f64(config.startup_timeout_s),
+                    NodeHandle::new(&master, &name),
+                )
+                .await
+            })
+            .map_err(|_| Error::Ros(format!("no ROS master answered at {master}")))?
+            .map_err(|e| Error::Ros(format!("cannot reach the ROS master at {master}: {e}")))?;
+        let publishers = runtime.block_on(async {
+            let mut v = Vec::new();
+            for g in &config.groups {
+                let p = node
+                    .advertise::<trajectory_msgs::JointTrajectory>(&g.topic, 10, false)
+                    .await
+                    .map_err(|e| Error::Ros(format!("cannot advertise {}: {e}", g.topic)))?;
+                v.push(p);
+            }
+            Ok::<_, Error>(v)
+        })?;
+        let sim = match &config.sim_control {
+            Some(s) => Some(
+                runtime
+                    .block_on(node.service_client::<motion_switching_msgs::Json>(s))
+                    .map_err(|e| Error::Ros(format!("cannot reach the service {s}: {e}")))?,
+            ),
+            None => None,
+        };
+        let grippers = config.grippers.initial;
+        let inner = Arc::new(Inner {
+            origin: Instant::now(),
+            shared: Mutex::new(Shared::default()),
+            arrived: Condvar::new(),
+            latched: Mutex::new(None),
+            faults: Mutex::new(Vec::new()),
+            dry_log: Mutex::new(Vec::new()),
+            interrupted: AtomicBool::new(false),
+            last_command: Mutex::new(None),
+            grippers: Mutex::new(grippers),
+            closed: Mutex::new([None, None]),
+            publishers,
+            gripper_clients: Mutex::new(HashMap::new()),
+            sim,
+            node,
+            tasks: Mutex::new(Vec::new()),
+            runtime,
+            config,
+        });
+        Inner::start(&inner)?;
+        Ok(Bridge { inner })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &RosConfig {
+        &self.inner.config
+    }
+
+    /// The robot role.
+    pub fn robot(&self) -> RosRobot {
+        RosRobot {
+            inner: self.inner.clone(),
+        }
+    }
+
+    /// The camera role.
+    pub fn camera(&self) -> RosCamera {
+        RosCamera {
+            inner: self.inner.clone(),
+            last: 0,
+            since: None,
+        }
+    }
+
+    /// Waits until a joint state and a frame have arrived (a real robot
+    /// publishes both all the time; `sim_ros_node` on reset).
+    ///
+    /// # Errors
+    /// [`Fault::StaleJointStates`] or [`Fault::CameraTimeout`] after
+    /// `startup_timeout_s`.
+    pub fn wait_ready(&self) -> Result<()> {
+        let limit = Duration::from_secs_f64(self.inner.config.startup_timeout_s);
+        let start = Instant::now();
+        let s = lock(&self.inner.shared);
+        let (s, _) = self
+            .inner
+            .arrived
+            .wait_timeout_while(s, limit, |s| s.joints.is_none() || s.image.is_none())
+            .unwrap_or_else(|p| p.into_inner());
+        let (no_joints, no_image) = (s.joints.is_none(), s.image.is_none());
+        drop(s);
+        if no_joints {
+            return Err(self.inner.fault(Fault::StaleJointStates {
+                age_ms: u64::MAX,
+                limit_ms: limit.as_millis() as u64,
+            }))?;
+        }
+        if no_image {
+            return Err(self.inner.fault(Fault::CameraTimeout {
+                topic: self.inner.config.camera.topic.clone(),
+                waited_ms: start.elapsed().as_millis() as u64,
+            }))?;
+        }
+        Ok(())
+    }
+
+    /// Stops the bridge as Ctrl-C does: the robot holds its last safe
+    /// command and every later call fails with [`Fault::Interrupted`].
+    pub fn interrupt(&self) {
+        self.inner.interrupted.store(true, Ordering::SeqCst);
+        self.inner.arrived.notify_all();
+    }
+
+    /// Whether Ctrl-C (or [`Bridge::interrupt`]) stopped the bridge.
+    pub fn interrupted(&self) -> bool {
+        self.inner.interrupted.load(Ordering::SeqCst)
+    }
+
+    /// Every fault so far, in order.
+    pub fn faults(&self) -> Vec<FaultRecord> {
+        lock(&self.inner.faults).clone()
+    }
+
+    /// The fault that stopped the bridge, if one did.
+    pub fn fault(&self) -> Option<Fault> {
+        lock(&self.inner.latched).clone()
+    }
+
+    /// In a dry run: what would have been commanded, one line per command.
+    pub fn dry_run_log(&self) -> Vec<String> {
+        lock(&self.inner.dry_log).clone()
+    }
+
+    /// One call of the simulator's control service (`sim_control`), a JSON
+    /// request and its JSON reply. After the call, the next read and
+    /// capture wait (in lockstep) for the state the simulator published
+    /// for it.
+    ///
+    /// # Errors
+    /// [`Error::Config`] when there is no such service, [`Error::Ros`] when
+    /// the call fails.
+    pub fn sim_call(&self, request: &str) -> Result<String> {
+        let client = self.inner.sim.as_ref().ok_or_else(|| Error::Config {
+            what: "sim_control".into(),
+            reason: "no simulator control service is configured".into(),
+        })?;
+        self.inner.expect_update();
+        let req = motion_switching_msgs::JsonRequest {
+            request: request.to_string(),
+        };
+        let reply = self
+            .inner
+            .runtime
+            .block_on(async {
+                tokio::time::timeout(
+                    Duration::from_secs_f64(self.inner.config.startup_timeout_s),
+                    client.call(&req),
+                )
+                .await
+            })
+            .map_err(|_| Error::Ros("the simulator's control service timed out".into()))?
+            .map_err(|e| Error::Ros(format!("the simulator's control service: {e}")))?;
+        Ok(reply.response)
+    }
+}
+
+impl Inner {
+    fn start(inner: &Arc<Inner>) -> Result<()> {
+        let c = &inner.config;
+        let joints = inner
+            .runtime
+            .block_on(
+                inner
+                    .node
+                    .subscribe::<sensor_msgs::JointState>(&c.joint_states_topic, 10),
+            )
+            .map_err(|e| Error::Ros(format!("cannot subscribe {}: {e}", c.joint_states_topic)))?;
+        let images = inner
+            .runtime
+            .block_on(
+                inner
+                    .node
+                    .subscribe::<sensor_msgs::Image>(&c.camera.topic, 2),
+            )
+            .map_err(|e| Error::Ros(format!("cannot subscribe {}: {e}", c.camera.topic)))?;
+        let weak = Arc::downgrade(inner);
+        let mut joints = joints;
+        let w = weak.clone();
+        let t1 = inner.runtime.spawn(async move {
+            while let Some(m) = joints.next().await {
+                let Some(inner) = w.upgrade() else { break };
+                let Ok(m) = m else { continue };
+                let by_name = m
+                    .name
+                    .iter()
+                    .cloned()
+                    .zip(m.position.iter().copied())
+                    .collect();
+                let mut s = lock(&inner.shared);
+                s.joints = Some(JointSample {
+                    at: Instant::now(),
+                    names: m.name,
+                    by_name,
+                });
+                s.joint_count += 1;
+                drop(s);
+                inner.arrived.notify_all();
+            }
+        });
+        let mut images = images;
+        let w = weak.clone();
+        let t2 = inner.runtime.spawn(async move {
+            while let Some(m) = images.next().await {
+                let Some(inner) = w.upgrade() else { break };
+                let frame = match m {
+                    Ok(m) => crate::image::convert(
+                        &inner.config.camera,
+                        &m.encoding,
+                        m.width,
+                        m.height,
+                        m.step,
+                        &m.data,
+                    ),
+                    Err(e) => Err(Fault::BadImage(format!("cannot decode the message: {e}"))),
+                };
+                let mut s = lock(&inner.shared);
+                s.image = Some((Instant::now(), frame));
+                s.image_count += 1;
+                drop(s);
+                inner.arrived.notify_all();
+            }
+        });
+        let w = weak.clone();
+        let every = Duration::from_secs_f64(c.master_check_s);
+        let t3 = inner.runtime.spawn(async move {
+            loop {
+                tokio::time::sleep(every).await;
+                let Some(inner) = w.upgrade() else { break };
+                let node = inner.node.clone();
+                drop(inner);
+                let r = tokio::time::timeout(every, node.list_topics()).await;
+                let Some(inner) = w.upgrade() else { break };
+                let error = match r {
+                    Ok(Ok(_)) => None,
+                    Ok(Err(e)) => Some(e.to_string()),
+                    Err(_) => Some(format!("no answer within {} s", every.as_secs_f64())),
+                };
+                if let Some(e) = error {
+                    lock(&inner.shared).master_error = Some(e);
+                    inner.arrived.notify_all();
+                }
+            }
+        });
+        let w = weak;
+        let t4 = inner.runtime.spawn(async move {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                if let Some(inner) = w.upgrade() {
+                    inner.interrupted.store(true, Ordering::SeqCst);
+                    inner.arrived.notify_all();
+                }
+            }
+        });
+        lock(&inner.tasks).extend([t1, t2, t3, t4]);
+        Ok(())
+    }
+
+    fn now_s(&self) -> f64 {
+        self.origin.elapsed().as_secs_f64()
+    }
+
+    /// Lockstep: the next read and capture must see newer messages.
+    fn expect_update(&self) {
+        if self.config.sync == Sync::Lockstep {
+            let mut s = lock(&self.shared);
+            s.joint_after = s.joint_count;
+            s.image_after = s.image_count;
+        }
+    }
+
+    /// Latches `fault` (the first one stays), holds the robot, logs it.
+    fn fault(&self, fault: Fault) -> Fault {
+        let mut latched = lock(&self.latched);
+        if let Some(f) = latched.as_ref() {
+            return f.clone();
+        }
+        *latched = Some(fault.clone());
+        drop(latched);
+        let held = match lock(&self.last_command).clone() {
+            Some(c) if !self.config.dry_run && !matches!(fault, Fault::MasterLost { .. }) => {
+                self.publish(&c).is_ok()
+            }
+            _ => false,
+        };
+        lock(&self.faults).push(FaultRecord {
+            t_s: self.now_s(),
+            fault: fault.clone(),
+            held,
+        });
+        fault
+    }
+
+    /// The latched fault, or a new one from Ctrl-C or the master check.
+    fn check(&self) -> std::result::Result<(), Fault> {
+        if let Some(f) = lock(&self.latched).clone() {
+            return Err(f);
+        }
+        if self.interrupted.load(Ordering::SeqCst) {
+            return Err(self.fault(Fault::Interrupted));
+        }
+        let master = lock(&self.shared).master_error.clone();
+        if let Some(reason) = master {
+            return Err(self.fault(Fault::MasterLost {
+                uri: self.config.master(),
+                reason,
+            }));
+        }
+        Ok(())
+    }
+
+    fn read(&self) -> std::result::Result<RobotState, Fault> {
+        self.check()?;
+        let limit = Duration::from_secs_f64(self.config.stale_after_s);
+        let s = lock(&self.shared);
+        let (s, _) = self
+            .arrived
+            .wait_timeout_while(s, limit, |s| {
+                let waiting = match self.config.sync {
+                    Sync::Lockstep => s.joint_count <= s.joint_after,
+                    Sync::Latest => s.joints.is_none(),
+                };
+                waiting && s.master_error.is_none() && !self.interrupted.load(Ordering::SeqCst)
+            })
+            .unwrap_or_else(|p| p.into_inner());
+        let sample = s.joints.clone();
+        let fresh = match self.config.sync {
+            Sync::Lockstep => s.joint_count > s.joint_after,
+            Sync::Latest => true,
+        };
+        drop(s);
+        self.check()?;
+        let age = sample.as_ref().map(|j| j.at.elapsed());
+        let stale = match (age, fresh) {
+            (Some(a), true) => a > limit,
+            _ => true,
+        };
+        if stale {
+            return Err(self.fault(Fault::StaleJointStates {
+                age_ms: age.map_or(u64::MAX, |a| a.as_millis() as u64),
+                limit_ms: limit.as_millis() as u64,
+            }));
+        }
+        let sample = sample.expect("checked");
+        let mut joints = Vec::with_capacity(12);
+        for g in &self.config.groups {
+            for j in &g.joints {
+                match sample.by_name.get(j) {
+                    Some(&q) if q.is_finite() => joints.push(q),
+                    _ => {
+                        return Err(self.fault(Fault::MissingJoint {
+                            joint: j.clone(),
+                            present: sample.names.clone(),
+                        }))
+                    }
+                }
+            }
+        }
+        Ok(RobotState {
+            joints,
+            grippers: lock(&self.grippers).to_vec(),
+        })
+    }
+
+    fn capture(
+        &self,
+        last: &mut u64,
+        since: &mut Option<Instant>,
+    ) -> std::result::Result<Option<Image>, Fault> {
+        self.check()?;
+        let cam = &self.config.camera;
+        let late = Duration::from_secs_f64(cam.late_after_s);
+        let s = lock(&self.shared);
+        let (s, _) = self
+            .arrived
+            .wait_timeout_while(s, late, |s| {
+                let waiting = match self.config.sync {
+                    Sync::Lockstep => s.image_count <= s.image_after,
+                    Sync::Latest => s.image.is_none(),
+                };
+                waiting && s.master_error.is_none() && !self.interrupted.load(Ordering::SeqCst)
+            })
+            .unwrap_or_else(|p| p.into_inner());
+        let count = s.image_count;
+        let fresh = match self.config.sync {
+            Sync::Lockstep => s.image_count > s.image_after,
+            Sync::Latest => s.image.as_ref().is_some_and(|(at, _)| at.elapsed() <= late),
+        };
+        let frame = s.image.as_ref().map(|(_, f)| f.clone());
+        drop(s);
+        self.check()?;
+        let since_last = since.get_or_insert_with(Instant::now);
+        if !fresh || frame.is_none() {
+            let waited = since_last.elapsed();
+            if waited > Duration::from_secs_f64(cam.timeout_s) {
+                return Err(self.fault(Fault::CameraTimeout {
+                    topic: cam.topic.clone(),
+                    waited_ms: waited.as_millis() as u64,
+                }));
+            }
+            return Ok(None);
+        }
+        match frame.expect("checked") {
+            Ok(image) => {
+                *last = count;
+                *since = Some(Instant::now());
+                Ok(Some(image))
+            }
+            Err(f) => Err(self.fault(f)),
+        }
+    }
+
+    fn publish(&self, c: &Command) -> std::result::Result<(), Fault> {
+        let stamp =
+            roslibrust::codegen::integral_types::Time::try_from(std::time::SystemTime::now())
+                .unwrap_or_default();
+        let secs = self.config.command_duration_s;
+        let mut k = 0;
+        for (g, p) in self.config.groups.iter().zip(&self.publishers) {
+            let n = g.joints.len();
+            let msg = trajectory_msgs::JointTrajectory {
+                header: std_msgs::Header {
+                    seq: 0,
+                    stamp: stamp.clone(),
+                    frame_id: String::new(),
+                },
+                joint_names: g.joints.clone(),
+                points: vec![trajectory_msgs::JointTrajectoryPoint {
+                    positions: c.joints[k..k + n].to_vec(),
+                    velocities: Vec::new(),
+                    accelerations: Vec::new(),
+                    effort: Vec::new(),
+                    time_from_start: roslibrust::codegen::integral_types::Duration {
+                        sec: secs.trunc() as i32,
+                        nsec: (secs.fract() * 1e9).round() as i32,
+                    },
+                }],
+            };
+            k += n;
+            self.runtime
+                .block_on(p.publish(&msg))
+                .map_err(|e| Fault::PublishFailed {
+                    topic: g.topic.clone(),
+                    reason: e.to_string(),
+                })?;
+        }
+        Ok(())
+    }
+
+    fn gripper(&self, side: usize, close: bool) -> std::result::Result<(), Fault> {
+        let g = &self.config.grippers;
+        let name = if close { &g.close[side] } else { &g.open[side] }.clone();
+        let timeout = Duration::from_secs_f64(g.timeout_s);
+        let mut clients = lock(&self.gripper_clients);
+        let r = self.runtime.block_on(async {
+            tokio::time::timeout(timeout, async {
+                if !clients.contains_key(&name) {
+                    let c = self
+                        .node
+                        .service_client::<std_srvs::Empty>(&name)
+                        .await
+                        .map_err(|e| e.to_string())?;
+                    clients.insert(name.clone(), c);
+                }
+                clients[&name]
+                    .call(&std_srvs::EmptyRequest {})
+                    .await
+                    .map_err(|e| e.to_string())
+            })
+            .await
+        });
+        match r {
+            Ok(Ok(_)) => Ok(()),
+            Ok(Err(reason)) => Err(Fault::GripperService {
+                service: name,
+                reason,
+            }),
+            Err(_) => Err(Fault::GripperService {
+                service: name,
+                reason: format!("no reply within {} s", timeout.as_secs_f64()),
+            }),
+        }
+    }
+
+    fn command(&self, c: &Command) -> std::result::Result<(), Fault> {
+        self.check()?;
+        let n = self
+            .config
+            .groups
+            .iter()
+            .map(|g| g.joints.len())
+            .sum::<usize>();
+        if c.joints.len() != n || c.grippers.len() != 2 {
+            return Err(self.fault(Fault::PublishFailed {
+                topic: "(all)".into(),
+                reason: format!(
+                    "a command of {} joints and {} grippers; the config has {n} and 2",
+                    c.joints.len(),
+                    c.grippers.len()
+                ),
+            }));
+        }
+        let bad = c
+            .joints
+            .iter()
+            .enumerate()
+            .map(|(i, v)| ("joint", i, v))
+            .chain(
+                c.grippers
+                    .iter()
+                    .enumerate()
+                    .map(|(i, v)| ("gripper", i, v)),
+            )
+            .find(|(_, _, v)| !v.is_finite());
+        if let Some((what, index, v)) = bad {
+            return Err(self.fault(Fault::NonFiniteCommand {
+                what: what.into(),
+                index,
+                value: v.to_string(),
+            }));
+        }
+        let threshold = self.config.grippers.close_threshold;
+        let want = [c.grippers[0] >= threshold, c.grippers[1] >= threshold];
+        if self.config.dry_run {
+            lock(&self.dry_log).push(format!(
+                "t={:.3}s joints {:?} grippers {:?}",
+                self.now_s(),
+                c.joints,
+                want.map(|w| if w { "closed" } else { "open" })
+            ));
+        } else {
+            for (side, &w) in want.iter().enumerate() {
+                if lock(&self.closed)[side] != Some(w) {
+                    self.gripper(side, w).map_err(|f| self.fault(f))?;
+                    lock(&self.closed)[side] = Some(w);
+                }
+            }
+            self.expect_update();
+            self.publish(c).map_err(|f| self.fault(f))?;
+        }
+        *lock(&self.grippers) = [c.grippers[0], c.grippers[1]];
+        *lock(&self.last_command) = Some(c.clone());
+        Ok(())
+    }
+}
+
+impl Drop for Inner {
+    fn drop(&mut self) {
+        for t in lock(&self.tasks).drain(..) {
+            t.abort();
+        }
+    }
+}
+
+/// The robot role over ROS: joints from `/joint_states` (by name), commands
+/// to the groups' `JointTrajectory` topics, grippers through their
+/// services.
+#[derive(Clone)]
+pub struct RosRobot {
+    inner: Arc<Inner>,
+}
+
+impl Robot for RosRobot {
+    fn read(&mut self) -> std::result::Result<RobotState, DeviceError> {
+        self.inner.read().map_err(device)
+    }
+
+    fn command(&mut self, command: &Command) -> std::result::Result<(), CommandError> {
+        self.inner
+            .command(command)
+            .map_err(|f| CommandError::Failed(f.to_string()))
+    }
+}
+
+/// The camera role over ROS: the configured image topic, checked, cropped
+/// and resized to the CAE's input.
+pub struct RosCamera {
+    inner: Arc<Inner>,
+    last: u64,
+    since: Option<Instant>,
+}
+
+impl Camera for RosCamera {
+    fn capture(&mut self) -> std::result::Result<Option<Image>, DeviceError> {
+        self.inner
+            .capture(&mut self.last, &mut self.since)
+            .map_err(device)
+    }
+}

@@ -1,0 +1,476 @@
+//! The bridge against a real ROS master and a peer written with the
+//! reference client (rospy, `tests/peer.py`), fault cases included.
+//!
+//! Needs a master at `ROS_MASTER_URI` (`.ci/run` starts `roscore`) and
+//! Debian's rospy. Without them every test here prints why it is skipped
+//! and passes, so `cargo test` works on a machine without ROS; with
+//! `MOTION_SWITCHING_REQUIRE_ROS=1` (as `.ci/run` sets it) a missing master
+//! or rospy fails them instead.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command as Process, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use controller::{Camera, Command, Robot};
+use nextage_ros::{Bridge, RosConfig, Sync};
+
+/// The tests share the master's topic names: one at a time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn master_uri() -> String {
+    std::env::var("ROS_MASTER_URI").unwrap_or_else(|_| "http://127.0.0.1:11311".into())
+}
+
+fn reachable(uri: &str) -> bool {
+    let hostport = uri
+        .trim_start_matches("http://")
+        .trim_end_matches('/')
+        .to_string();
+    use std::net::ToSocketAddrs;
+    hostport
+        .to_socket_addrs()
+        .ok()
+        .and_then(|mut a| a.next())
+        .is_some_and(|a| {
+            std::net::TcpStream::connect_timeout(&a, Duration::from_millis(500)).is_ok()
+        })
+}
+
+/// Whether the tests can run; prints why not (or panics when required).
+fn ros_available(test: &str) -> bool {
+    let required = std::env::var("MOTION_SWITCHING_REQUIRE_ROS").is_ok_and(|v| v == "1");
+    let uri = master_uri();
+    let why = if !reachable(&uri) {
+        Some(format!("no ROS master answers at {uri}"))
+    } else if !Path::new("/usr/bin/python3").exists()
+        || !Process::new("/usr/bin/python3")
+            .args([
+                "-c",
+                "import rospy, sensor_msgs.msg, trajectory_msgs.msg, std_srvs.srv",
+            ])
+            .status()
+            .is_ok_and(|s| s.success())
+    {
+        Some("Debian's rospy and message packages are not installed".into())
+    } else {
+        None
+    };
+    match why {
+        None => true,
+        Some(w) if required => panic!("{test}: MOTION_SWITCHING_REQUIRE_ROS=1 but {w}"),
+        Some(w) => {
+            eprintln!("skipped {test}: {w} (start roscore to run it)");
+            false
+        }
+    }
+}
+
+struct Peer {
+    child: Child,
+    out: PathBuf,
+    _dir: tempfile::TempDir,
+}
+
+impl Peer {
+    fn start(args: &[&str]) -> Peer {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("peer.json");
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peer.py");
+        let mut child = Process::new("/usr/bin/python3")
+            .arg(script)
+            .arg("--out")
+            .arg(&out)
+            .args(args)
+            .env("ROS_MASTER_URI", master_uri())
+            .env("ROS_IP", "127.0.0.1")
+            .env("ROS_HOME", dir.path())
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("start the rospy peer");
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut line)
+            .unwrap();
+        assert_eq!(line.trim(), "ready", "the peer did not start");
+        Peer {
+            child,
+            out,
+            _dir: dir,
+        }
+    }
+
+    /// Stops the peer and returns what it received.
+    fn finish(mut self) -> serde_json::Value {
+        let _ = Process::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        let _ = self.child.wait();
+        let text = std::fs::read_to_string(&self.out).expect("the peer's record");
+        serde_json::from_str(&text).unwrap()
+    }
+}
+
+impl Drop for Peer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The real robot's settings (newest state, stale limits) on the peer's
+/// topics, with short limits so that faults show quickly.
+fn config() -> RosConfig {
+    let mut c = RosConfig::sim();
+    c.sync = Sync::Latest;
+    c.sim_control = None;
+    c.master_uri = Some(master_uri());
+    c.node_name = format!("bridge_test_{}", std::process::id());
+    c.stale_after_s = 0.5;
+    c.camera.late_after_s = 0.3;
+    c.camera.timeout_s = 1.0;
+    c.master_check_s = 0.3;
+    c.startup_timeout_s = 5.0;
+    c
+}
+
+fn peer_pose() -> Vec<f64> {
+    (0..12)
+        .map(|i| {
+            if i < 6 {
+                0.1 * i as f64
+            } else {
+                -0.1 * (i - 6) as f64
+            }
+        })
+        .collect()
+}
+
+fn close(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-9)
+}
+
+/// Reads until the joints are `want` (or 3 s pass); returns the time it took.
+fn read_until(robot: &mut impl Robot, want: &[f64]) -> Duration {
+    let t = Instant::now();
+    loop {
+        let s = robot.read().unwrap();
+        if close(&s.joints, want) {
+            return t.elapsed();
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(3),
+            "never saw {want:?}, last {:?}",
+            s.joints
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+#[test]
+fn reads_by_name_takes_frames_and_commands_arms_and_grippers() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    if !ros_available("reads_by_name_takes_frames_and_commands_arms_and_grippers") {
+        return;
+    }
+    let peer = Peer::start(&[]);
+    let bridge = Bridge::connect(config()).unwrap();
+    bridge.wait_ready().unwrap();
+    let (mut robot, mut camera) = (bridge.robot(), bridge.camera());
+    // The peer shuffles the names in every message.
+    let s = robot.read().unwrap();
+    assert!(close(&s.joints, &peer_pose()), "{:?}", s.joints);
+    assert_eq!(s.grippers, vec![0.0, 0.0]);
+    let frame = camera.capture().unwrap().expect("a frame");
+    assert_eq!((frame.width, frame.height), (112, 112));
+    assert_eq!(&frame.data[..6], &[0, 0, 0, 7, 7, 7]);
+    let mut target = peer_pose();
+    target[0] = 0.25;
+    target[11] = -0.75;
+    robot
+        .command(&Command {
+            joints: target.clone(),
+            grippers: vec![1.0, 0.2],
+        })
+        .unwrap();
+    let rt = read_until(&mut robot, &target);
+    eprintln!(
+        "round trip (command -> state) {:.2} ms",
+        rt.as_secs_f64() * 1e3
+    );
+    assert_eq!(robot.read().unwrap().grippers, vec![1.0, 0.2]);
+    drop(bridge);
+    let got = peer.finish();
+    let cmds = got["commands"].as_array().unwrap();
+    let rarm = cmds
+        .iter()
+        .find(|c| c["topic"] == "/rarm_controller/command")
+        .expect("a right-arm command");
+    let names: Vec<String> = (0..6).map(|k| format!("RARM_JOINT{k}")).collect();
+    assert_eq!(rarm["joint_names"], serde_json::json!(names));
+    assert_eq!(rarm["points"][0]["positions"][0], 0.25);
+    assert!((rarm["points"][0]["time_from_start"].as_f64().unwrap() - 0.15).abs() < 1e-9);
+    let larm = cmds
+        .iter()
+        .find(|c| c["topic"] == "/larm_controller/command")
+        .expect("a left-arm command");
+    assert_eq!(larm["points"][0]["positions"][5], -0.75);
+    assert_eq!(got["grippers"], serde_json::json!(["close_r", "open_l"]));
+}
+
+#[test]
+fn stale_joint_states_are_a_fault_and_the_robot_holds() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    if !ros_available("stale_joint_states_are_a_fault_and_the_robot_holds") {
+        return;
+    }
+    let peer = Peer::start(&["--stop-states-after", "1.0"]);
+    let bridge = Bridge::connect(config()).unwrap();
+    bridge.wait_ready().unwrap();
+    let mut robot = bridge.robot();
+    let s = robot.read().unwrap();
+    let hold = Command {
+        joints: s.joints.clone(),
+        grippers: vec![0.0, 0.0],
+    };
+    robot.command(&hold).unwrap();
+    std::thread::sleep(Duration::from_millis(1700));
+    let e = robot.read().unwrap_err().to_string();
+    assert!(e.starts_with("stale_joint_states"), "{e}");
+    // Latched: commands fail with the same fault.
+    let e = robot.command(&hold).unwrap_err().to_string();
+    assert!(e.contains("stale_joint_states"), "{e}");
+    let faults = bridge.faults();
+    assert_eq!(faults.len(), 1);
+    assert!(faults[0].held, "the last safe command was published again");
+    drop(bridge);
+    let got = peer.finish();
+    let rarm: Vec<_> = got["commands"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["topic"] == "/rarm_controller/command")
+        .collect();
+    assert_eq!(rarm.len(), 2, "the command and its hold, nothing after");
+    assert_eq!(rarm[0]["points"], rarm[1]["points"]);
+}
+
+#[test]
+fn a_joint_missing_from_the_joint_states_is_named() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    if !ros_available("a_joint_missing_from_the_joint_states_is_named") {
+        return;
+    }
+    let _peer = Peer::start(&["--omit", "LARM_JOINT3"]);
+    let bridge = Bridge::connect(config()).unwrap();
+    bridge.wait_ready().unwrap();
+    let e = bridge.robot().read().unwrap_err().to_string();
+    assert!(e.starts_with("missing_joint: 'LARM_JOINT3'"), "{e}");
+    assert_eq!(bridge.fault().unwrap().name(), "missing_joint");
+}
+
+#[test]
+fn images_of_the_wrong_encoding_or_size_are_faults() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    if !ros_available("images_of_the_wrong_encoding_or_size_are_faults") {
+        return;
+    }
+    for (args, says) in [
+        (["--encoding", "bgr8"], "encoding 'bgr8', expected 'rgb8'"),
+        (
+            ["--size", "120x112"],
+            "120 x 112 pixels, expected 112 x 112",
+        ),
+    ] {
+        let _peer = Peer::start(&args);
+        let bridge = Bridge::connect(config()).unwrap();
+        bridge.wait_ready().unwrap();
+        let e = bridge.camera().capture().unwrap_err().to_string();
+        assert!(e.starts_with("bad_image") && e.contains(says), "{e}");
+    }
+}
+
+#[test]
+fn a_missing_camera_is_late_first_then_a_fault() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    if !ros_available("a_missing_camera_is_late_first_then_a_fault") {
+        return;
+    }
+    let _peer = Peer::start(&["--no-images"]);
+    let bridge = Bridge::connect(config()).unwrap();
+    let e = bridge.wait_ready().unwrap_err().to_string();
+    assert!(e.starts_with("camera_timeout"), "{e}");
+    // A fresh bridge: late (no frame for the step) before the fault.
+    let bridge = Bridge::connect(config()).unwrap();
+    let mut camera = bridge.camera();
+    assert!(
+        camera.capture().unwrap().is_none(),
+        "late: reuse the last frame"
+    );
+    let t = Instant::now();
+    let e = loop {
+        match camera.capture() {
+            Ok(None) => assert!(t.elapsed() < Duration::from_secs(5)),
+            Ok(Some(_)) => panic!("the peer sends no frames"),
+            Err(e) => break e.to_string(),
+        }
+    };
+    assert!(e.starts_with("camera_timeout"), "{e}");
+}
+
+#[test]
+fn a_nan_command_is_refused_and_the_last_safe_one_held() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    if !ros_available("a_nan_command_is_refused_and_the_last_safe_one_held") {
+        return;
+    }
+    let peer = Peer::start(&[]);
+    let bridge = Bridge::connect(config()).unwrap();
+    bridge.wait_ready().unwrap();
+    let mut robot = bridge.robot();
+    let good = Command {
+        joints: peer_pose(),
+        grippers: vec![0.0, 0.0],
+    };
+    robot.command(&good).unwrap();
+    let mut bad = good.clone();
+    bad.joints[4] = f64::NAN;
+    let e = robot.command(&bad).unwrap_err().to_string();
+    assert!(e.contains("non_finite_command: joint 4 is NaN"), "{e}");
+    assert!(bridge.faults()[0].held);
+    drop(bridge);
+    let got = peer.finish();
+    let cmds = got["commands"].as_array().unwrap();
+    assert_eq!(cmds.len(), 4, "two groups, the good command and its hold");
+    for c in cmds {
+        for q in c["points"][0]["positions"].as_array().unwrap() {
+            assert!(q.as_f64().is_some_and(f64::is_finite), "{c}");
+        }
+    }
+}
+
+#[test]
+fn a_dry_run_publishes_nothing_and_logs_what_it_would_command() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    if !ros_available("a_dry_run_publishes_nothing_and_logs_what_it_would_command") {
+        return;
+    }
+    let peer = Peer::start(&[]);
+    let mut c = config();
+    c.dry_run = true;
+    let bridge = Bridge::connect(c).unwrap();
+    bridge.wait_ready().unwrap();
+    let mut robot = bridge.robot();
+    for k in 0..3 {
+        let mut j = peer_pose();
+        j[0] += 0.01 * k as f64;
+        robot
+            .command(&Command {
+                joints: j,
+                grippers: vec![1.0, 1.0],
+            })
+            .unwrap();
+    }
+    let log = bridge.dry_run_log();
+    assert_eq!(log.len(), 3);
+    assert!(log[0].contains("closed"), "{}", log[0]);
+    drop(bridge);
+    let got = peer.finish();
+    assert_eq!(got["commands"], serde_json::json!([]));
+    assert_eq!(got["grippers"], serde_json::json!([]));
+}
+
+#[test]
+fn the_master_going_away_is_a_fault() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    if !ros_available("the_master_going_away_is_a_fault") {
+        return;
+    }
+    // A master of our own, to stop.
+    let port = 11411 + (std::process::id() % 400) as u16;
+    let dir = tempfile::tempdir().unwrap();
+    let mut master = Process::new("rosmaster")
+        .args(["--core", "-p", &port.to_string()])
+        .env("ROS_HOME", dir.path())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("start rosmaster");
+    let uri = format!("http://127.0.0.1:{port}");
+    let t = Instant::now();
+    while !reachable(&uri) {
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "rosmaster did not start"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let mut c = config();
+    c.master_uri = Some(uri);
+    let bridge = Bridge::connect(c).unwrap();
+    let _ = Process::new("kill")
+        .args(["-TERM", &master.id().to_string()])
+        .status();
+    let _ = master.wait();
+    let t = Instant::now();
+    let e = loop {
+        match bridge.robot().read() {
+            Err(e) if e.to_string().starts_with("master_lost") => break e.to_string(),
+            _ => assert!(
+                t.elapsed() < Duration::from_secs(10),
+                "the lost master was not noticed"
+            ),
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(e.contains("does not answer"), "{e}");
+}
+
+#[test]
+fn ctrl_c_stops_the_hold_loop_cleanly_and_holds() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    if !ros_available("ctrl_c_stops_the_hold_loop_cleanly_and_holds") {
+        return;
+    }
+    let peer = Peer::start(&[]);
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("ros.json");
+    let mut c = config();
+    c.node_name = format!("check_{}", std::process::id());
+    c.save(&cfg).unwrap();
+    let mut check = Process::new(env!("CARGO_BIN_EXE_nextage_ros_check"))
+        .arg("--config")
+        .arg(&cfg)
+        .args(["--period-ms", "20", "--nudge", "0.01"])
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(check.stdout.take().unwrap());
+    let mut lines = Vec::new();
+    loop {
+        let mut l = String::new();
+        assert!(
+            out.read_line(&mut l).unwrap() > 0,
+            "the check ended early: {lines:?}"
+        );
+        let ready = l.trim() == "ready";
+        lines.push(l);
+        if ready {
+            break;
+        }
+    }
+    std::thread::sleep(Duration::from_millis(800));
+    let _ = Process::new("kill")
+        .args(["-INT", &check.id().to_string()])
+        .status();
+    let status = check.wait().unwrap();
+    let mut rest = String::new();
+    std::io::Read::read_to_string(&mut out, &mut rest).unwrap();
+    assert!(status.success(), "exit {status:?}: {rest}");
+    assert!(rest.contains("stopped: interrupted"), "{rest}");
+    assert!(rest.contains("\"fault\":\"interrupted\""), "{rest}");
+    assert!(rest.contains("\"held\":true"), "{rest}");
+    let got = peer.finish();
+    assert!(got["commands"].as_array().unwrap().len() >= 4, "{got}");
+}
