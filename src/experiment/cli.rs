@@ -10,7 +10,16 @@ use clap::error::ErrorKind;
 use clap::Parser;
 use foldsim::ShirtPosition;
 
-use super::{sweep, Experiment, ExperimentConfig, Layout, Report, RunOptions};
+use super::{sweep, Experiment, ExperimentConfig, Layout, Report, RunOptions, TrialRobot};
+
+/// `--robot`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum RobotArg {
+    /// The simulated cell in this process.
+    Sim,
+    /// A cell served over ROS 1.
+    Ros,
+}
 
 /// Command-line options of the folding experiment.
 #[derive(Parser, Debug)]
@@ -104,6 +113,16 @@ pub struct Args {
     /// trials (0: the camera alone; 1: blind).
     #[arg(long)]
     pub image_mix: Option<f32>,
+    /// Where the trials' robot and camera are: `sim` (the simulated cell in
+    /// this process) or `ros` (a cell served over ROS 1 by
+    /// `examples/sim_ros_node.rs`, driven through `nextage-ros` as the real
+    /// Nextage would be; the master from `ROS_MASTER_URI`).
+    #[arg(long, value_enum, default_value_t = RobotArg::Sim)]
+    pub robot: RobotArg,
+    /// With `--robot ros`: the `nextage-ros` settings (JSON); default: the
+    /// `sim` preset, which is `sim_ros_node`'s default.
+    #[arg(long)]
+    pub ros_config: Option<PathBuf>,
     /// Skip the figures and the GIF.
     #[arg(long)]
     pub no_figures: bool,
@@ -312,7 +331,16 @@ where
             Some(n) => n,
             None => RunOptions::default().trial_threads,
         },
+        robot: match (args.robot, &args.ros_config) {
+            (RobotArg::Sim, None) => TrialRobot::InProcess,
+            (RobotArg::Sim, Some(_)) => bail!("--ros-config needs --robot ros"),
+            (RobotArg::Ros, None) => TrialRobot::Ros(Box::new(nextage_ros::RosConfig::sim())),
+            (RobotArg::Ros, Some(p)) => TrialRobot::Ros(Box::new(nextage_ros::RosConfig::load(p)?)),
+        },
     };
+    if matches!(options.robot, TrialRobot::Ros(_)) && args.sweep {
+        bail!("--robot ros runs one experiment, not a sweep");
+    }
     if args.sweep {
         let cae = sweep::seeds(
             ("--sweep-cae-seeds", "--sweep-cae"),

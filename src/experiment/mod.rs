@@ -19,6 +19,7 @@ pub mod config;
 pub mod data;
 pub mod models;
 pub mod report;
+pub mod ros;
 pub mod rundir;
 pub mod sweep;
 pub mod trial;
@@ -56,6 +57,30 @@ pub struct RunOptions {
     /// is encoded on its trial's thread alone, and the trials share the
     /// memory bus).
     pub trial_threads: usize,
+    /// Where the trials' robot and camera are.
+    pub robot: TrialRobot,
+}
+
+/// Where the trials' robot and camera are.
+#[derive(Clone, Debug, Default)]
+pub enum TrialRobot {
+    /// The simulated cell in this process.
+    #[default]
+    InProcess,
+    /// A cell served over ROS 1 (`examples/sim_ros_node.rs`), driven
+    /// through `nextage-ros` with these settings. The trials then run one
+    /// at a time.
+    Ros(Box<nextage_ros::RosConfig>),
+}
+
+impl TrialRobot {
+    /// `in-process` or `ros`, as `report.json` names it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            TrialRobot::InProcess => "in-process",
+            TrialRobot::Ros(_) => "ros",
+        }
+    }
 }
 
 impl Default for RunOptions {
@@ -66,6 +91,7 @@ impl Default for RunOptions {
             progress: true,
             figures: true,
             trial_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            robot: TrialRobot::InProcess,
         }
     }
 }
@@ -231,6 +257,7 @@ pub struct Prepared {
 }
 
 /// Everything the trials produced, for the report.
+#[derive(Default)]
 pub struct Results {
     /// Test-pattern trials.
     pub test: Vec<TrialRun>,
@@ -245,6 +272,18 @@ pub struct Results {
 }
 
 impl Results {
+    /// Files a trial of kind `kind` ([`Experiment::trial_specs`]: 0 test,
+    /// 1 training, 2 recovery, 3 no recovery, 4 blind).
+    fn push(&mut self, kind: usize, run: TrialRun) {
+        match kind {
+            0 => self.test.push(run),
+            1 => self.train.push(run),
+            2 => self.recovery.push(run),
+            3 => self.no_recovery.push(run),
+            _ => self.blind.push(run),
+        }
+    }
+
     /// Every trial: test, training, recovery, no-recovery, blind.
     pub fn all(&self) -> impl Iterator<Item = &TrialRun> {
         self.test
@@ -742,6 +781,7 @@ impl Experiment {
         }
         times.report_s = t.elapsed().as_secs_f64();
         report.stage_times = times;
+        report.robot = self.options.robot.name().into();
         report.wall_s = t_all.elapsed().as_secs_f64();
         report::write(&report, &inputs, out)?;
         let written: Vec<&str> = std::iter::once("config.json")
@@ -865,6 +905,9 @@ impl Experiment {
     /// trial is independent and deterministic, so the results do not depend
     /// on the thread count or the order they finish in).
     fn trials(&self, runner: &TrialRunner<'_>) -> Result<Results> {
+        if let TrialRobot::Ros(config) = &self.options.robot {
+            return self.trials_over_ros(runner, config);
+        }
         let specs = self.trial_specs()?;
         let show = self.options.progress;
         let threads = self.options.trial_threads.clamp(1, specs.len().max(1));
@@ -911,13 +954,7 @@ impl Experiment {
                 });
             }
         });
-        let mut r = Results {
-            test: Vec::new(),
-            train: Vec::new(),
-            recovery: Vec::new(),
-            no_recovery: Vec::new(),
-            blind: Vec::new(),
-        };
+        let mut r = Results::default();
         let done = done
             .into_inner()
             .expect("no trial thread panics holding the lock");
@@ -926,13 +963,60 @@ impl Experiment {
         for ((kind, spec), run) in specs.iter().zip(done) {
             let run =
                 run.ok_or_else(|| anyhow::anyhow!("trial '{}' was not run", spec.label))??;
-            match kind {
-                0 => r.test.push(run),
-                1 => r.train.push(run),
-                2 => r.recovery.push(run),
-                3 => r.no_recovery.push(run),
-                _ => r.blind.push(run),
+            r.push(*kind, run);
+        }
+        b.finish();
+        Ok(r)
+    }
+}
+
+impl Experiment {
+    /// Every trial, one at a time, in the cell `sim_ros_node` serves,
+    /// through `nextage-ros`.
+    fn trials_over_ros(
+        &self,
+        runner: &TrialRunner<'_>,
+        config: &nextage_ros::RosConfig,
+    ) -> Result<Results> {
+        let specs = self.trial_specs()?;
+        let camera = &self.config.data.world.camera;
+        let size = [camera.width, camera.height];
+        let mut config = config.clone();
+        if config.sim_control.is_some() && config.camera.crop.is_none() {
+            // A simulator renders at the experiment's own camera size.
+            config.camera.expect_size = Some(size);
+            config.camera.output_size = size;
+        }
+        anyhow::ensure!(
+            config.camera.output_size == size,
+            "the ROS camera's output size {:?} is not the experiment's camera size {size:?}",
+            config.camera.output_size
+        );
+        let bridge = nextage_ros::Bridge::connect(config)
+            .context("connecting to the simulated cell over ROS (is sim_ros_node running?)")?;
+        bridge
+            .handshake(r#"{"op": "publish"}"#)
+            .context("the simulated cell over ROS")?;
+        let blind_runner = TrialRunner {
+            mix_image: 1.0,
+            robot: runner.robot.clone(),
+            ..*runner
+        };
+        let b = bar(specs.len() as u64, "trials (ROS)", self.options.progress);
+        let mut r = Results::default();
+        for (kind, spec) in &specs {
+            let cell = ros::RosCell::reset(&bridge, &self.config.data.world, &spec.position)?;
+            let run = if *kind == 4 { &blind_runner } else { runner }
+                .run_on(spec, &cell)
+                .with_context(|| format!("trial '{}' over ROS", spec.label))?;
+            let line = trial_line(spec, &run);
+            if self.options.progress {
+                b.println(line);
+            } else {
+                println!("{line}");
             }
+            b.inc(1);
+            r.push(*kind, run);
         }
         b.finish();
         Ok(r)

@@ -75,6 +75,10 @@ pub struct Report {
     /// An `f32` like the setting, so that it is written as set (0.8, not
     /// 0.800000011920929).
     pub image_mix: f32,
+    /// Where the trials' robot and camera were: `in-process` (the simulated
+    /// cell in this process) or `ros` (a cell served over ROS 1, driven
+    /// through `nextage-ros`).
+    pub robot: String,
     /// Test-pattern trials run.
     pub trials: usize,
     /// Of those, successes.
@@ -292,6 +296,7 @@ pub fn build(i: &Inputs<'_>) -> Result<Report> {
             .map_or("custom", |l| l.name())
             .to_string(),
         image_mix: i.config.trials.mix_image,
+        robot: "in-process".into(),
         trials: test.len(),
         successes,
         success_rate: successes as f64 / test.len().max(1) as f64,

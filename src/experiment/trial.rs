@@ -8,15 +8,15 @@ use controller::adapters::{
     ScriptedInstructions,
 };
 use controller::monitor::{StageCheck, StageMonitor};
-use controller::sim::{SimCamera, SimCell, SimRobot};
+use controller::sim::SimCell;
 use controller::{
-    Controller, ControllerConfig, Ensemble, Faults, FeatureEncoder, InstructionSource, Policy,
-    RowLayout, SystemClock, Timing,
+    Camera, Controller, ControllerConfig, Ensemble, Faults, FeatureEncoder, InstructionSource,
+    Policy, Robot, RowLayout, SystemClock, Timing,
 };
 use foldsim::record::record_subtask;
 use foldsim::{
-    Judge, RecordOptions, ShirtPosition, Slip, SlipMode, Snapshot, Subtask, SuccessCriteria, World,
-    WorldConfig,
+    GraspEvent, Judge, RecordOptions, ShirtPosition, Slip, SlipMode, Snapshot, Subtask,
+    SuccessCriteria, World, WorldConfig,
 };
 use mtrnn::{InitialState, Mtrnn};
 use nextage::{DualArmAngles, Nextage, DUAL_ARM_DOF};
@@ -226,6 +226,63 @@ pub struct InteractiveRun {
     pub frames: Vec<Vec<u8>>,
 }
 
+/// Where a trial's robot and camera are: the simulated cell in this
+/// process ([`SimCell`]) or served over ROS ([`super::ros::RosCell`]). The
+/// trial also reads the cloth through it, for the success judge.
+pub trait TrialCell {
+    /// The robot role.
+    type Robot: Robot;
+    /// The camera role.
+    type Camera: Camera;
+    /// A robot handle.
+    fn robot(&self) -> Self::Robot;
+    /// A camera handle.
+    fn camera(&self) -> Self::Camera;
+    /// The cloth and grasps now (after every command sent so far).
+    ///
+    /// # Errors
+    /// When the cell cannot be reached.
+    fn snapshot(&self) -> Result<Snapshot>;
+    /// The head camera's frame now (RGB8), for the trial's GIF.
+    ///
+    /// # Errors
+    /// When the cell cannot be reached.
+    fn render(&self) -> Result<Vec<u8>>;
+    /// Makes the next grasp slip.
+    ///
+    /// # Errors
+    /// When the cell cannot be reached.
+    fn inject_slip(&self, slip: Slip) -> Result<()>;
+    /// The grasp events since the last call.
+    ///
+    /// # Errors
+    /// When the cell cannot be reached.
+    fn take_events(&self) -> Result<Vec<GraspEvent>>;
+}
+
+impl TrialCell for SimCell {
+    type Robot = controller::sim::SimRobot;
+    type Camera = controller::sim::SimCamera;
+    fn robot(&self) -> Self::Robot {
+        SimCell::robot(self)
+    }
+    fn camera(&self) -> Self::Camera {
+        SimCell::camera(self)
+    }
+    fn snapshot(&self) -> Result<Snapshot> {
+        Ok(self.with(|w| w.snapshot())?)
+    }
+    fn render(&self) -> Result<Vec<u8>> {
+        Ok(self.with(|w| w.render().into_data())?)
+    }
+    fn inject_slip(&self, slip: Slip) -> Result<()> {
+        Ok(self.with(|w| w.inject_slip(slip))?)
+    }
+    fn take_events(&self) -> Result<Vec<GraspEvent>> {
+        Ok(self.with(|w| w.take_events())?)
+    }
+}
+
 /// Runs trials in one simulated cell.
 pub struct TrialRunner<'a> {
     /// The trained parts.
@@ -269,8 +326,14 @@ impl InstructionSource for Source {
     }
 }
 
-type SimController =
-    Controller<SimCamera, CaeEncoder, Ensemble<MtrnnPolicy>, SimRobot, Source, SystemClock>;
+type CellController<C> = Controller<
+    <C as TrialCell>::Camera,
+    CaeEncoder,
+    Ensemble<MtrnnPolicy>,
+    <C as TrialCell>::Robot,
+    Source,
+    SystemClock,
+>;
 
 impl TrialRunner<'_> {
     fn channel(
@@ -286,7 +349,7 @@ impl TrialRunner<'_> {
         Ok((tx, Source::Channel(ChannelInstructions(src))))
     }
 
-    fn controller(&self, cell: &SimCell, source: Source) -> Result<SimController> {
+    fn controller<C: TrialCell>(&self, cell: &C, source: Source) -> Result<CellController<C>> {
         let members = std::iter::once(self.models.mtrnn)
             .chain(self.models.members)
             .map(|m| MtrnnPolicy::new(m.clone(), InitialState::Learned(0)))
@@ -431,6 +494,17 @@ impl TrialRunner<'_> {
     /// When a part fails (not when the robot fails the task: that is a
     /// result).
     pub fn run(&self, spec: &TrialSpec) -> Result<TrialRun> {
+        let cell = SimCell::new(World::new(self.world.clone(), &spec.position)?);
+        self.run_on(spec, &cell)
+    }
+
+    /// Runs one trial in `cell`, which must hold this runner's world with
+    /// the shirt at `spec.position`, untouched.
+    ///
+    /// # Errors
+    /// When a part fails (not when the robot fails the task: that is a
+    /// result).
+    pub fn run_on<C: TrialCell>(&self, spec: &TrialSpec, cell: &C) -> Result<TrialRun> {
         let schedule = self.tasks.schedule(&spec.pattern)?;
         let seg0 = schedule.segments()[0].clone();
         let period = seg0.instruction_steps + seg0.behaviour_steps;
@@ -444,9 +518,13 @@ impl TrialRunner<'_> {
                 spec.pattern
             );
         }
-        let cell = SimCell::new(World::new(self.world.clone(), &spec.position)?);
-        let mut judge = Judge::for_world(&cell.with(|w| w.clone())?, SuccessCriteria::default())?;
-        let start_snapshot = cell.with(|w| w.snapshot())?;
+        // The judge's world: the same settings and robot model as the cell's.
+        let mut judge = Judge::new(
+            self.world.clone(),
+            std::sync::Arc::new(self.robot.clone()),
+            SuccessCriteria::default(),
+        )?;
+        let start_snapshot = cell.snapshot()?;
 
         let vocabulary = self.tasks.vocabulary().clone();
         let (sender, source) = if spec.recover {
@@ -458,7 +536,7 @@ impl TrialRunner<'_> {
                 Source::Scripted(ScriptedInstructions(ScriptedSource::new(schedule.clone()))),
             )
         };
-        let mut ctl = self.controller(&cell, source)?;
+        let mut ctl = self.controller(cell, source)?;
 
         let mut attempts: Vec<Attempt> = Vec::new();
         let mut snapshots = vec![start_snapshot.clone()];
@@ -527,11 +605,9 @@ impl TrialRunner<'_> {
             policy_at_start = ctl.policy().snapshot();
             if let Some(slip) = &spec.slip {
                 if slip.subtask == next - 1 && attempts.iter().all(|a| a.subtask != subtask) {
-                    cell.with(|w| {
-                        w.inject_slip(Slip {
-                            arm: None,
-                            mode: slip.mode,
-                        })
+                    cell.inject_slip(Slip {
+                        arm: None,
+                        mode: slip.mode,
                     })?;
                 }
             }
@@ -551,14 +627,14 @@ impl TrialRunner<'_> {
                 ctl.step()?;
                 t += 1;
                 if spec.keep_frames {
-                    frames.push(cell.with(|w| w.render().into_data())?);
+                    frames.push(cell.render()?);
                 }
             }
-            let events = cell.with(|w| w.take_events())?;
+            let events = cell.take_events()?;
             slipped |= events
                 .iter()
                 .any(|e| matches!(e.kind, foldsim::GraspEventKind::Slipped { .. }));
-            snapshots.push(cell.with(|w| w.snapshot())?);
+            snapshots.push(cell.snapshot()?);
         }
         let end: &Snapshot = snapshots.last().expect("at least the start");
         let mut outcome = None;

@@ -24,7 +24,7 @@ pub enum Part {
 
 /// Particles the demonstrator reads the cloth's state from (indices into
 /// the particle arrays).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Landmarks {
     /// Left seam `[top (shoulder), bottom (armpit)]`.
     pub left_seam: [usize; 2],
@@ -69,7 +69,9 @@ pub(crate) struct Lift {
 /// triangles (the back of the cloth faces up). Earlier folds are carried
 /// along: a later fold moves whatever lies on its grasped side, all layers
 /// together.
-#[derive(Debug, Clone, PartialEq)]
+/// Serialisable (serde) so that a cloth can cross a process boundary, as
+/// the simulated cell's ROS node sends its snapshots.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Cloth {
     spec: ShirtSpec,
     position: ShirtPosition,

@@ -122,8 +122,8 @@ pub struct GraspEvent {
 }
 
 /// The cloth and grasp state at one moment, for judging and for resetting
-/// a world to it.
-#[derive(Debug, Clone, PartialEq)]
+/// a world to it. Serialisable, for a world served over a wire.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Snapshot {
     /// The cloth as it is (a fold in progress if a gripper holds it).
     pub cloth: Cloth,

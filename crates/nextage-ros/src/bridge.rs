@@ -61,6 +61,7 @@ struct Inner {
     grippers: Mutex<[f64; 2]>,
     closed: Mutex<[Option<bool>; 2]>,
     publishers: Vec<Publisher<trajectory_msgs::JointTrajectory>>,
+    gripper_publisher: Option<Publisher<trajectory_msgs::JointTrajectory>>,
     gripper_clients: Mutex<HashMap<String, ServiceClient<std_srvs::Empty>>>,
     sim: Option<ServiceClient<motion_switching_msgs::Json>>,
     node: NodeHandle,
@@ -131,6 +132,14 @@ impl Bridge {
             }
             Ok::<_, Error>(v)
         })?;
+        let gripper_publisher = match &config.grippers.command_topic {
+            Some(t) => Some(
+                runtime
+                    .block_on(node.advertise::<trajectory_msgs::JointTrajectory>(t, 10, false))
+                    .map_err(|e| Error::Ros(format!("cannot advertise {t}: {e}")))?,
+            ),
+            None => None,
+        };
         let sim = match &config.sim_control {
             Some(s) => Some(
                 runtime
@@ -152,6 +161,7 @@ impl Bridge {
             grippers: Mutex::new(grippers),
             closed: Mutex::new([None, None]),
             publishers,
+            gripper_publisher,
             gripper_clients: Mutex::new(HashMap::new()),
             sim,
             node,
@@ -216,6 +226,76 @@ impl Bridge {
         Ok(())
     }
 
+    /// In lockstep: waits until the state and the frame of the last command
+    /// (or simulator call) have arrived, without taking them, so that the
+    /// simulator has done everything asked of it. At once otherwise.
+    ///
+    /// # Errors
+    /// [`Fault::StaleJointStates`] or [`Fault::CameraTimeout`] when they do
+    /// not come within the limits, or the latched fault.
+    pub fn settle(&self) -> Result<()> {
+        let inner = &self.inner;
+        inner.check()?;
+        if inner.config.sync != Sync::Lockstep {
+            return Ok(());
+        }
+        let limit = Duration::from_secs_f64(
+            inner
+                .config
+                .stale_after_s
+                .max(inner.config.camera.late_after_s),
+        );
+        let (joints, image) = inner.wait_updated(limit);
+        inner.check()?;
+        if !joints {
+            return Err(inner.fault(Fault::StaleJointStates {
+                age_ms: u64::MAX,
+                limit_ms: limit.as_millis() as u64,
+            }))?;
+        }
+        if !image {
+            return Err(inner.fault(Fault::CameraTimeout {
+                topic: inner.config.camera.topic.clone(),
+                waited_ms: limit.as_millis() as u64,
+            }))?;
+        }
+        Ok(())
+    }
+
+    /// Lockstep with a simulator: makes sure both subscriptions are
+    /// connected before anything relies on them. A message published
+    /// before a subscriber's connection is up is lost, so this asks the
+    /// simulator (`request` on `sim_control`) to publish its state again,
+    /// every 250 ms, until a joint state and a frame have arrived.
+    ///
+    /// # Errors
+    /// [`Error::Ros`] after `startup_timeout_s`, or when a call fails.
+    pub fn handshake(&self, request: &str) -> Result<()> {
+        let start = Instant::now();
+        let limit = Duration::from_secs_f64(self.inner.config.startup_timeout_s);
+        loop {
+            self.sim_call(request, true)?;
+            if self.inner.wait_updated(Duration::from_millis(250)) == (true, true) {
+                return Ok(());
+            }
+            if start.elapsed() > limit {
+                return Err(Error::Ros(format!(
+                    "no joint state and frame from the simulator within {} s",
+                    limit.as_secs_f64()
+                )));
+            }
+        }
+    }
+
+    /// Forgets the grippers' commanded state: they are reported as
+    /// `grippers.initial` again, and the next command calls both services.
+    /// For a robot whose hands were reset behind the bridge's back (a
+    /// simulator's reset, a person opening them).
+    pub fn forget_grippers(&self) {
+        *lock(&self.inner.grippers) = self.inner.config.grippers.initial;
+        *lock(&self.inner.closed) = [None, None];
+    }
+
     /// Stops the bridge as Ctrl-C does: the robot holds its last safe
     /// command and every later call fails with [`Fault::Interrupted`].
     pub fn interrupt(&self) {
@@ -244,19 +324,21 @@ impl Bridge {
     }
 
     /// One call of the simulator's control service (`sim_control`), a JSON
-    /// request and its JSON reply. After the call, the next read and
-    /// capture wait (in lockstep) for the state the simulator published
-    /// for it.
+    /// request and its JSON reply. With `publishes` (a reset: the simulator
+    /// publishes the new state and frame), the next read and capture wait,
+    /// in lockstep, for what it published.
     ///
     /// # Errors
     /// [`Error::Config`] when there is no such service, [`Error::Ros`] when
     /// the call fails.
-    pub fn sim_call(&self, request: &str) -> Result<String> {
+    pub fn sim_call(&self, request: &str, publishes: bool) -> Result<String> {
         let client = self.inner.sim.as_ref().ok_or_else(|| Error::Config {
             what: "sim_control".into(),
             reason: "no simulator control service is configured".into(),
         })?;
-        self.inner.expect_update();
+        if publishes {
+            self.inner.expect_update();
+        }
         let req = motion_switching_msgs::JsonRequest {
             request: request.to_string(),
         };
@@ -378,6 +460,21 @@ impl Inner {
 
     fn now_s(&self) -> f64 {
         self.origin.elapsed().as_secs_f64()
+    }
+
+    /// Waits up to `limit` for a joint state and a frame newer than the
+    /// lockstep marks; whether each came.
+    fn wait_updated(&self, limit: Duration) -> (bool, bool) {
+        let s = lock(&self.shared);
+        let (s, _) = self
+            .arrived
+            .wait_timeout_while(s, limit, |s| {
+                (s.joint_count <= s.joint_after || s.image_count <= s.image_after)
+                    && s.master_error.is_none()
+                    && !self.interrupted.load(Ordering::SeqCst)
+            })
+            .unwrap_or_else(|p| p.into_inner());
+        (s.joint_count > s.joint_after, s.image_count > s.image_after)
     }
 
     /// Lockstep: the next read and capture must see newer messages.
@@ -530,39 +627,52 @@ impl Inner {
         }
     }
 
-    fn publish(&self, c: &Command) -> std::result::Result<(), Fault> {
+    fn trajectory(&self, joints: &[String], positions: &[f64]) -> trajectory_msgs::JointTrajectory {
         let stamp =
             roslibrust::codegen::integral_types::Time::try_from(std::time::SystemTime::now())
                 .unwrap_or_default();
         let secs = self.config.command_duration_s;
+        trajectory_msgs::JointTrajectory {
+            header: std_msgs::Header {
+                seq: 0,
+                stamp,
+                frame_id: String::new(),
+            },
+            joint_names: joints.to_vec(),
+            points: vec![trajectory_msgs::JointTrajectoryPoint {
+                positions: positions.to_vec(),
+                velocities: Vec::new(),
+                accelerations: Vec::new(),
+                effort: Vec::new(),
+                time_from_start: roslibrust::codegen::integral_types::Duration {
+                    sec: secs.trunc() as i32,
+                    nsec: (secs.fract() * 1e9).round() as i32,
+                },
+            }],
+        }
+    }
+
+    /// Publishes `c`: the gripper openings first (when configured), then
+    /// each group's joints.
+    fn publish(&self, c: &Command) -> std::result::Result<(), Fault> {
+        let failed = |topic: &str, e: &dyn std::fmt::Display| Fault::PublishFailed {
+            topic: topic.to_string(),
+            reason: e.to_string(),
+        };
+        if let (Some(p), Some(t)) = (&self.gripper_publisher, &self.config.grippers.command_topic) {
+            let msg = self.trajectory(&self.config.grippers.command_joints, &c.grippers);
+            self.runtime
+                .block_on(p.publish(&msg))
+                .map_err(|e| failed(t, &e))?;
+        }
         let mut k = 0;
         for (g, p) in self.config.groups.iter().zip(&self.publishers) {
             let n = g.joints.len();
-            let msg = trajectory_msgs::JointTrajectory {
-                header: std_msgs::Header {
-                    seq: 0,
-                    stamp: stamp.clone(),
-                    frame_id: String::new(),
-                },
-                joint_names: g.joints.clone(),
-                points: vec![trajectory_msgs::JointTrajectoryPoint {
-                    positions: c.joints[k..k + n].to_vec(),
-                    velocities: Vec::new(),
-                    accelerations: Vec::new(),
-                    effort: Vec::new(),
-                    time_from_start: roslibrust::codegen::integral_types::Duration {
-                        sec: secs.trunc() as i32,
-                        nsec: (secs.fract() * 1e9).round() as i32,
-                    },
-                }],
-            };
+            let msg = self.trajectory(&g.joints, &c.joints[k..k + n]);
             k += n;
             self.runtime
                 .block_on(p.publish(&msg))
-                .map_err(|e| Fault::PublishFailed {
-                    topic: g.topic.clone(),
-                    reason: e.to_string(),
-                })?;
+                .map_err(|e| failed(&g.topic, &e))?;
         }
         Ok(())
     }
@@ -658,7 +768,8 @@ impl Inner {
             self.expect_update();
             self.publish(c).map_err(|f| self.fault(f))?;
         }
-        *lock(&self.grippers) = [c.grippers[0], c.grippers[1]];
+        // Reported back as the opening the hand takes: within [0, 1].
+        *lock(&self.grippers) = [c.grippers[0].clamp(0.0, 1.0), c.grippers[1].clamp(0.0, 1.0)];
         *lock(&self.last_command) = Some(c.clone());
         Ok(())
     }

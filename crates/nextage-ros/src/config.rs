@@ -92,6 +92,14 @@ pub struct GripperConfig {
     pub initial: [f64; 2],
     /// Longest wait for a service's reply (s).
     pub timeout_s: f64,
+    /// Also publish each step's gripper targets as they are (0 open to 1
+    /// closed) as a `JointTrajectory` on this topic, with the joint names
+    /// `command_joints`. For a hand that takes an opening (the simulated
+    /// cell draws its fingers from it); the Nextage's DIO hands have only
+    /// the services. `None`: services alone.
+    pub command_topic: Option<String>,
+    /// The joint names of `command_topic`'s messages, `[right, left]`.
+    pub command_joints: [String; 2],
 }
 
 /// The bridge's settings.
@@ -166,6 +174,8 @@ fn dio_grippers() -> GripperConfig {
         close_threshold: 0.5,
         initial: [0.0, 0.0],
         timeout_s: 2.0,
+        command_topic: None,
+        command_joints: ["RHAND_GRIPPER".into(), "LHAND_GRIPPER".into()],
     }
 }
 
@@ -219,8 +229,10 @@ impl RosConfig {
 
     /// The project's simulated cell served by `examples/sim_ros_node.rs`:
     /// the real stack's topics and services, the head camera rendered at
-    /// the CAE's size on `/CAMERA_HEAD_L/image_raw`, lockstep, and the
-    /// simulator's control service `/foldsim/control`. This is the default
+    /// the CAE's size on `/CAMERA_HEAD_L/image_raw`, lockstep, the grippers'
+    /// openings also on `/gripper_controller/command` (the simulator draws
+    /// the fingers from them), and the simulator's control service
+    /// `/foldsim/control`. This is the default
     /// of both the node and `fold_shirt --robot ros`.
     pub fn sim() -> RosConfig {
         let mut c = RosConfig::nextage_open();
@@ -229,6 +241,7 @@ impl RosConfig {
         c.camera.expect_size = Some([112, 112]);
         c.camera.crop = None;
         c.sim_control = Some("/foldsim/control".into());
+        c.grippers.command_topic = Some("/gripper_controller/command".into());
         c.stale_after_s = 5.0;
         c.camera.late_after_s = 5.0;
         c.camera.timeout_s = 10.0;
@@ -309,6 +322,9 @@ impl RosConfig {
         }
         if let Some(s) = &self.sim_control {
             topic("sim_control", s)?;
+        }
+        if let Some(s) = &self.grippers.command_topic {
+            topic("grippers.command_topic", s)?;
         }
         if self.groups.is_empty() {
             return bad("groups", "no joint group to command".into());

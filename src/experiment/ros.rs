@@ -1,0 +1,73 @@
+//! The trials over ROS 1: the simulated cell served by
+//! `examples/sim_ros_node.rs`, driven through `nextage-ros` as the real
+//! robot would be, and read back through the node's control channel for
+//! the success judge.
+
+use anyhow::{Context, Result};
+use foldsim::{GraspEvent, ShirtPosition, Slip, Snapshot, WorldConfig};
+use nextage_ros::{Bridge, RosCamera, RosRobot};
+use serde_json::json;
+
+use super::trial::TrialCell;
+
+/// One trial's cell over ROS: the node's world, reset to the trial's
+/// settings and shirt position.
+pub struct RosCell<'a> {
+    bridge: &'a Bridge,
+}
+
+impl<'a> RosCell<'a> {
+    /// Resets the node's world to `world` with the shirt at `position`.
+    ///
+    /// # Errors
+    /// When the node does not answer or refuses the settings.
+    pub fn reset(
+        bridge: &'a Bridge,
+        world: &WorldConfig,
+        position: &ShirtPosition,
+    ) -> Result<RosCell<'a>> {
+        let reply = bridge.sim_call(
+            &json!({"op": "reset", "world": world, "position": position}).to_string(),
+            true,
+        )?;
+        anyhow::ensure!(
+            reply == "\"ok\"",
+            "the simulator refused the reset: {reply}"
+        );
+        // The new world's hands are open.
+        bridge.forget_grippers();
+        Ok(RosCell { bridge })
+    }
+
+    fn call<T: serde::de::DeserializeOwned>(&self, op: serde_json::Value) -> Result<T> {
+        // Everything commanded so far has reached the world first.
+        self.bridge.settle()?;
+        let what = op["op"].as_str().unwrap_or("?").to_string();
+        let reply = self.bridge.sim_call(&op.to_string(), false)?;
+        serde_json::from_str(&reply).with_context(|| format!("the simulator's reply to '{what}'"))
+    }
+}
+
+impl TrialCell for RosCell<'_> {
+    type Robot = RosRobot;
+    type Camera = RosCamera;
+    fn robot(&self) -> RosRobot {
+        self.bridge.robot()
+    }
+    fn camera(&self) -> RosCamera {
+        self.bridge.camera()
+    }
+    fn snapshot(&self) -> Result<Snapshot> {
+        self.call(json!({"op": "snapshot"}))
+    }
+    fn render(&self) -> Result<Vec<u8>> {
+        self.call(json!({"op": "render"}))
+    }
+    fn inject_slip(&self, slip: Slip) -> Result<()> {
+        let _: String = self.call(json!({"op": "slip", "slip": slip}))?;
+        Ok(())
+    }
+    fn take_events(&self) -> Result<Vec<GraspEvent>> {
+        self.call(json!({"op": "events"}))
+    }
+}
