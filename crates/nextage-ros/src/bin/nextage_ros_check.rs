@@ -107,6 +107,13 @@ fn run(bridge: &Bridge, args: &Args) -> i32 {
             1
         }
     };
+    // A simulator (`sim_ros_node`) publishes only when asked: ask until
+    // both subscriptions are connected.
+    if bridge.config().sim_control.is_some() {
+        if let Err(e) = bridge.handshake(r#"{"op": "publish"}"#) {
+            return fail(&e);
+        }
+    }
     if let Err(e) = bridge.wait_ready() {
         return fail(&e);
     }
