@@ -48,6 +48,25 @@ struct Shared {
     master_error: Option<String>,
 }
 
+impl Shared {
+    /// Whether a joint state a read may take has come: in lockstep, one
+    /// newer than the last command; otherwise any.
+    fn joints_ready(&self, sync: Sync) -> bool {
+        match sync {
+            Sync::Lockstep => self.joint_count > self.joint_after,
+            Sync::Latest => self.joints.is_some(),
+        }
+    }
+
+    /// The same for a frame.
+    fn image_ready(&self, sync: Sync) -> bool {
+        match sync {
+            Sync::Lockstep => self.image_count > self.image_after,
+            Sync::Latest => self.image.is_some(),
+        }
+    }
+}
+
 struct Inner {
     config: RosConfig,
     origin: Instant,
@@ -189,7 +208,6 @@ impl Bridge {
     pub fn camera(&self) -> RosCamera {
         RosCamera {
             inner: self.inner.clone(),
-            last: 0,
             since: None,
         }
     }
@@ -202,28 +220,13 @@ impl Bridge {
     /// `startup_timeout_s`.
     pub fn wait_ready(&self) -> Result<()> {
         let limit = Duration::from_secs_f64(self.inner.config.startup_timeout_s);
-        let start = Instant::now();
-        let s = lock(&self.inner.shared);
-        let (s, _) = self
+        let s = self
             .inner
-            .arrived
-            .wait_timeout_while(s, limit, |s| s.joints.is_none() || s.image.is_none())
-            .unwrap_or_else(|p| p.into_inner());
-        let (no_joints, no_image) = (s.joints.is_none(), s.image.is_none());
+            .wait(limit, |s| s.joints.is_some() && s.image.is_some());
+        let came = (s.joints.is_some(), s.image.is_some());
         drop(s);
-        if no_joints {
-            return Err(self.inner.fault(Fault::StaleJointStates {
-                age_ms: u64::MAX,
-                limit_ms: limit.as_millis() as u64,
-            }))?;
-        }
-        if no_image {
-            return Err(self.inner.fault(Fault::CameraTimeout {
-                topic: self.inner.config.camera.topic.clone(),
-                waited_ms: start.elapsed().as_millis() as u64,
-            }))?;
-        }
-        Ok(())
+        self.inner.check()?;
+        Ok(self.inner.missing(came, limit)?)
     }
 
     /// In lockstep: waits until the state and the frame of the last command
@@ -245,21 +248,9 @@ impl Bridge {
                 .stale_after_s
                 .max(inner.config.camera.late_after_s),
         );
-        let (joints, image) = inner.wait_updated(limit);
+        let came = inner.wait_updated(limit);
         inner.check()?;
-        if !joints {
-            return Err(inner.fault(Fault::StaleJointStates {
-                age_ms: u64::MAX,
-                limit_ms: limit.as_millis() as u64,
-            }))?;
-        }
-        if !image {
-            return Err(inner.fault(Fault::CameraTimeout {
-                topic: inner.config.camera.topic.clone(),
-                waited_ms: limit.as_millis() as u64,
-            }))?;
-        }
-        Ok(())
+        Ok(inner.missing(came, limit)?)
     }
 
     /// Lockstep with a simulator: makes sure both subscriptions are
@@ -462,19 +453,42 @@ impl Inner {
         self.origin.elapsed().as_secs_f64()
     }
 
+    /// Waits up to `limit` until `ready` holds, the master is lost or
+    /// Ctrl-C comes; the shared state then.
+    fn wait(&self, limit: Duration, ready: impl Fn(&Shared) -> bool) -> MutexGuard<'_, Shared> {
+        let s = lock(&self.shared);
+        self.arrived
+            .wait_timeout_while(s, limit, |s| {
+                !ready(s) && s.master_error.is_none() && !self.interrupted.load(Ordering::SeqCst)
+            })
+            .unwrap_or_else(|p| p.into_inner())
+            .0
+    }
+
     /// Waits up to `limit` for a joint state and a frame newer than the
     /// lockstep marks; whether each came.
     fn wait_updated(&self, limit: Duration) -> (bool, bool) {
-        let s = lock(&self.shared);
-        let (s, _) = self
-            .arrived
-            .wait_timeout_while(s, limit, |s| {
-                (s.joint_count <= s.joint_after || s.image_count <= s.image_after)
-                    && s.master_error.is_none()
-                    && !self.interrupted.load(Ordering::SeqCst)
-            })
-            .unwrap_or_else(|p| p.into_inner());
-        (s.joint_count > s.joint_after, s.image_count > s.image_after)
+        let lockstep = Sync::Lockstep;
+        let s = self.wait(limit, |s| {
+            s.joints_ready(lockstep) && s.image_ready(lockstep)
+        });
+        (s.joints_ready(lockstep), s.image_ready(lockstep))
+    }
+
+    /// The fault for a joint state or frame that did not come (`came`:
+    /// whether each did) within `limit`.
+    fn missing(&self, came: (bool, bool), limit: Duration) -> std::result::Result<(), Fault> {
+        match came {
+            (false, _) => Err(self.fault(Fault::StaleJointStates {
+                age_ms: u64::MAX,
+                limit_ms: limit.as_millis() as u64,
+            })),
+            (true, false) => Err(self.fault(Fault::CameraTimeout {
+                topic: self.config.camera.topic.clone(),
+                waited_ms: limit.as_millis() as u64,
+            })),
+            (true, true) => Ok(()),
+        }
     }
 
     /// Lockstep: the next read and capture must see newer messages.
@@ -529,30 +543,14 @@ impl Inner {
     fn read(&self) -> std::result::Result<RobotState, Fault> {
         self.check()?;
         let limit = Duration::from_secs_f64(self.config.stale_after_s);
-        let s = lock(&self.shared);
-        let (s, _) = self
-            .arrived
-            .wait_timeout_while(s, limit, |s| {
-                let waiting = match self.config.sync {
-                    Sync::Lockstep => s.joint_count <= s.joint_after,
-                    Sync::Latest => s.joints.is_none(),
-                };
-                waiting && s.master_error.is_none() && !self.interrupted.load(Ordering::SeqCst)
-            })
-            .unwrap_or_else(|p| p.into_inner());
+        let sync = self.config.sync;
+        let s = self.wait(limit, |s| s.joints_ready(sync));
+        let fresh = s.joints_ready(sync);
         let sample = s.joints.clone();
-        let fresh = match self.config.sync {
-            Sync::Lockstep => s.joint_count > s.joint_after,
-            Sync::Latest => true,
-        };
         drop(s);
         self.check()?;
         let age = sample.as_ref().map(|j| j.at.elapsed());
-        let stale = match (age, fresh) {
-            (Some(a), true) => a > limit,
-            _ => true,
-        };
-        if stale {
+        if !fresh || age.is_none_or(|a| a > limit) {
             return Err(self.fault(Fault::StaleJointStates {
                 age_ms: age.map_or(u64::MAX, |a| a.as_millis() as u64),
                 limit_ms: limit.as_millis() as u64,
@@ -579,51 +577,36 @@ impl Inner {
         })
     }
 
-    fn capture(
-        &self,
-        last: &mut u64,
-        since: &mut Option<Instant>,
-    ) -> std::result::Result<Option<Image>, Fault> {
+    /// The frame for this step; `since` is when the camera last gave one
+    /// (for the timeout).
+    fn capture(&self, since: &mut Option<Instant>) -> std::result::Result<Option<Image>, Fault> {
         self.check()?;
         let cam = &self.config.camera;
         let late = Duration::from_secs_f64(cam.late_after_s);
-        let s = lock(&self.shared);
-        let (s, _) = self
-            .arrived
-            .wait_timeout_while(s, late, |s| {
-                let waiting = match self.config.sync {
-                    Sync::Lockstep => s.image_count <= s.image_after,
-                    Sync::Latest => s.image.is_none(),
-                };
-                waiting && s.master_error.is_none() && !self.interrupted.load(Ordering::SeqCst)
-            })
-            .unwrap_or_else(|p| p.into_inner());
-        let count = s.image_count;
-        let fresh = match self.config.sync {
-            Sync::Lockstep => s.image_count > s.image_after,
-            Sync::Latest => s.image.as_ref().is_some_and(|(at, _)| at.elapsed() <= late),
-        };
-        let frame = s.image.as_ref().map(|(_, f)| f.clone());
+        let sync = self.config.sync;
+        let s = self.wait(late, |s| s.image_ready(sync));
+        let fresh = s.image_ready(sync)
+            && (sync == Sync::Lockstep
+                || s.image.as_ref().is_some_and(|(at, _)| at.elapsed() <= late));
+        let frame = s.image.as_ref().filter(|_| fresh).map(|(_, f)| f.clone());
         drop(s);
         self.check()?;
-        let since_last = since.get_or_insert_with(Instant::now);
-        if !fresh || frame.is_none() {
-            let waited = since_last.elapsed();
-            if waited > Duration::from_secs_f64(cam.timeout_s) {
-                return Err(self.fault(Fault::CameraTimeout {
-                    topic: cam.topic.clone(),
-                    waited_ms: waited.as_millis() as u64,
-                }));
-            }
-            return Ok(None);
-        }
-        match frame.expect("checked") {
-            Ok(image) => {
-                *last = count;
+        match frame {
+            Some(Ok(image)) => {
                 *since = Some(Instant::now());
                 Ok(Some(image))
             }
-            Err(f) => Err(self.fault(f)),
+            Some(Err(f)) => Err(self.fault(f)),
+            None => {
+                let waited = since.get_or_insert_with(Instant::now).elapsed();
+                if waited > Duration::from_secs_f64(cam.timeout_s) {
+                    return Err(self.fault(Fault::CameraTimeout {
+                        topic: cam.topic.clone(),
+                        waited_ms: waited.as_millis() as u64,
+                    }));
+                }
+                Ok(None)
+            }
         }
     }
 
@@ -807,14 +790,11 @@ impl Robot for RosRobot {
 /// and resized to the CAE's input.
 pub struct RosCamera {
     inner: Arc<Inner>,
-    last: u64,
     since: Option<Instant>,
 }
 
 impl Camera for RosCamera {
     fn capture(&mut self) -> std::result::Result<Option<Image>, DeviceError> {
-        self.inner
-            .capture(&mut self.last, &mut self.since)
-            .map_err(device)
+        self.inner.capture(&mut self.since).map_err(device)
     }
 }

@@ -67,6 +67,20 @@ fn ros_available(test: &str) -> bool {
     }
 }
 
+/// The test's turn on the master (one at a time), or `None` (and why,
+/// printed) when ROS is not available.
+fn serial(test: &str) -> Option<std::sync::MutexGuard<'static, ()>> {
+    let turn = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    ros_available(test).then_some(turn)
+}
+
+/// A bridge with `config`, once a joint state and a frame have come.
+fn ready(config: RosConfig) -> Bridge {
+    let bridge = Bridge::connect(config).unwrap();
+    bridge.wait_ready().unwrap();
+    bridge
+}
+
 struct Peer {
     child: Child,
     out: PathBuf,
@@ -170,13 +184,11 @@ fn read_until(robot: &mut impl Robot, want: &[f64]) -> Duration {
 
 #[test]
 fn reads_by_name_takes_frames_and_commands_arms_and_grippers() {
-    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    if !ros_available("reads_by_name_takes_frames_and_commands_arms_and_grippers") {
+    let Some(_serial) = serial("reads_by_name_takes_frames_and_commands_arms_and_grippers") else {
         return;
-    }
+    };
     let peer = Peer::start(&[]);
-    let bridge = Bridge::connect(config()).unwrap();
-    bridge.wait_ready().unwrap();
+    let bridge = ready(config());
     let (mut robot, mut camera) = (bridge.robot(), bridge.camera());
     // The peer shuffles the names in every message.
     let s = robot.read().unwrap();
@@ -221,13 +233,11 @@ fn reads_by_name_takes_frames_and_commands_arms_and_grippers() {
 
 #[test]
 fn stale_joint_states_are_a_fault_and_the_robot_holds() {
-    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    if !ros_available("stale_joint_states_are_a_fault_and_the_robot_holds") {
+    let Some(_serial) = serial("stale_joint_states_are_a_fault_and_the_robot_holds") else {
         return;
-    }
+    };
     let peer = Peer::start(&["--stop-states-after", "1.0"]);
-    let bridge = Bridge::connect(config()).unwrap();
-    bridge.wait_ready().unwrap();
+    let bridge = ready(config());
     let mut robot = bridge.robot();
     let s = robot.read().unwrap();
     let hold = Command {
@@ -258,13 +268,11 @@ fn stale_joint_states_are_a_fault_and_the_robot_holds() {
 
 #[test]
 fn a_joint_missing_from_the_joint_states_is_named() {
-    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    if !ros_available("a_joint_missing_from_the_joint_states_is_named") {
+    let Some(_serial) = serial("a_joint_missing_from_the_joint_states_is_named") else {
         return;
-    }
+    };
     let _peer = Peer::start(&["--omit", "LARM_JOINT3"]);
-    let bridge = Bridge::connect(config()).unwrap();
-    bridge.wait_ready().unwrap();
+    let bridge = ready(config());
     let e = bridge.robot().read().unwrap_err().to_string();
     assert!(e.starts_with("missing_joint: 'LARM_JOINT3'"), "{e}");
     assert_eq!(bridge.fault().unwrap().name(), "missing_joint");
@@ -272,10 +280,9 @@ fn a_joint_missing_from_the_joint_states_is_named() {
 
 #[test]
 fn images_of_the_wrong_encoding_or_size_are_faults() {
-    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    if !ros_available("images_of_the_wrong_encoding_or_size_are_faults") {
+    let Some(_serial) = serial("images_of_the_wrong_encoding_or_size_are_faults") else {
         return;
-    }
+    };
     for (args, says) in [
         (["--encoding", "bgr8"], "encoding 'bgr8', expected 'rgb8'"),
         (
@@ -284,8 +291,7 @@ fn images_of_the_wrong_encoding_or_size_are_faults() {
         ),
     ] {
         let _peer = Peer::start(&args);
-        let bridge = Bridge::connect(config()).unwrap();
-        bridge.wait_ready().unwrap();
+        let bridge = ready(config());
         let e = bridge.camera().capture().unwrap_err().to_string();
         assert!(e.starts_with("bad_image") && e.contains(says), "{e}");
     }
@@ -293,10 +299,9 @@ fn images_of_the_wrong_encoding_or_size_are_faults() {
 
 #[test]
 fn a_missing_camera_is_late_first_then_a_fault() {
-    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    if !ros_available("a_missing_camera_is_late_first_then_a_fault") {
+    let Some(_serial) = serial("a_missing_camera_is_late_first_then_a_fault") else {
         return;
-    }
+    };
     let _peer = Peer::start(&["--no-images"]);
     let bridge = Bridge::connect(config()).unwrap();
     let e = bridge.wait_ready().unwrap_err().to_string();
@@ -321,13 +326,11 @@ fn a_missing_camera_is_late_first_then_a_fault() {
 
 #[test]
 fn a_nan_command_is_refused_and_the_last_safe_one_held() {
-    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    if !ros_available("a_nan_command_is_refused_and_the_last_safe_one_held") {
+    let Some(_serial) = serial("a_nan_command_is_refused_and_the_last_safe_one_held") else {
         return;
-    }
+    };
     let peer = Peer::start(&[]);
-    let bridge = Bridge::connect(config()).unwrap();
-    bridge.wait_ready().unwrap();
+    let bridge = ready(config());
     let mut robot = bridge.robot();
     let good = Command {
         joints: peer_pose(),
@@ -352,15 +355,13 @@ fn a_nan_command_is_refused_and_the_last_safe_one_held() {
 
 #[test]
 fn a_dry_run_publishes_nothing_and_logs_what_it_would_command() {
-    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    if !ros_available("a_dry_run_publishes_nothing_and_logs_what_it_would_command") {
+    let Some(_serial) = serial("a_dry_run_publishes_nothing_and_logs_what_it_would_command") else {
         return;
-    }
+    };
     let peer = Peer::start(&[]);
     let mut c = config();
     c.dry_run = true;
-    let bridge = Bridge::connect(c).unwrap();
-    bridge.wait_ready().unwrap();
+    let bridge = ready(c);
     let mut robot = bridge.robot();
     for k in 0..3 {
         let mut j = peer_pose();
@@ -383,10 +384,9 @@ fn a_dry_run_publishes_nothing_and_logs_what_it_would_command() {
 
 #[test]
 fn the_master_going_away_is_a_fault() {
-    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    if !ros_available("the_master_going_away_is_a_fault") {
+    let Some(_serial) = serial("the_master_going_away_is_a_fault") else {
         return;
-    }
+    };
     // A master of our own, to stop.
     let port = 11411 + (std::process::id() % 400) as u16;
     let dir = tempfile::tempdir().unwrap();
@@ -429,10 +429,9 @@ fn the_master_going_away_is_a_fault() {
 
 #[test]
 fn ctrl_c_stops_the_hold_loop_cleanly_and_holds() {
-    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    if !ros_available("ctrl_c_stops_the_hold_loop_cleanly_and_holds") {
+    let Some(_serial) = serial("ctrl_c_stops_the_hold_loop_cleanly_and_holds") else {
         return;
-    }
+    };
     let peer = Peer::start(&[]);
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("ros.json");
