@@ -280,7 +280,8 @@ impl Results {
             1 => self.train.push(run),
             2 => self.recovery.push(run),
             3 => self.no_recovery.push(run),
-            _ => self.blind.push(run),
+            BLIND => self.blind.push(run),
+            k => unreachable!("no trial kind {k}"),
         }
     }
 
@@ -896,7 +897,7 @@ impl Experiment {
                     ..spec.clone()
                 })
                 .collect();
-            specs.extend(blind.into_iter().map(|spec| (4, spec)));
+            specs.extend(blind.into_iter().map(|spec| (BLIND, spec)));
         }
         Ok(specs)
     }
@@ -916,11 +917,7 @@ impl Experiment {
             robot: runner.robot.clone(),
             ..*runner
         };
-        let blind_runner = TrialRunner {
-            mix_image: 1.0,
-            robot: runner.robot.clone(),
-            ..runner
-        };
+        let blind_runner = runner.blind();
         let b = bar(specs.len() as u64, "trials", show);
         let next = std::sync::atomic::AtomicUsize::new(0);
         let done: std::sync::Mutex<Vec<Option<Result<TrialRun>>>> =
@@ -932,18 +929,16 @@ impl Experiment {
                     let Some((kind, spec)) = specs.get(i) else {
                         break;
                     };
-                    let run = if *kind == 4 { &blind_runner } else { &runner }
-                        .run(spec)
-                        .with_context(|| format!("trial '{}'", spec.label));
-                    if let Ok(run) = &run {
-                        let line = trial_line(spec, run);
-                        if show {
-                            b.println(line);
-                        } else {
-                            println!("{line}");
-                        }
+                    let run = if *kind == BLIND {
+                        &blind_runner
+                    } else {
+                        &runner
                     }
-                    b.inc(1);
+                    .run(spec)
+                    .with_context(|| format!("trial '{}'", spec.label));
+                    if let Ok(run) = &run {
+                        log_trial(&b, show, spec, run);
+                    }
                     let failed = run.is_err();
                     done.lock()
                         .expect("no trial thread panics holding the lock")[i] = Some(run);
@@ -979,48 +974,41 @@ impl Experiment {
         config: &nextage_ros::RosConfig,
     ) -> Result<Results> {
         let specs = self.trial_specs()?;
-        let camera = &self.config.data.world.camera;
-        let size = [camera.width, camera.height];
-        let mut config = config.clone();
-        if config.sim_control.is_some() && config.camera.crop.is_none() {
-            // A simulator renders at the experiment's own camera size.
-            config.camera.expect_size = Some(size);
-            config.camera.output_size = size;
-        }
-        anyhow::ensure!(
-            config.camera.output_size == size,
-            "the ROS camera's output size {:?} is not the experiment's camera size {size:?}",
-            config.camera.output_size
-        );
-        let bridge = nextage_ros::Bridge::connect(config)
-            .context("connecting to the simulated cell over ROS (is sim_ros_node running?)")?;
-        bridge
-            .handshake(r#"{"op": "publish"}"#)
-            .context("the simulated cell over ROS")?;
-        let blind_runner = TrialRunner {
-            mix_image: 1.0,
-            robot: runner.robot.clone(),
-            ..*runner
-        };
-        let b = bar(specs.len() as u64, "trials (ROS)", self.options.progress);
+        let bridge = ros::connect(config, &self.config.data.world)?;
+        let blind_runner = runner.blind();
+        let show = self.options.progress;
+        let b = bar(specs.len() as u64, "trials (ROS)", show);
         let mut r = Results::default();
         for (kind, spec) in &specs {
             let cell = ros::RosCell::reset(&bridge, &self.config.data.world, &spec.position)?;
-            let run = if *kind == 4 { &blind_runner } else { runner }
-                .run_on(spec, &cell)
-                .with_context(|| format!("trial '{}' over ROS", spec.label))?;
-            let line = trial_line(spec, &run);
-            if self.options.progress {
-                b.println(line);
+            let run = if *kind == BLIND {
+                &blind_runner
             } else {
-                println!("{line}");
+                runner
             }
-            b.inc(1);
+            .run_on(spec, &cell)
+            .with_context(|| format!("trial '{}' over ROS", spec.label))?;
+            log_trial(&b, show, spec, &run);
             r.push(*kind, run);
         }
         b.finish();
         Ok(r)
     }
+}
+
+/// The kind ([`Experiment::trial_specs`]) of the blind trials.
+const BLIND: usize = 4;
+
+/// Writes a trial's line above the progress bar (or to stdout without one)
+/// and counts it.
+fn log_trial(b: &indicatif::ProgressBar, show: bool, spec: &TrialSpec, run: &TrialRun) {
+    let line = trial_line(spec, run);
+    if show {
+        b.println(line);
+    } else {
+        println!("{line}");
+    }
+    b.inc(1);
 }
 
 /// A trial's line in the log.

@@ -10,6 +10,34 @@ use serde_json::json;
 
 use super::trial::TrialCell;
 
+/// Connects to the simulated cell over ROS with `config` and waits until
+/// both subscriptions hear it. A simulator renders at the experiment's own
+/// camera size, so an uncropped simulator config takes the frames at that
+/// size.
+///
+/// # Errors
+/// When the camera's output size is not the experiment's, or the node does
+/// not answer.
+pub fn connect(config: &nextage_ros::RosConfig, world: &WorldConfig) -> Result<Bridge> {
+    let size = [world.camera.width, world.camera.height];
+    let mut config = config.clone();
+    if config.sim_control.is_some() && config.camera.crop.is_none() {
+        config.camera.expect_size = Some(size);
+        config.camera.output_size = size;
+    }
+    anyhow::ensure!(
+        config.camera.output_size == size,
+        "the ROS camera's output size {:?} is not the experiment's camera size {size:?}",
+        config.camera.output_size
+    );
+    let bridge = Bridge::connect(config)
+        .context("connecting to the simulated cell over ROS (is sim_ros_node running?)")?;
+    bridge
+        .handshake(r#"{"op": "publish"}"#)
+        .context("the simulated cell over ROS")?;
+    Ok(bridge)
+}
+
 /// One trial's cell over ROS: the node's world, reset to the trial's
 /// settings and shirt position.
 pub struct RosCell<'a> {

@@ -336,6 +336,16 @@ type CellController<C> = Controller<
 >;
 
 impl TrialRunner<'_> {
+    /// The same runner with the camera cut off (image mix 1: the
+    /// network's own prediction alone on the image channels).
+    pub fn blind(&self) -> Self {
+        TrialRunner {
+            mix_image: 1.0,
+            robot: self.robot.clone(),
+            ..*self
+        }
+    }
+
     fn channel(
         &self,
         seg0: &sequencer::Segment,
