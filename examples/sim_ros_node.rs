@@ -67,6 +67,10 @@ enum Request {
     Render,
     /// Publish the state and frame again (a new subscriber's handshake).
     Publish,
+    /// The `frame_id` of the last probe (a trajectory without points) on
+    /// each command topic, by topic: a bridge's proof that its commands
+    /// reach the cell.
+    Probes,
 }
 
 struct Cell {
@@ -76,6 +80,8 @@ struct Cell {
     targets: HashMap<String, f64>,
     heard: HashSet<String>,
     grippers: [f64; 2],
+    /// The last probe's `frame_id` by command topic.
+    probes: HashMap<String, String>,
 }
 
 const OTHERS: [(&str, usize); 3] = [("CHEST_JOINT0", 0), ("HEAD_JOINT0", 1), ("HEAD_JOINT1", 2)];
@@ -88,6 +94,7 @@ impl Cell {
             targets: HashMap::new(),
             heard: HashSet::new(),
             grippers,
+            probes: HashMap::new(),
         }
     }
 
@@ -153,6 +160,7 @@ impl Cell {
                 false,
             ),
             Request::Publish => ("\"ok\"".into(), true),
+            Request::Probes => (serde_json::to_string(&self.probes)?, false),
         })
     }
 }
@@ -238,10 +246,11 @@ async fn serve(config: RosConfig, args: Args) -> Result<()> {
         tokio::spawn(async move {
             while let Some(m) = sub.next().await {
                 let Ok(m) = m else { continue };
+                let mut c = cell.lock().expect("the cell's lock");
                 let Some(point) = m.points.last() else {
+                    c.probes.insert(topic.clone(), m.header.frame_id.clone());
                     continue;
                 };
-                let mut c = cell.lock().expect("the cell's lock");
                 for (n, &q) in m.joint_names.iter().zip(&point.positions) {
                     match grippers.iter().position(|g| g == n) {
                         Some(side) => c.grippers[side] = q,

@@ -35,7 +35,37 @@ pub fn connect(config: &nextage_ros::RosConfig, world: &WorldConfig) -> Result<B
     bridge
         .handshake(r#"{"op": "publish"}"#)
         .context("the simulated cell over ROS")?;
+    reach_commands(&bridge).context("the simulated cell over ROS")?;
     Ok(bridge)
+}
+
+/// Probes the command topics until the cell reports this bridge's probe on
+/// every one of them: a command published before the cell's subscription
+/// is connected would be lost, and in lockstep the cell would never step.
+fn reach_commands(bridge: &Bridge) -> Result<()> {
+    let id = format!("{}/{}", bridge.config().node_name, std::process::id());
+    let topics = bridge.command_topics();
+    let limit = std::time::Duration::from_secs_f64(bridge.config().startup_timeout_s);
+    let start = std::time::Instant::now();
+    loop {
+        bridge.probe_commands(&id)?;
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        let reply = bridge.sim_call(r#"{"op": "probes"}"#, false)?;
+        let heard: std::collections::HashMap<String, String> =
+            serde_json::from_str(&reply).context("the simulator's reply to 'probes'")?;
+        let missing: Vec<_> = topics
+            .iter()
+            .filter(|t| heard.get(*t) != Some(&id))
+            .collect();
+        if missing.is_empty() {
+            return Ok(());
+        }
+        anyhow::ensure!(
+            start.elapsed() < limit,
+            "the cell does not hear the commands on {missing:?} within {} s",
+            limit.as_secs_f64()
+        );
+    }
 }
 
 /// One trial's cell over ROS: the node's world, reset to the trial's

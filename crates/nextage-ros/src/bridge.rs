@@ -278,6 +278,63 @@ impl Bridge {
         }
     }
 
+    /// Publishes a trajectory with each command topic's joint names, no
+    /// points and `id` as its header's `frame_id`, on every arm topic and
+    /// the gripper command topic (when configured): a probe that a
+    /// simulator records and otherwise ignores, to learn
+    /// that its command subscriptions are connected. roslibrust drops a
+    /// message published before a subscriber's connection is up and
+    /// cannot tell when it is, so without this a run's first command
+    /// could be lost. Controllers that follow `joint_trajectory_controller`
+    /// read an empty trajectory as "stop where you are"; this is meant for
+    /// simulators, not a moving robot. Nothing is published in a dry run.
+    ///
+    /// # Errors
+    /// The latched fault, or [`Fault::PublishFailed`].
+    pub fn probe_commands(&self, id: &str) -> Result<()> {
+        let inner = &self.inner;
+        inner.check()?;
+        if inner.config.dry_run {
+            return Ok(());
+        }
+        let mut topics: Vec<(&String, &[String], _)> = inner
+            .config
+            .groups
+            .iter()
+            .zip(&inner.publishers)
+            .map(|(g, p)| (&g.topic, g.joints.as_slice(), p))
+            .collect();
+        if let (Some(p), Some(t)) = (
+            &inner.gripper_publisher,
+            &inner.config.grippers.command_topic,
+        ) {
+            topics.push((t, inner.config.grippers.command_joints.as_slice(), p));
+        }
+        for (topic, joints, p) in topics {
+            let mut msg = inner.trajectory(joints, &[]);
+            msg.points.clear();
+            msg.header.frame_id = id.to_string();
+            inner
+                .runtime
+                .block_on(p.publish(&msg))
+                .map_err(|e| Fault::PublishFailed {
+                    topic: topic.clone(),
+                    reason: e.to_string(),
+                })?;
+        }
+        Ok(())
+    }
+
+    /// The topics [`Bridge::probe_commands`] publishes on, in its order.
+    pub fn command_topics(&self) -> Vec<String> {
+        let c = &self.inner.config;
+        c.groups
+            .iter()
+            .map(|g| g.topic.clone())
+            .chain(c.grippers.command_topic.clone())
+            .collect()
+    }
+
     /// Forgets the grippers' commanded state: they are reported as
     /// `grippers.initial` again, and the next command calls both services.
     /// For a robot whose hands were reset behind the bridge's back (a

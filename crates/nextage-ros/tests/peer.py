@@ -58,9 +58,11 @@ def on_command(topic):
     return cb
 
 
+command_subscribers = []
 for g in ("rarm", "larm"):
     t = "/%s_controller/command" % g
-    rospy.Subscriber(t, JointTrajectory, on_command(t), queue_size=100)
+    command_subscribers.append(
+        rospy.Subscriber(t, JointTrajectory, on_command(t), queue_size=100))
 
 
 def gripper(name):
@@ -97,10 +99,16 @@ def finish(*_):
 signal.signal(signal.SIGTERM, finish)
 signal.signal(signal.SIGINT, finish)
 print("ready", flush=True)
+# A message published before a subscriber's connection is up is lost:
+# "connected" tells the test when both command subscriptions are.
+connected = False
 start = rospy.get_time()
 rate = rospy.Rate(args.rate)
 while not done.is_set() and rospy.get_time() - start < args.duration:
     now = rospy.get_time() - start
+    if not connected and all(c.get_num_connections() > 0 for c in command_subscribers):
+        connected = True
+        print("connected", flush=True)
     order = names[:]
     rng.shuffle(order)  # the bridge must match by name, not by order
     if args.stop_states_after < 0 or now < args.stop_states_after:

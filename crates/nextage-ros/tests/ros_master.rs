@@ -83,6 +83,7 @@ fn ready(config: RosConfig) -> Bridge {
 
 struct Peer {
     child: Child,
+    stdout: BufReader<std::process::ChildStdout>,
     out: PathBuf,
     _dir: tempfile::TempDir,
 }
@@ -103,16 +104,25 @@ impl Peer {
             .stdout(Stdio::piped())
             .spawn()
             .expect("start the rospy peer");
+        let mut stdout = BufReader::new(child.stdout.take().unwrap());
         let mut line = String::new();
-        BufReader::new(child.stdout.take().unwrap())
-            .read_line(&mut line)
-            .unwrap();
+        stdout.read_line(&mut line).unwrap();
         assert_eq!(line.trim(), "ready", "the peer did not start");
         Peer {
             child,
+            stdout,
             out,
             _dir: dir,
         }
+    }
+
+    /// Waits until the peer's command subscriptions are connected to the
+    /// bridge: a command published before then is lost, and the tests
+    /// count commands.
+    fn connected(&mut self) {
+        let mut line = String::new();
+        self.stdout.read_line(&mut line).unwrap();
+        assert_eq!(line.trim(), "connected", "the peer never connected");
     }
 
     /// Stops the peer and returns what it received.
@@ -187,8 +197,9 @@ fn reads_by_name_takes_frames_and_commands_arms_and_grippers() {
     let Some(_serial) = serial("reads_by_name_takes_frames_and_commands_arms_and_grippers") else {
         return;
     };
-    let peer = Peer::start(&[]);
+    let mut peer = Peer::start(&[]);
     let bridge = ready(config());
+    peer.connected();
     let (mut robot, mut camera) = (bridge.robot(), bridge.camera());
     // The peer shuffles the names in every message.
     let s = robot.read().unwrap();
@@ -236,8 +247,9 @@ fn stale_joint_states_are_a_fault_and_the_robot_holds() {
     let Some(_serial) = serial("stale_joint_states_are_a_fault_and_the_robot_holds") else {
         return;
     };
-    let peer = Peer::start(&["--stop-states-after", "1.0"]);
+    let mut peer = Peer::start(&["--stop-states-after", "1.0"]);
     let bridge = ready(config());
+    peer.connected();
     let mut robot = bridge.robot();
     let s = robot.read().unwrap();
     let hold = Command {
@@ -329,8 +341,9 @@ fn a_nan_command_is_refused_and_the_last_safe_one_held() {
     let Some(_serial) = serial("a_nan_command_is_refused_and_the_last_safe_one_held") else {
         return;
     };
-    let peer = Peer::start(&[]);
+    let mut peer = Peer::start(&[]);
     let bridge = ready(config());
+    peer.connected();
     let mut robot = bridge.robot();
     let good = Command {
         joints: peer_pose(),
