@@ -516,197 +516,156 @@ impl TrialRunner<'_> {
     /// result).
     pub fn run_on<C: TrialCell>(&self, spec: &TrialSpec, cell: &C) -> Result<TrialRun> {
         let schedule = self.tasks.schedule(&spec.pattern)?;
-        let seg0 = schedule.segments()[0].clone();
-        let period = seg0.instruction_steps + seg0.behaviour_steps;
-        if schedule
-            .segments()
-            .iter()
-            .any(|s| s.instruction_steps + s.behaviour_steps != period)
-        {
-            bail!(
-                "pattern '{}' has subtasks of different lengths",
-                spec.pattern
-            );
-        }
+        let seg0 = uniform_segment(&schedule, &spec.pattern)?;
         // The judge's world: the same settings and robot model as the cell's.
         let mut judge = Judge::new(
             self.world.clone(),
             std::sync::Arc::new(self.robot.clone()),
             SuccessCriteria::default(),
         )?;
-        let start_snapshot = cell.snapshot()?;
-
-        let vocabulary = self.tasks.vocabulary().clone();
+        let start = cell.snapshot()?;
         let (sender, source) = if spec.recover {
             let (tx, src) = self.channel(&seg0)?;
             (Some(tx), src)
         } else {
-            (
-                None,
-                Source::Scripted(ScriptedInstructions(ScriptedSource::new(schedule.clone()))),
-            )
+            let scripted = ScriptedInstructions(ScriptedSource::new(schedule.clone()));
+            (None, Source::Scripted(scripted))
         };
         let mut ctl = self.controller(cell, source)?;
+        let mut driven = self.drive(spec, cell, &mut ctl, sender.as_ref(), &seg0, start)?;
+        let verdict = if spec.recover {
+            judge_recovering(&mut judge, spec, &mut driven)?
+        } else {
+            judge_plain(&mut judge, spec, &driven.snapshots)?
+        };
+        let errors = self.errors(spec, &seg0, ctl.telemetry().records())?;
+        self.assemble::<C>(spec, driven, verdict, errors, &ctl)
+    }
 
-        let mut attempts: Vec<Attempt> = Vec::new();
-        let mut snapshots = vec![start_snapshot.clone()];
-        let mut frames = Vec::new();
-        let mut slipped = false;
-        let mut done: Vec<Subtask> = Vec::new();
-        let mut next = 0usize; // index of the next planned subtask
-        let mut repeats = 0usize;
-        let mut policy_at_start: Vec<f64> = Vec::new();
-        let mut segments = Vec::new();
+    /// Runs the trial's subtasks one cycle each: decides the subtask (in a
+    /// recovering trial, from the stage monitor's look at the cloth), sends
+    /// its instruction, injects the planned slip, and steps the controller
+    /// through its instruction phase and behaviour.
+    fn drive<C: TrialCell>(
+        &self,
+        spec: &TrialSpec,
+        cell: &C,
+        ctl: &mut CellController<C>,
+        sender: Option<&std::sync::mpsc::Sender<sequencer::Instruction>>,
+        seg0: &sequencer::Segment,
+        start: Snapshot,
+    ) -> Result<Driven> {
+        let period = seg0.instruction_steps + seg0.behaviour_steps;
+        let vocabulary = self.tasks.vocabulary().clone();
+        let mut d = Driven {
+            attempts: Vec::new(),
+            snapshots: vec![start],
+            frames: Vec::new(),
+            slipped: false,
+            segments: Vec::new(),
+        };
+        let mut progress = Progress::default();
         let mut t = 0usize;
-        loop {
-            // Each cycle: decide the subtask, then run its steps.
-            let subtask = if spec.recover {
-                // Look at the cloth (through the features) after the last
-                // attempt; repeat it if its stage was not reached.
-                let mut repeat = false;
-                if let Some(last) = attempts.last_mut() {
-                    let monitor = self
-                        .models
-                        .monitor
-                        .context("a recovering trial needs a stage monitor")?;
-                    let before = stage_after(&done).unwrap_or(0);
-                    let mut expect = done.clone();
-                    expect.push(last.subtask);
-                    let expected = stage_after(&expect).unwrap_or(0);
-                    let check = monitor
-                        .check(ctl.features(), before, expected)
-                        .map_err(|e| anyhow::anyhow!(e.0))?;
-                    if check.reached() {
-                        done.push(last.subtask);
-                        repeats = 0;
-                    } else if repeats < self.max_repeats {
-                        repeat = true;
-                        repeats += 1;
-                    } else {
-                        // Give up on it and go on.
-                        done.push(last.subtask);
-                        repeats = 0;
-                    }
-                    last.check = Some(check);
-                }
-                if repeat {
-                    ctl.policy_mut()
-                        .restore(&policy_at_start)
-                        .map_err(|e| anyhow::anyhow!(e.0))?;
-                    attempts.last().map(|a| a.subtask)
-                } else if next < spec.subtasks.len() {
-                    next += 1;
-                    Some(spec.subtasks[next - 1])
-                } else {
-                    None
-                }
-            } else if next < spec.subtasks.len() {
-                next += 1;
-                Some(spec.subtasks[next - 1])
-            } else {
-                None
-            };
-            let Some(subtask) = subtask else { break };
+        while let Some(subtask) =
+            self.next_subtask::<C>(spec, &mut progress, &mut d.attempts, ctl)?
+        {
             let instruction = self.tasks.subtask(subtask.name())?.instruction.clone();
-            if let Some(tx) = &sender {
+            if let Some(tx) = sender {
                 tx.send(instruction.clone())
                     .context("the instruction channel closed")?;
             }
-            policy_at_start = ctl.policy().snapshot();
+            progress.policy_at_start = ctl.policy().snapshot();
             if let Some(slip) = &spec.slip {
-                if slip.subtask == next - 1 && attempts.iter().all(|a| a.subtask != subtask) {
+                let first_try = d.attempts.iter().all(|a| a.subtask != subtask);
+                if slip.subtask == progress.next - 1 && first_try {
                     cell.inject_slip(Slip {
                         arm: None,
                         mode: slip.mode,
                     })?;
                 }
             }
-            attempts.push(Attempt {
+            d.attempts.push(Attempt {
                 subtask,
                 start: t,
                 check: None,
                 success: None,
             });
-            segments.push(self.segment(
-                subtask.name(),
-                vocabulary.index_of(&instruction)?,
-                t,
-                &seg0,
-            ));
+            let index = vocabulary.index_of(&instruction)?;
+            d.segments
+                .push(self.segment(subtask.name(), index, t, seg0));
             for _ in 0..period {
                 ctl.step()?;
                 t += 1;
                 if spec.keep_frames {
-                    frames.push(cell.render()?);
+                    d.frames.push(cell.render()?);
                 }
             }
             let events = cell.take_events()?;
-            slipped |= events
+            d.slipped |= events
                 .iter()
                 .any(|e| matches!(e.kind, foldsim::GraspEventKind::Slipped { .. }));
-            snapshots.push(cell.snapshot()?);
+            d.snapshots.push(cell.snapshot()?);
         }
-        let end: &Snapshot = snapshots.last().expect("at least the start");
-        let mut outcome = None;
+        Ok(d)
+    }
 
-        let (success, completed, subtask_success, reason) = if spec.recover {
-            // Each attempt on its own, for the record.
-            for (k, a) in attempts.iter_mut().enumerate() {
-                let v = judge.subtask(a.subtask, &snapshots[k], &snapshots[k + 1])?;
-                a.success = Some(v.success);
+    /// The next subtask to run, or `None` when the trial is over. A
+    /// recovering trial first checks the last attempt through the stage
+    /// monitor and repeats it (the policy restored to its state at the
+    /// attempt's start) while its stage was not reached, up to
+    /// `max_repeats` times.
+    fn next_subtask<C: TrialCell>(
+        &self,
+        spec: &TrialSpec,
+        progress: &mut Progress,
+        attempts: &mut [Attempt],
+        ctl: &mut CellController<C>,
+    ) -> Result<Option<Subtask>> {
+        if let (true, Some(last)) = (spec.recover, attempts.last_mut()) {
+            let monitor = self
+                .models
+                .monitor
+                .context("a recovering trial needs a stage monitor")?;
+            let before = stage_after(&progress.done).unwrap_or(0);
+            let mut expect = progress.done.clone();
+            expect.push(last.subtask);
+            let expected = stage_after(&expect).unwrap_or(0);
+            let check = monitor
+                .check(ctl.features(), before, expected)
+                .map_err(|e| anyhow::anyhow!(e.0))?;
+            let repeat = !check.reached() && progress.repeats < self.max_repeats;
+            last.check = Some(check);
+            if repeat {
+                progress.repeats += 1;
+                ctl.policy_mut()
+                    .restore(&progress.policy_at_start)
+                    .map_err(|e| anyhow::anyhow!(e.0))?;
+                return Ok(Some(last.subtask));
             }
-            // The trial succeeds, as a trial without slips does, when every
-            // planned subtask's last attempt succeeded, judged from the cloth
-            // the robot left before it.
-            let mut ok = true;
-            let mut reason = None;
-            let mut per = Vec::new();
-            for s in &spec.subtasks {
-                let last = attempts.iter().rev().find(|a| a.subtask == *s);
-                let done = last.and_then(|a| a.success) == Some(true);
-                per.push((*s, done));
-                if !done && ok {
-                    ok = false;
-                    reason = Some(format!("{s}: its last attempt failed"));
-                }
-            }
-            let v = judge.outcome(&spec.subtasks, &start_snapshot, end)?;
-            outcome = Some(v.success);
-            if !v.success {
-                let why = format!(
-                    "end state vs the nominal chain: {}",
-                    v.reason.unwrap_or_default()
-                );
-                reason = Some(match reason {
-                    Some(r) => format!("{r}; {why}"),
-                    None => why,
-                });
-            }
-            (ok, 0, per, reason)
-        } else {
-            let v = judge.trial(&spec.subtasks, &snapshots)?;
-            let reason = v
-                .subtasks
-                .iter()
-                .find(|s| !s.success)
-                .and_then(|s| s.reason.clone().map(|r| format!("{}: {r}", s.subtask)));
-            (
-                v.success,
-                v.completed,
-                v.subtasks.iter().map(|s| (s.subtask, s.success)).collect(),
-                reason,
-            )
-        };
+            // Reached, or given up on: go on.
+            progress.done.push(last.subtask);
+            progress.repeats = 0;
+        }
+        let planned = spec.subtasks.get(progress.next).copied();
+        progress.next += usize::from(planned.is_some());
+        Ok(planned)
+    }
 
-        // Errors against the nominal demonstration (the planned subtasks;
-        // a recovering trial's repeats make it longer: compare the overlap).
+    /// The commanded joints' errors against the nominal demonstration of
+    /// the planned subtasks (a recovering trial's repeats make it longer:
+    /// the overlap is compared).
+    fn errors(
+        &self,
+        spec: &TrialSpec,
+        seg0: &sequencer::Segment,
+        records: &[controller::StepRecord],
+    ) -> Result<Errors> {
         let reference = nominal_reference(
             self.world,
             &spec.position,
             &spec.subtasks,
             seg0.instruction_steps,
         )?;
-        let records = ctl.telemetry().records();
         let joints: Vec<DualArmAngles> = records
             .iter()
             .map(|r| {
@@ -732,6 +691,24 @@ impl TrialRunner<'_> {
             .robot
             .tool_error_cm(&reference[1..=n], &joints[..n])?
             .mean_cm();
+        Ok(Errors {
+            mse,
+            tip,
+            joints,
+            reference,
+        })
+    }
+
+    /// The trial's record from its parts.
+    fn assemble<C: TrialCell>(
+        &self,
+        spec: &TrialSpec,
+        driven: Driven,
+        verdict: Verdict,
+        errors: Errors,
+        ctl: &CellController<C>,
+    ) -> Result<TrialRun> {
+        let records = ctl.telemetry().records();
         let probe = |name: &str| -> Vec<Vec<f32>> {
             records
                 .iter()
@@ -749,31 +726,145 @@ impl TrialRunner<'_> {
         Ok(TrialRun {
             spec: spec.clone(),
             steps: report.steps,
-            success,
-            completed,
-            subtask_success,
-            reason,
-            outcome_success: outcome,
-            attempts,
-            slipped,
-            mse_per_joint_step: mse,
-            tip_error_cm: tip,
+            success: verdict.success,
+            completed: verdict.completed,
+            subtask_success: verdict.subtask_success,
+            reason: verdict.reason,
+            outcome_success: verdict.outcome,
+            attempts: driven.attempts,
+            slipped: driven.slipped,
+            mse_per_joint_step: errors.mse,
+            tip_error_cm: errors.tip,
             faults: report.faults.clone(),
             step_p50_ms: report.step_p50_ms,
             step_p99_ms: report.step_p99_ms,
             step_ms: records.iter().map(|r| r.timings.total * 1e3).collect(),
-            joints,
-            reference,
+            joints: errors.joints,
+            reference: errors.reference,
             cf: probe("Cf"),
             cs: probe("Cs"),
             features: records
                 .iter()
                 .map(|r| r.input[img.clone()].to_vec())
                 .collect(),
-            segments,
-            frames,
+            segments: driven.segments,
+            frames: driven.frames,
         })
     }
+}
+
+/// The first segment of `schedule`, once every segment is checked to be as
+/// long as it (the trials run one subtask per cycle of that length).
+fn uniform_segment(schedule: &sequencer::Schedule, pattern: &str) -> Result<sequencer::Segment> {
+    let seg0 = schedule.segments()[0].clone();
+    let period = seg0.instruction_steps + seg0.behaviour_steps;
+    if schedule
+        .segments()
+        .iter()
+        .any(|s| s.instruction_steps + s.behaviour_steps != period)
+    {
+        bail!("pattern '{pattern}' has subtasks of different lengths");
+    }
+    Ok(seg0)
+}
+
+/// What a trial's cycles left: the attempts, the cloth after each, the
+/// frames kept, whether a grasp slipped, and the steps of each subtask.
+struct Driven {
+    attempts: Vec<Attempt>,
+    snapshots: Vec<Snapshot>,
+    frames: Vec<Vec<u8>>,
+    slipped: bool,
+    segments: Vec<Segment>,
+}
+
+/// Where a trial is in its plan: the subtasks done (in a recovering
+/// trial), the index of the next planned one, the repeats of the current
+/// one, and the policy's state at the current attempt's start.
+#[derive(Default)]
+struct Progress {
+    done: Vec<Subtask>,
+    next: usize,
+    repeats: usize,
+    policy_at_start: Vec<f64>,
+}
+
+/// The judge's verdict on a trial.
+struct Verdict {
+    success: bool,
+    completed: usize,
+    subtask_success: Vec<(Subtask, bool)>,
+    reason: Option<String>,
+    outcome: Option<bool>,
+}
+
+/// The commanded joints, the nominal reference, and the errors between.
+struct Errors {
+    mse: f64,
+    tip: f64,
+    joints: Vec<DualArmAngles>,
+    reference: Vec<DualArmAngles>,
+}
+
+/// A trial without recovery: each subtask judged from the cloth the robot
+/// left before it.
+fn judge_plain(judge: &mut Judge, spec: &TrialSpec, snapshots: &[Snapshot]) -> Result<Verdict> {
+    let v = judge.trial(&spec.subtasks, snapshots)?;
+    let reason = v
+        .subtasks
+        .iter()
+        .find(|s| !s.success)
+        .and_then(|s| s.reason.clone().map(|r| format!("{}: {r}", s.subtask)));
+    Ok(Verdict {
+        success: v.success,
+        completed: v.completed,
+        subtask_success: v.subtasks.iter().map(|s| (s.subtask, s.success)).collect(),
+        reason,
+        outcome: None,
+    })
+}
+
+/// A recovering trial: each attempt judged on its own, for the record; the
+/// trial succeeds, as a trial without slips does, when every planned
+/// subtask's last attempt succeeded, judged from the cloth the robot left
+/// before it. The end state is also judged against the nominal chain.
+fn judge_recovering(judge: &mut Judge, spec: &TrialSpec, d: &mut Driven) -> Result<Verdict> {
+    for (k, a) in d.attempts.iter_mut().enumerate() {
+        let v = judge.subtask(a.subtask, &d.snapshots[k], &d.snapshots[k + 1])?;
+        a.success = Some(v.success);
+    }
+    let mut ok = true;
+    let mut reason = None;
+    let mut per = Vec::new();
+    for s in &spec.subtasks {
+        let last = d.attempts.iter().rev().find(|a| a.subtask == *s);
+        let done = last.and_then(|a| a.success) == Some(true);
+        per.push((*s, done));
+        if !done && ok {
+            ok = false;
+            reason = Some(format!("{s}: its last attempt failed"));
+        }
+    }
+    let start = &d.snapshots[0];
+    let end = d.snapshots.last().expect("at least the start");
+    let v = judge.outcome(&spec.subtasks, start, end)?;
+    if !v.success {
+        let why = format!(
+            "end state vs the nominal chain: {}",
+            v.reason.unwrap_or_default()
+        );
+        reason = Some(match reason {
+            Some(r) => format!("{r}; {why}"),
+            None => why,
+        });
+    }
+    Ok(Verdict {
+        success: ok,
+        completed: 0,
+        subtask_success: per,
+        reason,
+        outcome: Some(v.success),
+    })
 }
 
 /// The 12 arm joints (rad) in the network's normalised units, through the
