@@ -114,6 +114,11 @@ pub struct MtrnnStage {
     /// instruction, not the order of the folds before it, decides it.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub suffixes: Vec<usize>,
+    /// How the learning rate changes over the epochs
+    /// ([`mtrnn::LrSchedule`]; absent: constant, as before it existed, so
+    /// older run directories keep their keys).
+    #[serde(default, skip_serializing_if = "mtrnn::LrSchedule::is_constant")]
+    pub lr_schedule: mtrnn::LrSchedule,
 }
 
 impl MtrnnStage {
@@ -198,6 +203,7 @@ impl Default for ExperimentConfig {
                 seed: 7,
                 ensemble: 3,
                 suffixes: vec![3],
+                lr_schedule: mtrnn::LrSchedule::Constant,
             },
             trials: TrialConfig {
                 test_trials: 24,
@@ -390,6 +396,10 @@ impl ExperimentConfig {
         check_real("mtrnn.train_mix_motor", m.train_mix_motor, 0.0, 1.0, true)?;
         check_real("mtrnn.train_mix_image", m.train_mix_image, 0.0, 1.0, true)?;
         check_count("mtrnn.ensemble", m.ensemble, 1, 64)?;
+        if let mtrnn::LrSchedule::CosineTail { start, min_factor } = m.lr_schedule {
+            check_real("mtrnn.lr_schedule.start", start, 0.0, 1.0, true)?;
+            check_real("mtrnn.lr_schedule.min_factor", min_factor, 0.0, 1.0, true)?;
+        }
         let t = &self.trials;
         check_count("trials.test_trials", t.test_trials, 1, MAX_TRIALS)?;
         check_count(

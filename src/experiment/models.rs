@@ -290,6 +290,7 @@ pub fn train_mtrnn(
     let tc = mtrnn::TrainConfig {
         epochs: stage.epochs,
         optimizer: Optimizer::adam(stage.lr),
+        lr_schedule: stage.lr_schedule,
         clip_grad_norm: Some(stage.clip_grad_norm),
         input_noise_std: stage.input_noise_std,
         noise_groups: motor

@@ -114,5 +114,5 @@ pub use model::{Generation, GroupLayout, GroupState, InitialState, Mtrnn, State}
 pub use pca::{pca_group, GroupPca, Pca};
 pub use recognise::{recognise, Recognition, RecognitionConfig};
 pub use train::{
-    EarlyStopping, EpochStats, Gradients, Optimizer, TrainConfig, TrainReport, Trainer,
+    EarlyStopping, EpochStats, Gradients, LrSchedule, Optimizer, TrainConfig, TrainReport, Trainer,
 };

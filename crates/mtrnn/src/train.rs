@@ -84,6 +84,78 @@ pub struct EarlyStopping {
     pub min_delta: f64,
 }
 
+/// How the learning rate changes over the epochs: the optimizer's rate
+/// times [`LrSchedule::factor`] (as PyTorch's `lr_scheduler`, per epoch).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// The rate throughout.
+    #[default]
+    Constant,
+    /// The rate until the fraction `start` of the epochs, then half a
+    /// cosine down to `min_factor` times the rate at the last epoch (a
+    /// "warmup-stable-decay" tail without the warmup): the early epochs
+    /// are those of a constant rate, and the end settles into a minimum
+    /// instead of hovering at the step size's noise floor.
+    CosineTail {
+        /// Where the decay begins, as a fraction of the epochs, in [0, 1].
+        start: f64,
+        /// The last epoch's factor, in [0, 1].
+        min_factor: f64,
+    },
+}
+
+impl LrSchedule {
+    /// Whether this is [`LrSchedule::Constant`].
+    pub fn is_constant(&self) -> bool {
+        matches!(self, LrSchedule::Constant)
+    }
+
+    /// The factor on the learning rate in `epoch` (from 0) of `epochs`.
+    ///
+    /// ```
+    /// use mtrnn::LrSchedule;
+    /// let s = LrSchedule::CosineTail { start: 0.5, min_factor: 0.1 };
+    /// assert_eq!(s.factor(0, 100), 1.0);
+    /// assert_eq!(s.factor(49, 100), 1.0);
+    /// assert!(s.factor(50, 100) < 1.0);
+    /// assert!((s.factor(99, 100) - 0.1).abs() < 1e-12);
+    /// assert_eq!(LrSchedule::Constant.factor(99, 100), 1.0);
+    /// ```
+    pub fn factor(&self, epoch: usize, epochs: usize) -> f64 {
+        match *self {
+            LrSchedule::Constant => 1.0,
+            LrSchedule::CosineTail { start, min_factor } => {
+                let last = epochs.saturating_sub(1) as f64;
+                let begin = (start * last).floor();
+                let e = epoch as f64;
+                if e <= begin || last <= begin {
+                    return 1.0;
+                }
+                let x = ((e - begin) / (last - begin)).min(1.0);
+                min_factor + (1.0 - min_factor) * 0.5 * (1.0 + (std::f64::consts::PI * x).cos())
+            }
+        }
+    }
+
+    fn validate(&self) -> std::result::Result<(), String> {
+        match *self {
+            LrSchedule::Constant => Ok(()),
+            LrSchedule::CosineTail { start, min_factor } => {
+                if !(0.0..=1.0).contains(&start) {
+                    return Err(format!("lr_schedule start {start} must be in [0, 1]"));
+                }
+                if !(0.0..=1.0).contains(&min_factor) {
+                    return Err(format!(
+                        "lr_schedule min_factor {min_factor} must be in [0, 1]"
+                    ));
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
 /// Training settings. `Default` gives Adam (lr 1e-3), full-batch BPTT,
 /// teacher forcing, no noise, 1000 epochs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -94,6 +166,9 @@ pub struct TrainConfig {
     pub batch_size: Option<usize>,
     /// The optimizer.
     pub optimizer: Optimizer,
+    /// How the optimizer's learning rate changes over the epochs.
+    #[serde(default)]
+    pub lr_schedule: LrSchedule,
     /// Clip the global gradient norm to this value.
     pub clip_grad_norm: Option<f64>,
     /// Standard deviation of Gaussian noise added to the observed inputs.
@@ -139,6 +214,7 @@ impl Default for TrainConfig {
             epochs: 1000,
             batch_size: None,
             optimizer: Optimizer::adam(1e-3),
+            lr_schedule: LrSchedule::Constant,
             clip_grad_norm: None,
             input_noise_std: 0.0,
             noise_groups: Vec::new(),
@@ -313,6 +389,7 @@ impl<T: Float> Trainer<T> {
         if !(lr.is_finite() && lr > 0.0) {
             return bad(format!("learning rate {lr} must be positive"));
         }
+        c.lr_schedule.validate().map_err(MtrnnError::Invalid)?;
         self.resolve().map(|_| ())
     }
 
@@ -654,6 +731,10 @@ impl<T: Float> Trainer<T> {
         }
         self.opt.step += 1;
         let step = self.opt.step;
+        let factor = self
+            .cfg
+            .lr_schedule
+            .factor(self.state.epoch, self.cfg.epochs);
         let model = &mut self.model;
         let params: [&mut Vec<T>; 3] = [&mut model.w, &mut model.bias, &mut model.u0];
         let grads = [&g.weights, &g.bias, &g.init_u];
@@ -669,7 +750,7 @@ impl<T: Float> Trainer<T> {
                     let (b1, b2) = (T::from_f64(beta1), T::from_f64(beta2));
                     let c1 = T::from_f64(1.0 / (1.0 - beta1.powi(step as i32)));
                     let c2 = T::from_f64(1.0 / (1.0 - beta2.powi(step as i32)));
-                    let (lr, eps) = (T::from_f64(lr), T::from_f64(eps));
+                    let (lr, eps) = (T::from_f64(lr * factor), T::from_f64(eps));
                     for i in 0..p.len() {
                         let gi = gr[i];
                         m[i] = b1 * m[i] + (T::ONE - b1) * gi;
@@ -680,7 +761,7 @@ impl<T: Float> Trainer<T> {
                     }
                 }
                 Optimizer::Sgd { lr, momentum } => {
-                    let (lr, mu) = (T::from_f64(lr), T::from_f64(momentum));
+                    let (lr, mu) = (T::from_f64(lr * factor), T::from_f64(momentum));
                     for i in 0..p.len() {
                         m[i] = mu * m[i] + gr[i];
                         p[i] -= lr * m[i];

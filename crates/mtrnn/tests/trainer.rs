@@ -5,8 +5,8 @@ mod common;
 
 use common::*;
 use mtrnn::{
-    pca_group, recognise, EarlyStopping, InitMode, InitialState, MixSchedule, Mtrnn, MtrnnConfig,
-    Optimizer, RecognitionConfig, Sequence, TrainConfig, Trainer,
+    pca_group, recognise, EarlyStopping, InitMode, InitialState, LrSchedule, MixSchedule, Mtrnn,
+    MtrnnConfig, Optimizer, RecognitionConfig, Sequence, TrainConfig, Trainer,
 };
 
 fn noisy_minibatch_config(seed: u64) -> TrainConfig {
@@ -249,6 +249,68 @@ fn the_csv_log_has_a_line_per_epoch() {
     assert_eq!(lines.len(), 8);
     assert!(lines[7].starts_with("6,"));
     assert_eq!(lines[3].split(',').count(), 5);
+}
+
+#[test]
+fn a_cosine_tail_scales_the_steps_and_its_last_epoch_moves_nothing() {
+    let data = data5();
+    let model = Mtrnn::<f32>::new(small_config(5), 3).unwrap();
+    let tail = LrSchedule::CosineTail {
+        start: 0.5,
+        min_factor: 0.0,
+    };
+    let run = |schedule: LrSchedule, epochs: usize| {
+        let cfg = TrainConfig {
+            epochs,
+            lr_schedule: schedule,
+            ..noisy_minibatch_config(3)
+        };
+        let mut t = Trainer::new(model.clone(), cfg).unwrap();
+        t.fit(&data, None).unwrap();
+        params(t.model())
+    };
+    // Until the decay starts (epoch 9 of 20) it is the constant rate's run.
+    let first = |schedule| {
+        let cfg = TrainConfig {
+            lr_schedule: schedule,
+            ..noisy_minibatch_config(3)
+        };
+        let mut t = Trainer::new(model.clone(), cfg).unwrap();
+        for _ in 0..10 {
+            t.train_epoch(&data).unwrap();
+        }
+        params(t.model())
+    };
+    assert_eq!(first(tail), first(LrSchedule::Constant));
+    assert_ne!(run(tail, 20), run(LrSchedule::Constant, 20));
+    // The last epoch's factor is 0: its steps leave the weights alone.
+    let mut t = Trainer::new(
+        model.clone(),
+        TrainConfig {
+            lr_schedule: tail,
+            ..noisy_minibatch_config(3)
+        },
+    )
+    .unwrap();
+    for _ in 0..19 {
+        t.train_epoch(&data).unwrap();
+    }
+    let before = params(t.model());
+    t.train_epoch(&data).unwrap();
+    assert_eq!(params(t.model()), before);
+    let e = Trainer::new(
+        model,
+        TrainConfig {
+            lr_schedule: LrSchedule::CosineTail {
+                start: 1.5,
+                min_factor: 0.1,
+            },
+            ..Default::default()
+        },
+    )
+    .err()
+    .unwrap();
+    assert!(e.to_string().contains("lr_schedule start 1.5"), "{e}");
 }
 
 #[test]
