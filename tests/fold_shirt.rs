@@ -251,3 +251,39 @@ fn bad_options_are_errors() {
         assert!(!e.to_string().is_empty(), "{bad:?}");
     }
 }
+
+#[test]
+fn the_training_options_keep_old_keys_and_bad_values_are_named() {
+    // Options at their defaults are left out of config.json, so the run
+    // directories written before they existed keep their stage keys.
+    let c = ExperimentConfig::default();
+    let json = serde_json::to_string(&c).unwrap();
+    assert!(!json.contains("lr_schedule"), "{json}");
+    assert!(!json.contains("motor_loss_weight"), "{json}");
+    let mut v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    v["mtrnn"]["lr_schedule"] =
+        serde_json::json!({"kind": "cosine_tail", "start": 0.5, "min_factor": 0.05});
+    v["mtrnn"]["motor_loss_weight"] = serde_json::json!(2.0);
+    let set: ExperimentConfig = serde_json::from_value(v.clone()).unwrap();
+    set.validate().unwrap();
+    assert_eq!(set.mtrnn.motor_loss_weight, 2.0);
+    assert_ne!(set.mtrnn.lr_schedule, c.mtrnn.lr_schedule);
+    for (key, value, says) in [
+        (
+            "lr_schedule",
+            serde_json::json!({"kind": "cosine_tail", "start": 2.0, "min_factor": 0.05}),
+            "mtrnn.lr_schedule.start = 2",
+        ),
+        (
+            "motor_loss_weight",
+            serde_json::json!(0.0),
+            "mtrnn.motor_loss_weight = 0",
+        ),
+    ] {
+        let mut bad = v.clone();
+        bad["mtrnn"][key] = value;
+        let bad: ExperimentConfig = serde_json::from_value(bad).unwrap();
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains(says), "{e}");
+    }
+}

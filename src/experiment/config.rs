@@ -119,6 +119,11 @@ pub struct MtrnnStage {
     /// older run directories keep their keys).
     #[serde(default, skip_serializing_if = "mtrnn::LrSchedule::is_constant")]
     pub lr_schedule: mtrnn::LrSchedule,
+    /// Loss weight of the joint and gripper channels against the image
+    /// features' 1 (the instructions, given from outside, weigh 0).
+    /// Absent: 1, as before it existed.
+    #[serde(default = "unit", skip_serializing_if = "is_unit")]
+    pub motor_loss_weight: f64,
 }
 
 impl MtrnnStage {
@@ -128,6 +133,16 @@ impl MtrnnStage {
     pub fn member_seed(&self, k: usize) -> u64 {
         self.seed.wrapping_add(1000 * k as u64)
     }
+}
+
+/// 1.0 (the serde default of [`MtrnnStage::motor_loss_weight`]).
+fn unit() -> f64 {
+    1.0
+}
+
+#[allow(clippy::trivially_copy_pass_by_ref)]
+fn is_unit(v: &f64) -> bool {
+    *v == 1.0
 }
 
 /// 1 (the serde default of [`MtrnnStage::ensemble`]).
@@ -204,6 +219,7 @@ impl Default for ExperimentConfig {
                 ensemble: 3,
                 suffixes: vec![3],
                 lr_schedule: mtrnn::LrSchedule::Constant,
+                motor_loss_weight: 1.0,
             },
             trials: TrialConfig {
                 test_trials: 24,
@@ -396,6 +412,13 @@ impl ExperimentConfig {
         check_real("mtrnn.train_mix_motor", m.train_mix_motor, 0.0, 1.0, true)?;
         check_real("mtrnn.train_mix_image", m.train_mix_image, 0.0, 1.0, true)?;
         check_count("mtrnn.ensemble", m.ensemble, 1, 64)?;
+        check_real(
+            "mtrnn.motor_loss_weight",
+            m.motor_loss_weight,
+            0.0,
+            1e3,
+            false,
+        )?;
         if let mtrnn::LrSchedule::CosineTail { start, min_factor } = m.lr_schedule {
             check_real("mtrnn.lr_schedule.start", start, 0.0, 1.0, true)?;
             check_real("mtrnn.lr_schedule.min_factor", min_factor, 0.0, 1.0, true)?;

@@ -298,7 +298,11 @@ pub fn train_mtrnn(
             .chain(&[ChannelLayout::IMAGE])
             .map(|s| s.to_string())
             .collect(),
-        loss_weights: vec![(ChannelLayout::INSTRUCTION.into(), 0.0)],
+        loss_weights: motor
+            .iter()
+            .map(|g| (g.to_string(), stage.motor_loss_weight))
+            .chain([(ChannelLayout::INSTRUCTION.into(), 0.0)])
+            .collect(),
         mix: MixSchedule::constant(
             stage.train_mix_motor,
             &[(ChannelLayout::IMAGE, stage.train_mix_image)],
