@@ -140,7 +140,7 @@ fn unit() -> f64 {
     1.0
 }
 
-#[allow(clippy::trivially_copy_pass_by_ref)]
+/// Whether `v` is 1.0 (then `config.json` leaves it out).
 fn is_unit(v: &f64) -> bool {
     *v == 1.0
 }

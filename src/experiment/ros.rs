@@ -44,11 +44,10 @@ pub fn connect(config: &nextage_ros::RosConfig, world: &WorldConfig) -> Result<B
 /// is connected would be lost, and in lockstep the cell would never step.
 fn reach_commands(bridge: &Bridge) -> Result<()> {
     let id = format!("{}/{}", bridge.config().node_name, std::process::id());
-    let topics = bridge.command_topics();
     let limit = std::time::Duration::from_secs_f64(bridge.config().startup_timeout_s);
     let start = std::time::Instant::now();
     loop {
-        bridge.probe_commands(&id)?;
+        let topics = bridge.probe_commands(&id)?;
         std::thread::sleep(std::time::Duration::from_millis(20));
         let reply = bridge.sim_call(r#"{"op": "probes"}"#, false)?;
         let heard: std::collections::HashMap<String, String> =

@@ -280,37 +280,35 @@ impl Bridge {
 
     /// Publishes a trajectory with each command topic's joint names, no
     /// points and `id` as its header's `frame_id`, on every arm topic and
-    /// the gripper command topic (when configured): a probe that a
-    /// simulator records and otherwise ignores, to learn
-    /// that its command subscriptions are connected. roslibrust drops a
-    /// message published before a subscriber's connection is up and
-    /// cannot tell when it is, so without this a run's first command
-    /// could be lost. Controllers that follow `joint_trajectory_controller`
-    /// read an empty trajectory as "stop where you are"; this is meant for
-    /// simulators, not a moving robot. Nothing is published in a dry run.
+    /// the gripper command topic (when configured), and returns those
+    /// topics: a probe that a simulator records and otherwise ignores, to
+    /// learn that its command subscriptions are connected. roslibrust drops
+    /// a message published before a subscriber's connection is up and
+    /// cannot tell when it is, so without this a run's first command could
+    /// be lost. Controllers that follow `joint_trajectory_controller` read
+    /// an empty trajectory as "stop where you are"; this is meant for
+    /// simulators, not a moving robot. Nothing is published in a dry run
+    /// (and no topic returned).
     ///
     /// # Errors
     /// The latched fault, or [`Fault::PublishFailed`].
-    pub fn probe_commands(&self, id: &str) -> Result<()> {
+    pub fn probe_commands(&self, id: &str) -> Result<Vec<String>> {
         let inner = &self.inner;
         inner.check()?;
         if inner.config.dry_run {
-            return Ok(());
+            return Ok(Vec::new());
         }
-        let mut topics: Vec<(&String, &[String], _)> = inner
-            .config
-            .groups
-            .iter()
-            .zip(&inner.publishers)
-            .map(|(g, p)| (&g.topic, g.joints.as_slice(), p))
-            .collect();
-        if let (Some(p), Some(t)) = (
-            &inner.gripper_publisher,
-            &inner.config.grippers.command_topic,
-        ) {
-            topics.push((t, inner.config.grippers.command_joints.as_slice(), p));
-        }
-        for (topic, joints, p) in topics {
+        let c = &inner.config;
+        let arms = c.groups.iter().zip(&inner.publishers);
+        let arms = arms.map(|(g, p)| (&g.topic, g.joints.as_slice(), p));
+        let gripper = c
+            .grippers
+            .command_topic
+            .as_ref()
+            .zip(inner.gripper_publisher.as_ref());
+        let gripper = gripper.map(|(t, p)| (t, c.grippers.command_joints.as_slice(), p));
+        let mut topics = Vec::new();
+        for (topic, joints, p) in arms.chain(gripper) {
             let mut msg = inner.trajectory(joints, &[]);
             msg.points.clear();
             msg.header.frame_id = id.to_string();
@@ -321,18 +319,9 @@ impl Bridge {
                     topic: topic.clone(),
                     reason: e.to_string(),
                 })?;
+            topics.push(topic.clone());
         }
-        Ok(())
-    }
-
-    /// The topics [`Bridge::probe_commands`] publishes on, in its order.
-    pub fn command_topics(&self) -> Vec<String> {
-        let c = &self.inner.config;
-        c.groups
-            .iter()
-            .map(|g| g.topic.clone())
-            .chain(c.grippers.command_topic.clone())
-            .collect()
+        Ok(topics)
     }
 
     /// Forgets the grippers' commanded state: they are reported as
