@@ -806,6 +806,12 @@ impl Inner {
 
 impl Drop for Inner {
     fn drop(&mut self) {
+        // A publish only queues the message for the connection's task; the
+        // runtime goes with the bridge, so give those tasks a moment to put
+        // the last command (a fault's hold, above all) on the wire.
+        if !self.config.dry_run && lock(&self.last_command).is_some() {
+            std::thread::sleep(Duration::from_millis(100));
+        }
         for t in lock(&self.tasks).drain(..) {
             t.abort();
         }
