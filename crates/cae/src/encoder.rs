@@ -19,12 +19,13 @@
 //! half zeros), which halves its memory traffic. The second one (1000 ->
 //! 10) is packed in blocks of 16 outputs (`[block][input][16]`).
 //!
-//! Kernels: AVX-512F intrinsics, or the same loops in plain Rust compiled
-//! for AVX2 + FMA, or those loops for the build's target: the level of
-//! [`crate::isa`] when the encoder is prepared (the highest the CPU has
-//! unless `MOTION_SWITCHING_ISA` or [`crate::set_isa`] says otherwise,
-//! never one it lacks). How far they agree is stated on [`Isa`]: `Avx2`
-//! bit for bit with `Portable`, `Avx512` within 1e-5 on the features.
+//! Kernels: AVX-512F intrinsics, AVX2 + FMA intrinsics of the same
+//! structure on 8-lane registers (a tile of 6 positions x one 16-channel
+//! vector, 12 accumulators), or plain loops for the build's target: the
+//! level of [`crate::isa`] when the encoder is prepared (the highest the
+//! CPU has unless `MOTION_SWITCHING_ISA` or [`crate::set_isa`] says
+//! otherwise, never one it lacks). How far they agree is stated on
+//! [`Isa`]: `Avx2` and `Avx512` within 1e-5 of `Portable` on the features.
 //!
 //! Threads: see [`FrameEncoder`]; the sharing protocol is documented on
 //! [`Shared`], the choice on [`Chooser`].
@@ -1282,7 +1283,7 @@ unsafe fn sparse(isa: Isa, d: &Sparse, x: &[f32], idx: &[u32], vecs: Range<usize
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn sparse_avx2(d: &Sparse, x: &[f32], idx: &[u32], vecs: Range<usize>, y: *mut f32) {
-    sparse_plain(d, x, idx, vecs, y)
+    avx2::sparse_rows(d, x, idx, vecs, y)
 }
 
 /// The sparse fc1 in plain loops.
@@ -1311,45 +1312,92 @@ unsafe fn sparse_plain(d: &Sparse, x: &[f32], idx: &[u32], vecs: Range<usize>, y
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn conv_avx2(l: &ConvLayer, src: &[f32], dst: *mut f32, range: Range<usize>) {
-    conv_plain(l, src, dst, range)
+    for g in &l.groups {
+        avx2::conv_group::<{ avx2::CONV_NB }>(l, g, src, dst, range.clone());
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn dense_avx2(d: &Dense, x: &[f32], relu: bool, blocks: Range<usize>, y: *mut f32) {
-    dense_plain(d, x, relu, blocks, y)
+    avx2::dense_blocks(d, x, relu, blocks, y)
 }
 
-/// The convolution in plain loops (one output position and channel group
-/// at a time, the output as accumulator).
+/// Positions per tile of the plain convolution: 2 positions x 16 channels
+/// are 8 accumulators of 4 lanes (SSE2, NEON), with 4 weight registers
+/// and the input 13 of the 16.
+const PLAIN_NB: usize = 2;
+
+/// The convolution in plain loops: for each 16-channel output vector, tiles
+/// of [`PLAIN_NB`] output positions whose accumulators the compiler keeps
+/// in registers (constant-bound loops, unrolled and vectorised for the
+/// build's target). Every output sums bias then `a * w` in kernel-row
+/// order, the product and the sum rounded apart, as a loop over one
+/// position at a time would.
 ///
 /// # Safety
 /// `dst` holds `l.out_len()` floats, the outputs of `range` belong to the caller.
 #[inline(always)]
 unsafe fn conv_plain(l: &ConvLayer, src: &[f32], dst: *mut f32, range: Range<usize>) {
-    let w = l.weights.as_slice();
     let row_step = l.in_row * l.cs;
-    for p in range {
-        let (ib, ob) = (l.in_offset(p), l.out_offset(p));
-        for g in &l.groups {
-            let width = g.nv * LANES;
-            let acc = std::slice::from_raw_parts_mut(dst.add(ob + g.c0), width);
-            acc.copy_from_slice(&l.bias[g.c0..g.c0 + width]);
-            let mut wo = g.woff;
-            for ki in 0..KERNEL {
-                let s = ib + ki * row_step;
-                for &a in &src[s..s + l.run] {
-                    for (o, &wv) in acc.iter_mut().zip(&w[wo..wo + width]) {
-                        *o += a * wv;
+    let last = range.end - 1;
+    for g in &l.groups {
+        let stride = g.nv * LANES;
+        for v in 0..g.nv {
+            let c = g.c0 + v * LANES;
+            let w = &l.weights.as_slice()[g.woff + v * LANES..];
+            let bias: &[f32; LANES] = l.bias[c..c + LANES].try_into().expect("a whole vector");
+            let mut t = range.start;
+            while t < range.end {
+                let ins: [usize; PLAIN_NB] =
+                    std::array::from_fn(|j| l.in_offset((t + j).min(last)));
+                let acc = plain_tile(src, &ins, (row_step, l.run, stride), w, bias);
+                for (j, a) in acc.iter().enumerate().take(range.end - t) {
+                    let o = l.out_offset(t + j) + c;
+                    let out = std::slice::from_raw_parts_mut(dst.add(o), LANES);
+                    for (d, &x) in out.iter_mut().zip(a) {
+                        *d = x.max(0.0);
                     }
-                    wo += width;
                 }
-            }
-            for o in acc.iter_mut() {
-                *o = o.max(0.0);
+                t += PLAIN_NB;
             }
         }
     }
+}
+
+/// One tile of [`conv_plain`]: the pre-activations of `PLAIN_NB` positions
+/// (input offsets `ins`) x one 16-channel vector whose weights start at
+/// `w[0]`, rows `stride` floats apart. `geometry` is `(row_step, run,
+/// stride)`.
+#[inline(always)]
+fn plain_tile(
+    src: &[f32],
+    ins: &[usize; PLAIN_NB],
+    geometry: (usize, usize, usize),
+    w: &[f32],
+    bias: &[f32; LANES],
+) -> [[f32; LANES]; PLAIN_NB] {
+    let (row_step, run, stride) = geometry;
+    let mut acc = [*bias; PLAIN_NB];
+    // Row r of the kernel row ki is w[(ki * run + r) * stride..][..LANES];
+    // the last row need not be whole.
+    let mut wrows = w.chunks(stride);
+    for ki in 0..KERNEL {
+        let rows: [&[f32]; PLAIN_NB] = std::array::from_fn(|j| {
+            let s = ins[j] + ki * row_step;
+            &src[s..s + run]
+        });
+        for (r, wrow) in (0..run).zip(&mut wrows) {
+            let wv: &[f32; LANES] = wrow[..LANES].try_into().expect("a whole vector");
+            for (a, row) in acc.iter_mut().zip(&rows) {
+                let x = row[r];
+                for (o, &wk) in a.iter_mut().zip(wv) {
+                    *o += x * wk;
+                }
+            }
+        }
+    }
+    acc
 }
 
 /// The packed matrix-vector product in plain loops.
@@ -1565,6 +1613,213 @@ mod avx512 {
                 s = _mm512_max_ps(s, _mm512_setzero_ps());
             }
             _mm512_storeu_ps(y.add(blk * LANES), s);
+        }
+    }
+}
+
+// -------------------------------------------------------- AVX2 kernels --
+
+/// The AVX2 + FMA kernels: the AVX-512 ones' structure on 8-lane
+/// registers, each 16-lane output vector two of them.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+    use std::ops::Range;
+
+    use super::{ConvLayer, Dense, Group, Sparse, KERNEL, LANES};
+
+    /// Lanes of an AVX register of `f32`.
+    const Y: usize = 8;
+    /// Positions per conv tile: 6 positions x 2 registers (one 16-channel
+    /// output vector) are 12 accumulators, with the 2 weight registers and
+    /// the broadcast input 15 of the 16.
+    pub(super) const CONV_NB: usize = 6;
+
+    /// One channel group of a convolution over output positions `range`,
+    /// one 16-channel vector of the group at a time, in tiles of `NB`
+    /// positions (the last tile repeats the range's last position and
+    /// stores only the real ones).
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `src.len() >= l.in_len()`, `dst` holds `l.out_len()`
+    /// floats, `range` non-empty, within the positions and its outputs the
+    /// caller's, `g` one of `l.groups`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn conv_group<const NB: usize>(
+        l: &ConvLayer,
+        g: &Group,
+        src: &[f32],
+        dst: *mut f32,
+        range: Range<usize>,
+    ) {
+        let last = range.end - 1;
+        let row_step = l.in_row * l.cs;
+        let stride = g.nv * LANES;
+        let inp = src.as_ptr();
+        for v in 0..g.nv {
+            let c = g.c0 + v * LANES;
+            let w = l.weights.as_slice().as_ptr().add(g.woff + v * LANES);
+            let (bias, out) = (l.bias.as_ptr().add(c), dst.add(c));
+            let mut t = range.start;
+            while t < range.end {
+                let ins: [usize; NB] = std::array::from_fn(|j| l.in_offset((t + j).min(last)));
+                let outs: [usize; NB] = std::array::from_fn(|j| l.out_offset((t + j).min(last)));
+                let geometry = (row_step, l.run, stride);
+                tile::<NB>(inp, &ins, geometry, w, bias, out, &outs, range.end - t);
+                t += NB;
+            }
+        }
+    }
+
+    /// `NB` positions x one 16-channel output vector: bias, then every
+    /// kernel row's run of `run` inputs against the vector's weights (rows
+    /// `stride` floats apart), then ReLU; stores the first `valid`
+    /// positions. `geometry` is `(row_step, run, stride)`.
+    #[target_feature(enable = "avx2,fma")]
+    // Constant-bound index loops over the accumulator array: unrolled,
+    // the array lives in registers.
+    #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+    #[inline]
+    unsafe fn tile<const NB: usize>(
+        inp: *const f32,
+        ins: &[usize; NB],
+        geometry: (usize, usize, usize),
+        w: *const f32,
+        bias: *const f32,
+        out: *mut f32,
+        outs: &[usize; NB],
+        valid: usize,
+    ) {
+        let (row_step, run, stride) = geometry;
+        let b = [_mm256_loadu_ps(bias), _mm256_loadu_ps(bias.add(Y))];
+        let mut acc = [b; NB];
+        let mut wp = w;
+        for ki in 0..KERNEL {
+            let p: [*const f32; NB] = std::array::from_fn(|j| inp.add(ins[j] + ki * row_step));
+            for r in 0..run {
+                let w0 = _mm256_loadu_ps(wp);
+                let w1 = _mm256_loadu_ps(wp.add(Y));
+                for j in 0..NB {
+                    let a = _mm256_broadcast_ss(&*p[j].add(r));
+                    acc[j][0] = _mm256_fmadd_ps(a, w0, acc[j][0]);
+                    acc[j][1] = _mm256_fmadd_ps(a, w1, acc[j][1]);
+                }
+                wp = wp.add(stride);
+            }
+        }
+        let zero = _mm256_setzero_ps();
+        for j in 0..NB {
+            if j < valid {
+                for h in 0..2 {
+                    let o = out.add(outs[j] + h * Y);
+                    _mm256_storeu_ps(o, _mm256_max_ps(acc[j][h], zero));
+                }
+            }
+        }
+    }
+
+    /// Output vectors `vecs` of the sparse fc1: bias, then the rows of the
+    /// nonzero inputs four at a time (the outputs stay in L1), then ReLU.
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `x.len() == d.n_in`, every index below `d.n_in`, `y`
+    /// holds `d.n_out_pad` floats, `vecs` within `0..d.vectors()` and
+    /// their outputs the caller's.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn sparse_rows(
+        d: &Sparse,
+        x: &[f32],
+        idx: &[u32],
+        vecs: Range<usize>,
+        y: *mut f32,
+    ) {
+        let (m, w) = (d.n_out_pad, d.weights.as_slice().as_ptr());
+        let (o0, o1) = (vecs.start * LANES, vecs.end * LANES);
+        let mut o = o0;
+        while o < o1 {
+            _mm256_storeu_ps(y.add(o), _mm256_loadu_ps(d.bias.as_ptr().add(o)));
+            o += Y;
+        }
+        let mut quads = idx.chunks_exact(4);
+        for q in &mut quads {
+            let r: [*const f32; 4] = std::array::from_fn(|k| w.add(q[k] as usize * m));
+            let xs: [__m256; 4] = std::array::from_fn(|k| _mm256_set1_ps(x[q[k] as usize]));
+            let mut o = o0;
+            while o < o1 {
+                let mut acc = _mm256_loadu_ps(y.add(o));
+                for k in 0..4 {
+                    acc = _mm256_fmadd_ps(xs[k], _mm256_loadu_ps(r[k].add(o)), acc);
+                }
+                _mm256_storeu_ps(y.add(o), acc);
+                o += Y;
+            }
+        }
+        for &i in quads.remainder() {
+            let (r, xv) = (w.add(i as usize * m), _mm256_set1_ps(x[i as usize]));
+            let mut o = o0;
+            while o < o1 {
+                let acc = _mm256_fmadd_ps(xv, _mm256_loadu_ps(r.add(o)), _mm256_loadu_ps(y.add(o)));
+                _mm256_storeu_ps(y.add(o), acc);
+                o += Y;
+            }
+        }
+        let zero = _mm256_setzero_ps();
+        let mut o = o0;
+        while o < o1 {
+            _mm256_storeu_ps(y.add(o), _mm256_max_ps(_mm256_loadu_ps(y.add(o)), zero));
+            o += Y;
+        }
+    }
+
+    /// Output blocks `blocks` of a packed matrix-vector product: four
+    /// pairs of accumulators per block (four inputs in flight).
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `x.len() == d.n_in`, `y` holds `d.n_out_pad` floats,
+    /// `blocks` within `0..d.blocks()` and their outputs the caller's.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::needless_range_loop)]
+    pub(super) unsafe fn dense_blocks(
+        d: &Dense,
+        x: &[f32],
+        relu: bool,
+        blocks: Range<usize>,
+        y: *mut f32,
+    ) {
+        let n = d.n_in;
+        let xp = x.as_ptr();
+        for blk in blocks {
+            let wb = d.weights.as_slice().as_ptr().add(blk * n * LANES);
+            let mut a = [[_mm256_setzero_ps(); 2]; 4];
+            let mut i = 0;
+            while i + 4 <= n {
+                for (u, acc) in a.iter_mut().enumerate() {
+                    let xv = _mm256_set1_ps(*xp.add(i + u));
+                    let row = wb.add((i + u) * LANES);
+                    acc[0] = _mm256_fmadd_ps(xv, _mm256_loadu_ps(row), acc[0]);
+                    acc[1] = _mm256_fmadd_ps(xv, _mm256_loadu_ps(row.add(Y)), acc[1]);
+                }
+                i += 4;
+            }
+            while i < n {
+                let xv = _mm256_set1_ps(*xp.add(i));
+                let row = wb.add(i * LANES);
+                a[0][0] = _mm256_fmadd_ps(xv, _mm256_loadu_ps(row), a[0][0]);
+                a[0][1] = _mm256_fmadd_ps(xv, _mm256_loadu_ps(row.add(Y)), a[0][1]);
+                i += 1;
+            }
+            let bias = d.bias.as_ptr().add(blk * LANES);
+            for h in 0..2 {
+                let s = _mm256_add_ps(
+                    _mm256_add_ps(a[0][h], a[1][h]),
+                    _mm256_add_ps(a[2][h], a[3][h]),
+                );
+                let mut s = _mm256_add_ps(s, _mm256_loadu_ps(bias.add(h * Y)));
+                if relu {
+                    s = _mm256_max_ps(s, _mm256_setzero_ps());
+                }
+                _mm256_storeu_ps(y.add(blk * LANES + h * Y), s);
+            }
         }
     }
 }

@@ -36,13 +36,12 @@ pub const ISA_ENV: &str = "MOTION_SWITCHING_ISA";
 /// What follows the setting:
 /// - the [`crate::FrameEncoder`] kernels (and so the conv stacks of
 ///   [`crate::Cae::features`]), chosen when the encoder is prepared.
-///   `Avx2` is bit for bit `Portable` (the same loops compiled for AVX2 +
-///   FMA: the same summation order, and Rust never fuses `a * b + c` on
-///   its own); `Avx512` uses FMA intrinsics (one rounding per
-///   multiply-add, and four partial sums in fc2), which keeps every
-///   pre-activation within `2 gamma(k) sum |w x|` of `Portable`
-///   (`gamma(k) = k u / (1 - k u)`, `u = 2^-24`, `k` the terms per output):
-///   features agree within 1e-5;
+///   `Avx2` and `Avx512` use FMA intrinsics (one rounding per
+///   multiply-add, and four partial sums in fc2) where `Portable`'s plain
+///   loops round the product and the sum apart (Rust never fuses
+///   `a * b + c` on its own), which keeps every pre-activation within
+///   `2 gamma(k) sum |w x|` of `Portable` (`gamma(k) = k u / (1 - k u)`,
+///   `u = 2^-24`, `k` the terms per output): features agree within 1e-5;
 /// - nothing in the training ops ([`crate::ops`], [`crate::nn`]): their own
 ///   loops have no per-ISA variants, and their GEMMs (and fc1 of
 ///   `Cae::features`) run in the `gemm` crate, which follows its own CPU
@@ -53,7 +52,7 @@ pub const ISA_ENV: &str = "MOTION_SWITCHING_ISA";
 pub enum Isa {
     /// Plain loops for the build's target.
     Portable,
-    /// The plain loops compiled with AVX2 and FMA enabled.
+    /// AVX2 + FMA intrinsics.
     Avx2,
     /// AVX-512F intrinsics.
     Avx512,

@@ -2,8 +2,8 @@
 //! of kernel set through `MOTION_SWITCHING_ISA` and the API.
 //!
 //! Tolerances are the ones `cae::Isa` documents: the `FrameEncoder`
-//! kernels under `avx2` are bit for bit `portable`, under `avx512` within
-//! 1e-5 on the features; a training step does not depend on the setting
+//! kernels under `avx2` and `avx512` (FMA intrinsics) within 1e-5 of
+//! `portable` on the features; a training step does not depend on the setting
 //! (its GEMMs follow the `gemm` crate's own detection), so its loss agrees
 //! to 1e-6 relative (the order of a parallel `f64` sum).
 //!
@@ -58,8 +58,8 @@ fn encode_all(cae: &Cae, frames: &Frames<'_>, level: Isa) -> Vec<f32> {
 fn compare(level: Isa, what: &str, got: &[f32], want: &[f32]) {
     assert_eq!(got.len(), want.len());
     match level {
-        Isa::Portable | Isa::Avx2 => assert_eq!(got, want, "{level} {what}: bit for bit"),
-        Isa::Avx512 => {
+        Isa::Portable => assert_eq!(got, want, "{level} {what}: bit for bit"),
+        Isa::Avx2 | Isa::Avx512 => {
             for (a, b) in got.iter().zip(want) {
                 assert!((a - b).abs() <= 1e-5, "{level} {what}: {a} vs {b}");
             }
