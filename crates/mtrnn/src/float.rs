@@ -83,15 +83,15 @@ pub trait Float:
     /// are contiguous.
     ///
     /// Agreement between the `f32` kernel sets ([`Isa`]):
-    /// - `Avx2` is bit for bit `Portable`: the same loop (each element of
-    ///   C summed over `p` in order), and Rust never fuses `a * b + c`
-    ///   into an FMA on its own;
-    /// - `Avx512` (for `n % 16 == 0`; otherwise it runs `Avx2`) fuses each
-    ///   multiply-add into one rounding and sums panels of 256 values of
-    ///   `p` from zero before adding them to C. Both it and `Portable` are
-    ///   within `gamma(k + 1) * (|C| + sum_p |A(i,p) B(p,j)|)` of the exact
-    ///   result, `gamma(q) = q u / (1 - q u)`, `u = 2^-24`, so they differ
-    ///   by at most twice that per element.
+    /// - `Avx2` (for `n % 8 == 0`; otherwise `Portable`'s loop compiled
+    ///   for AVX2, bit for bit `Portable`: Rust never fuses `a * b + c`
+    ///   into an FMA on its own) and `Avx512` (for `n % 16 == 0`;
+    ///   otherwise it runs `Avx2`) fuse each multiply-add into one
+    ///   rounding and sum panels of 256 values of `p` from zero before
+    ///   adding them to C. They and `Portable` are all within
+    ///   `gamma(k + 1) * (|C| + sum_p |A(i,p) B(p,j)|)` of the exact
+    ///   result, `gamma(q) = q u / (1 - q u)`, `u = 2^-24`, so any two
+    ///   differ by at most twice that per element.
     ///
     /// `f64` always runs the portable loop.
     ///
@@ -167,7 +167,67 @@ mod x86 {
     use super::gemm_portable;
     use std::arch::x86_64::*;
 
-    /// The portable loop compiled with AVX2 and FMA enabled.
+    /// The portable loop compiled with AVX2 and FMA enabled (for `n` not a
+    /// multiple of 8).
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn gemm_avx2_loop(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[f32],
+        rsa: usize,
+        csa: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+    ) {
+        gemm_portable(m, n, k, a, rsa, csa, b, ldb, c, ldc)
+    }
+
+    /// Register-blocked AVX2 micro-kernel: `R` rows of C by `V` vectors of
+    /// 8 columns, all held in ymm registers across the whole `k` loop
+    /// (6 x 2: 12 accumulators, 2 rows of B and the broadcast A, 15 of 16).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn micro2<const R: usize, const V: usize>(
+        k: usize,
+        a: *const f32,
+        rsa: usize,
+        csa: usize,
+        b: *const f32,
+        ldb: usize,
+        c: *mut f32,
+        ldc: usize,
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); V]; R];
+        for p in 0..k {
+            let brow = b.add(p * ldb);
+            let mut bv = [_mm256_setzero_ps(); V];
+            for (q, v) in bv.iter_mut().enumerate() {
+                *v = _mm256_loadu_ps(brow.add(8 * q));
+            }
+            let ap = a.add(p * csa);
+            for (r, accr) in acc.iter_mut().enumerate() {
+                let av = _mm256_set1_ps(*ap.add(r * rsa));
+                for q in 0..V {
+                    accr[q] = _mm256_fmadd_ps(av, bv[q], accr[q]);
+                }
+            }
+        }
+        for (r, accr) in acc.iter().enumerate() {
+            let crow = c.add(r * ldc);
+            for (q, v) in accr.iter().enumerate() {
+                let dst = crow.add(8 * q);
+                _mm256_storeu_ps(dst, _mm256_add_ps(_mm256_loadu_ps(dst), *v));
+            }
+        }
+    }
+
+    /// AVX2 GEMM for `n % 8 == 0`: blocks of 6 rows x 16 (or 8) columns
+    /// over panels of `KC` rows of B. Bounds are checked by the caller.
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn gemm_avx2(
@@ -182,7 +242,46 @@ mod x86 {
         c: &mut [f32],
         ldc: usize,
     ) {
-        gemm_portable(m, n, k, a, rsa, csa, b, ldb, c, ldc)
+        debug_assert!(n.is_multiple_of(8));
+        // As in `gemm_avx512`: a panel of B stays in L2 while the blocks of
+        // C sweep over it.
+        const KC: usize = 256;
+        let (ap, bp, cp) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+        let mut p0 = 0;
+        while p0 < k {
+            let kc = (k - p0).min(KC);
+            let mut i = 0;
+            while i < m {
+                let mr = (m - i).min(6);
+                let mut j = 0;
+                while j < n {
+                    let wide = n - j >= 16;
+                    let a0 = ap.add(i * rsa + p0 * csa);
+                    let b0 = bp.add(p0 * ldb + j);
+                    let c0 = cp.add(i * ldc + j);
+                    macro_rules! call {
+                        ($r:literal) => {
+                            if wide {
+                                micro2::<$r, 2>(kc, a0, rsa, csa, b0, ldb, c0, ldc)
+                            } else {
+                                micro2::<$r, 1>(kc, a0, rsa, csa, b0, ldb, c0, ldc)
+                            }
+                        };
+                    }
+                    match mr {
+                        6 => call!(6),
+                        5 => call!(5),
+                        4 => call!(4),
+                        3 => call!(3),
+                        2 => call!(2),
+                        _ => call!(1),
+                    }
+                    j += if wide { 16 } else { 8 };
+                }
+                i += mr;
+            }
+            p0 += kc;
+        }
     }
 
     /// Register-blocked micro-kernel: `R` rows of C by `V` vectors of 16
@@ -311,13 +410,13 @@ pub const ISA_ENV: &str = "MOTION_SWITCHING_ISA";
 /// `"portable"`.
 ///
 /// How far the levels agree with [`Isa::Portable`] is stated on
-/// [`Float::gemm_acc`] and [`Float::sigmoid_inplace`]: `Avx2` bit for bit,
+/// [`Float::gemm_acc`] and [`Float::sigmoid_inplace`]: `Avx2` and
 /// `Avx512` to within the rounding of a reordered, fused sum.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum Isa {
     /// Portable loops (whatever the build's baseline target vectorises to).
     Portable,
-    /// The portable loops compiled for AVX2 + FMA.
+    /// AVX2 + FMA register-blocked GEMM micro-kernel (6 x 16 accumulators).
     Avx2,
     /// AVX-512 register-blocked GEMM micro-kernel (6 x 64 accumulators).
     Avx512,
@@ -578,10 +677,15 @@ impl Float for f32 {
                 // checked above.
                 return unsafe { x86::gemm_avx512(m, n, k, a, rsa, csa, b, ldb, c, ldc) };
             }
-            Isa::Avx512 | Isa::Avx2 => {
+            Isa::Avx512 | Isa::Avx2 if n.is_multiple_of(8) => {
                 // SAFETY: both levels require AVX2 and FMA
-                // (`Isa::is_available`), which the CPU then has.
+                // (`Isa::is_available`), which the CPU then has; bounds
+                // checked above.
                 return unsafe { x86::gemm_avx2(m, n, k, a, rsa, csa, b, ldb, c, ldc) };
+            }
+            Isa::Avx512 | Isa::Avx2 => {
+                // SAFETY: as above.
+                return unsafe { x86::gemm_avx2_loop(m, n, k, a, rsa, csa, b, ldb, c, ldc) };
             }
             Isa::Portable => {}
         }

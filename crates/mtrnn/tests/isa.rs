@@ -2,8 +2,8 @@
 //! choice of kernel set through `MOTION_SWITCHING_ISA` and the API.
 //!
 //! Tolerances are the ones `Float::gemm_acc` and `Float::sigmoid_inplace`
-//! document: `avx2` is bit for bit `portable`; `avx512` only rounds
-//! differently (fused multiply-adds, panel sums), which on this small
+//! document: `avx2` and `avx512` only round differently from `portable`
+//! (fused multiply-adds, panel sums), which on this small
 //! model stays below 1e-5 relative in the loss and 1e-4 of the largest
 //! gradient entry (the test's allowance, a hundred times what the
 //! per-GEMM bound gives here).
@@ -112,7 +112,7 @@ fn every_kernel_set_agrees_with_portable() {
     for level in Isa::available() {
         let got = run(level);
         match level {
-            Isa::Portable | Isa::Avx2 => {
+            Isa::Portable => {
                 // Bit for bit (the same loops; no contraction into FMA).
                 assert_eq!(
                     got.grads.loss.to_bits(),
@@ -124,7 +124,7 @@ fn every_kernel_set_agrees_with_portable() {
                 assert_eq!(got.trained, want.trained, "{level} trained weights");
                 assert_eq!(got.generation, want.generation, "{level} generation");
             }
-            Isa::Avx512 => {
+            Isa::Avx2 | Isa::Avx512 => {
                 let rel = |a: f64, b: f64| (a - b).abs() / b.abs().max(1e-30);
                 assert!(rel(got.grads.loss, want.grads.loss) < 1e-5, "{level} loss");
                 assert!(
