@@ -83,12 +83,15 @@ pub trait Float:
     /// are contiguous.
     ///
     /// Agreement between the `f32` kernel sets ([`Isa`]):
-    /// - `Avx2` (for `n % 8 == 0`; otherwise `Portable`'s loop compiled
+    /// - `Portable` (`f32`) sums blocks of 2 x 16 elements of C over
+    ///   panels of 256 values of `p` from zero in plain loops, the product
+    ///   and the sum rounded apart, and adds each panel's sum to C;
+    /// - `Avx2` (for `n % 8 == 0`; otherwise `Portable`'s loops compiled
     ///   for AVX2, bit for bit `Portable`: Rust never fuses `a * b + c`
     ///   into an FMA on its own) and `Avx512` (for `n % 16 == 0`;
     ///   otherwise it runs `Avx2`) fuse each multiply-add into one
-    ///   rounding and sum panels of 256 values of `p` from zero before
-    ///   adding them to C. They and `Portable` are all within
+    ///   rounding and sum the same panels from zero before adding them to
+    ///   C. All three are within
     ///   `gamma(k + 1) * (|C| + sum_p |A(i,p) B(p,j)|)` of the exact
     ///   result, `gamma(q) = q u / (1 - q u)`, `u = 2^-24`, so any two
     ///   differ by at most twice that per element.
@@ -162,13 +165,113 @@ fn gemm_portable<T: Float>(
     }
 }
 
+/// Columns of a block of [`gemm_blocked_f32`]: 16 (four 4-lane SSE2 or
+/// NEON registers, two AVX2 ones).
+const PLAIN_NC: usize = 16;
+/// Rows of a block: 2 rows x 16 columns are 8 accumulators of 4 lanes,
+/// with the row of B and the broadcast A 13 of SSE2's 16 registers.
+const PLAIN_MR: usize = 2;
+/// Rows of B per panel (a panel stays in L2 while the blocks of C sweep
+/// over it), as in the AVX kernels.
+const PLAIN_KC: usize = 256;
+
+/// The `f32` GEMM in plain loops, register-blocked: blocks of
+/// [`PLAIN_MR`] rows x [`PLAIN_NC`] columns of C summed from zero over
+/// panels of [`PLAIN_KC`] values of `p` (constant-bound loops the compiler
+/// unrolls and vectorises for the build's target, the accumulators in
+/// registers), each panel's sum then added to C; columns past the last
+/// whole block accumulate into C directly, `p` in order. Every product and
+/// sum is rounded apart (no FMA), so the same code compiled for another
+/// target gives the same bits.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn gemm_blocked_f32(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    rsa: usize,
+    csa: usize,
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    ldc: usize,
+) {
+    let whole = n - n % PLAIN_NC;
+    let mut p0 = 0;
+    while p0 < k {
+        let kc = (k - p0).min(PLAIN_KC);
+        let mut i = 0;
+        while i < m {
+            let mr = (m - i).min(PLAIN_MR);
+            let mut j = 0;
+            while j < whole {
+                let at = (i * rsa + p0 * csa, rsa, csa);
+                let (bt, ct) = ((p0 * ldb + j, ldb), (i * ldc + j, ldc));
+                if mr == PLAIN_MR {
+                    plain_block::<PLAIN_MR>(kc, a, at, b, bt, c, ct);
+                } else {
+                    plain_block::<1>(kc, a, at, b, bt, c, ct);
+                }
+                j += PLAIN_NC;
+            }
+            for r in i..i + mr {
+                let crow = &mut c[r * ldc + whole..r * ldc + n];
+                for p in p0..p0 + kc {
+                    let arp = a[r * rsa + p * csa];
+                    let brow = &b[p * ldb + whole..p * ldb + n];
+                    for (cv, &bv) in crow.iter_mut().zip(brow) {
+                        *cv += arp * bv;
+                    }
+                }
+            }
+            i += mr;
+        }
+        p0 += kc;
+    }
+}
+
+/// One block of [`gemm_blocked_f32`]: `R` rows x [`PLAIN_NC`] columns of
+/// C += the product over `kc` values of `p`. `at` is `(offset, rsa, csa)`
+/// of A's first element, `bt` and `ct` `(offset, leading dimension)`.
+#[inline(always)]
+fn plain_block<const R: usize>(
+    kc: usize,
+    a: &[f32],
+    at: (usize, usize, usize),
+    b: &[f32],
+    bt: (usize, usize),
+    c: &mut [f32],
+    ct: (usize, usize),
+) {
+    let ((a0, rsa, csa), (b0, ldb), (c0, ldc)) = (at, bt, ct);
+    let mut acc = [[0f32; PLAIN_NC]; R];
+    for p in 0..kc {
+        let brow: &[f32; PLAIN_NC] = b[b0 + p * ldb..][..PLAIN_NC]
+            .try_into()
+            .expect("a whole block");
+        for (r, accr) in acc.iter_mut().enumerate() {
+            let av = a[a0 + r * rsa + p * csa];
+            for (o, &bv) in accr.iter_mut().zip(brow) {
+                *o += av * bv;
+            }
+        }
+    }
+    for (r, accr) in acc.iter().enumerate() {
+        let crow = &mut c[c0 + r * ldc..][..PLAIN_NC];
+        for (o, &v) in crow.iter_mut().zip(accr) {
+            *o += v;
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::gemm_portable;
+    use super::gemm_blocked_f32;
     use std::arch::x86_64::*;
 
-    /// The portable loop compiled with AVX2 and FMA enabled (for `n` not a
-    /// multiple of 8).
+    /// The portable blocked loops compiled with AVX2 enabled (for `n` not
+    /// a multiple of 8): bit for bit `Portable`.
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn gemm_avx2_loop(
@@ -183,7 +286,7 @@ mod x86 {
         c: &mut [f32],
         ldc: usize,
     ) {
-        gemm_portable(m, n, k, a, rsa, csa, b, ldb, c, ldc)
+        gemm_blocked_f32(m, n, k, a, rsa, csa, b, ldb, c, ldc)
     }
 
     /// Register-blocked AVX2 micro-kernel: `R` rows of C by `V` vectors of
@@ -689,7 +792,7 @@ impl Float for f32 {
             }
             Isa::Portable => {}
         }
-        gemm_portable(m, n, k, a, rsa, csa, b, ldb, c, ldc)
+        gemm_blocked_f32(m, n, k, a, rsa, csa, b, ldb, c, ldc)
     }
 }
 
