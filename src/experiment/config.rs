@@ -102,7 +102,7 @@ pub struct MtrnnStage {
     /// Ensemble members: this many MTRNNs trained alike from different
     /// seeds, run side by side in the trials on the same input, their
     /// outputs averaged ([`controller::Ensemble`]). 1: a single MTRNN, as
-    /// in the paper. None of them is chosen over another. Default 3.
+    /// in the paper. None of them is chosen over another. Default 5.
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub ensemble: usize,
     /// Also train on suffixes of the training sequences: for each `k`
@@ -216,7 +216,7 @@ impl Default for ExperimentConfig {
                 train_mix_motor: 0.9,
                 train_mix_image: 0.0,
                 seed: 7,
-                ensemble: 3,
+                ensemble: 5,
                 suffixes: vec![3],
                 lr_schedule: mtrnn::LrSchedule::Constant,
                 motor_loss_weight: 1.0,
