@@ -346,6 +346,28 @@ mod x86 {
         ldc: usize,
     ) {
         debug_assert!(n.is_multiple_of(8));
+        if k >= PACK_FROM_K {
+            gemm_avx2_packed(m, n, k, a, rsa, csa, b, ldb, c, ldc)
+        } else {
+            gemm_avx2_direct(m, n, k, a, rsa, csa, b, ldb, c, ldc)
+        }
+    }
+
+    /// [`gemm_avx2`] reading A and B where they lie.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn gemm_avx2_direct(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[f32],
+        rsa: usize,
+        csa: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+    ) {
         // As in `gemm_avx512`: a panel of B stays in L2 while the blocks of
         // C sweep over it.
         const KC: usize = 256;
@@ -478,6 +500,85 @@ mod x86 {
                         _ => call!(1),
                     }
                     j += if wide { 64 } else { 16 };
+                }
+                i += mr;
+            }
+            p0 += kc;
+        }
+    }
+
+    /// From this depth on (the weight gradient's thousands of stored
+    /// steps), [`gemm_avx2`] packs its panels first.
+    const PACK_FROM_K: usize = 512;
+
+    /// [`gemm_avx2`] for a deep product: each panel of `KC` rows of B is
+    /// first copied into contiguous blocks of 16 (or 8) columns, and each
+    /// block of 6 rows of A into `[p][row]` order, so that the
+    /// micro-kernel reads both sequentially (A is read transposed in the
+    /// weight gradient, a cache line per value of `p` otherwise). The
+    /// arithmetic is that of [`gemm_avx2`], in the same order: the results
+    /// are the same bits.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn gemm_avx2_packed(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[f32],
+        rsa: usize,
+        csa: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+    ) {
+        const KC: usize = 256;
+        const MR: usize = 6;
+        let (ap, bsrc, cp) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+        let mut bpack = vec![0f32; KC * n];
+        let mut apack = [0f32; KC * MR];
+        // Column blocks: (first column, width).
+        let blocks: Vec<(usize, usize)> =
+            (0..n).step_by(16).map(|j| (j, (n - j).min(16))).collect();
+        let mut p0 = 0;
+        while p0 < k {
+            let kc = (k - p0).min(KC);
+            for &(j, w) in &blocks {
+                let dst = &mut bpack[j * kc..j * kc + kc * w];
+                for (p, row) in dst.chunks_exact_mut(w).enumerate() {
+                    let src = std::slice::from_raw_parts(bsrc.add((p0 + p) * ldb + j), w);
+                    row.copy_from_slice(src);
+                }
+            }
+            let mut i = 0;
+            while i < m {
+                let mr = (m - i).min(MR);
+                for p in 0..kc {
+                    for r in 0..mr {
+                        apack[p * mr + r] = *ap.add((i + r) * rsa + (p0 + p) * csa);
+                    }
+                }
+                let a0 = apack.as_ptr();
+                for &(j, w) in &blocks {
+                    let b0 = bpack.as_ptr().add(j * kc);
+                    let c0 = cp.add(i * ldc + j);
+                    macro_rules! call {
+                        ($r:literal) => {
+                            if w == 16 {
+                                micro2::<$r, 2>(kc, a0, 1, mr, b0, 16, c0, ldc)
+                            } else {
+                                micro2::<$r, 1>(kc, a0, 1, mr, b0, 8, c0, ldc)
+                            }
+                        };
+                    }
+                    match mr {
+                        6 => call!(6),
+                        5 => call!(5),
+                        4 => call!(4),
+                        3 => call!(3),
+                        2 => call!(2),
+                        _ => call!(1),
+                    }
                 }
                 i += mr;
             }
@@ -882,6 +983,8 @@ mod tests {
             (13, 128, 127),
             (6, 64, 5),
             (3, 20, 9),
+            (13, 128, 1000),
+            (7, 24, 777),
         ] {
             let a: Vec<f32> = (0..m * k)
                 .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
@@ -905,17 +1008,48 @@ mod tests {
 
     #[test]
     fn gemm_transposed_a_access() {
-        // A(i,p) = at[p * m + i]: C = At^T * B.
-        let (m, n, k) = (10, 32, 17);
-        let at: Vec<f32> = (0..k * m).map(|i| (i % 7) as f32 - 3.0).collect();
-        let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 - 2.0).collect();
-        let mut c = vec![0.0f32; m * n];
-        f32::gemm_acc(m, n, k, &at, 1, m, &b, n, &mut c, n);
-        for i in 0..m {
-            for j in 0..n {
-                let want: f32 = (0..k).map(|p| at[p * m + i] * b[p * n + j]).sum();
-                assert_eq!(c[i * n + j], want);
+        // A(i,p) = at[p * m + i]: C = At^T * B; integer values, so every
+        // summation order is exact. The deep shapes take the packed path.
+        for (m, n, k) in [(10, 32, 17), (13, 40, 700), (6, 128, 1300)] {
+            let at: Vec<f32> = (0..k * m).map(|i| (i % 7) as f32 - 3.0).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 - 2.0).collect();
+            let mut c = vec![0.0f32; m * n];
+            f32::gemm_acc(m, n, k, &at, 1, m, &b, n, &mut c, n);
+            for i in 0..m {
+                for j in 0..n {
+                    let want: f32 = (0..k).map(|p| at[p * m + i] * b[p * n + j]).sum();
+                    assert_eq!(c[i * n + j], want, "{m}x{n}x{k} ({i}, {j})");
+                }
             }
+        }
+    }
+
+    /// The packed AVX2 path gives the bits of the direct one (the same
+    /// sums in the same order), plain and transposed A.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn packed_avx2_gemm_is_the_direct_one_bit_for_bit() {
+        if !Isa::Avx2.is_available() {
+            eprintln!("skipped: this CPU has no AVX2 + FMA");
+            return;
+        }
+        for (m, n, k, transposed) in [(13, 40, 700, false), (127, 128, 1300, true)] {
+            let a: Vec<f32> = (0..m * k)
+                .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
+                .collect();
+            let b: Vec<f32> = (0..k * n)
+                .map(|i| ((i * 53 % 97) as f32) / 48.0 - 1.0)
+                .collect();
+            let (rsa, csa) = if transposed { (1, m) } else { (k, 1) };
+            let mut direct = vec![0.25f32; m * n];
+            let mut packed = direct.clone();
+            // SAFETY: the CPU has AVX2 and FMA (checked above); the slices
+            // hold every element of the shapes.
+            unsafe {
+                x86::gemm_avx2_direct(m, n, k, &a, rsa, csa, &b, n, &mut direct, n);
+                x86::gemm_avx2_packed(m, n, k, &a, rsa, csa, &b, n, &mut packed, n);
+            }
+            assert_eq!(direct, packed, "{m}x{n}x{k}");
         }
     }
 
