@@ -270,6 +270,21 @@ mod x86 {
     use super::gemm_blocked_f32;
     use std::arch::x86_64::*;
 
+    /// `$kernel::<mr, $v>(args)` for a block of `mr` (1 to 6) rows: the
+    /// row count as the micro-kernel's const parameter.
+    macro_rules! by_rows {
+        ($mr:expr, $kernel:ident, $v:literal, $($arg:expr),* $(,)?) => {
+            match $mr {
+                6 => $kernel::<6, $v>($($arg),*),
+                5 => $kernel::<5, $v>($($arg),*),
+                4 => $kernel::<4, $v>($($arg),*),
+                3 => $kernel::<3, $v>($($arg),*),
+                2 => $kernel::<2, $v>($($arg),*),
+                _ => $kernel::<1, $v>($($arg),*),
+            }
+        };
+    }
+
     /// The portable blocked loops compiled with AVX2 enabled (for `n` not
     /// a multiple of 8): bit for bit `Portable`.
     #[target_feature(enable = "avx2,fma")]
@@ -330,7 +345,8 @@ mod x86 {
     }
 
     /// AVX2 GEMM for `n % 8 == 0`: blocks of 6 rows x 16 (or 8) columns
-    /// over panels of `KC` rows of B. Bounds are checked by the caller.
+    /// over panels of `KC` rows of B, the panels packed from a depth of
+    /// [`PACK_FROM_K`] on. Bounds are checked by the caller.
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn gemm_avx2(
@@ -346,17 +362,25 @@ mod x86 {
         ldc: usize,
     ) {
         debug_assert!(n.is_multiple_of(8));
-        if k >= PACK_FROM_K {
-            gemm_avx2_packed(m, n, k, a, rsa, csa, b, ldb, c, ldc)
-        } else {
-            gemm_avx2_direct(m, n, k, a, rsa, csa, b, ldb, c, ldc)
-        }
+        let pack = k >= PACK_FROM_K;
+        gemm_avx2_blocked(m, n, k, a, rsa, csa, b, ldb, c, ldc, pack)
     }
 
-    /// [`gemm_avx2`] reading A and B where they lie.
+    /// From this depth on (the weight gradient's thousands of stored
+    /// steps), [`gemm_avx2`] packs its panels first.
+    const PACK_FROM_K: usize = 512;
+
+    /// The blocks of [`gemm_avx2`]: as in `gemm_avx512`, a panel of B stays
+    /// in L2 while the blocks of C sweep over it. With `pack`, each panel
+    /// of B is first copied into contiguous blocks of 16 (or 8) columns and
+    /// each block of 6 rows of A into `[p][row]` order, so that the
+    /// micro-kernel reads both sequentially (A is read transposed in the
+    /// weight gradient, a cache line per value of `p` otherwise). Packing
+    /// moves values only: the sums are the same, in the same order, so the
+    /// results are the same bits either way.
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn gemm_avx2_direct(
+    pub(super) unsafe fn gemm_avx2_blocked(
         m: usize,
         n: usize,
         k: usize,
@@ -367,41 +391,67 @@ mod x86 {
         ldb: usize,
         c: &mut [f32],
         ldc: usize,
+        pack: bool,
     ) {
-        // As in `gemm_avx512`: a panel of B stays in L2 while the blocks of
-        // C sweep over it.
         const KC: usize = 256;
+        const MR: usize = 6;
         let (ap, bp, cp) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+        let mut bpack = if pack { vec![0f32; KC * n] } else { Vec::new() };
+        let mut apack = [0f32; KC * MR];
         let mut p0 = 0;
         while p0 < k {
             let kc = (k - p0).min(KC);
+            if pack {
+                // Column block j: rows p0.. of B's columns j..j + w at j * kc.
+                for j in (0..n).step_by(16) {
+                    let w = (n - j).min(16);
+                    let dst = &mut bpack[j * kc..j * kc + kc * w];
+                    for (p, row) in dst.chunks_exact_mut(w).enumerate() {
+                        row.copy_from_slice(std::slice::from_raw_parts(
+                            bp.add((p0 + p) * ldb + j),
+                            w,
+                        ));
+                    }
+                }
+            }
             let mut i = 0;
             while i < m {
-                let mr = (m - i).min(6);
+                let mr = (m - i).min(MR);
+                let (a0, ars, acs) = if pack {
+                    for p in 0..kc {
+                        for r in 0..mr {
+                            apack[p * mr + r] = *ap.add((i + r) * rsa + (p0 + p) * csa);
+                        }
+                    }
+                    (apack.as_ptr(), 1, mr)
+                } else {
+                    (ap.add(i * rsa + p0 * csa), rsa, csa)
+                };
                 let mut j = 0;
                 while j < n {
-                    let wide = n - j >= 16;
-                    let a0 = ap.add(i * rsa + p0 * csa);
-                    let b0 = bp.add(p0 * ldb + j);
+                    let w = (n - j).min(16);
                     let c0 = cp.add(i * ldc + j);
-                    macro_rules! call {
-                        ($r:literal) => {
-                            if wide {
-                                micro2::<$r, 2>(kc, a0, rsa, csa, b0, ldb, c0, ldc)
-                            } else {
-                                micro2::<$r, 1>(kc, a0, rsa, csa, b0, ldb, c0, ldc)
-                            }
-                        };
+                    // A packed block's row stride is its width, a constant
+                    // the micro-kernel's addressing folds in.
+                    match (pack, w == 16) {
+                        (true, true) => {
+                            let b0 = bpack.as_ptr().add(j * kc);
+                            by_rows!(mr, micro2, 2, kc, a0, ars, acs, b0, 16, c0, ldc);
+                        }
+                        (true, false) => {
+                            let b0 = bpack.as_ptr().add(j * kc);
+                            by_rows!(mr, micro2, 1, kc, a0, ars, acs, b0, 8, c0, ldc);
+                        }
+                        (false, true) => {
+                            let b0 = bp.add(p0 * ldb + j);
+                            by_rows!(mr, micro2, 2, kc, a0, ars, acs, b0, ldb, c0, ldc);
+                        }
+                        (false, false) => {
+                            let b0 = bp.add(p0 * ldb + j);
+                            by_rows!(mr, micro2, 1, kc, a0, ars, acs, b0, ldb, c0, ldc);
+                        }
                     }
-                    match mr {
-                        6 => call!(6),
-                        5 => call!(5),
-                        4 => call!(4),
-                        3 => call!(3),
-                        2 => call!(2),
-                        _ => call!(1),
-                    }
-                    j += if wide { 16 } else { 8 };
+                    j += w;
                 }
                 i += mr;
             }
@@ -482,103 +532,12 @@ mod x86 {
                     let a0 = ap.add(i * rsa + p0 * csa);
                     let b0 = bp.add(p0 * ldb + j);
                     let c0 = cp.add(i * ldc + j);
-                    macro_rules! call {
-                        ($r:literal) => {
-                            if wide {
-                                micro::<$r, 4>(kc, a0, rsa, csa, b0, ldb, c0, ldc)
-                            } else {
-                                micro::<$r, 1>(kc, a0, rsa, csa, b0, ldb, c0, ldc)
-                            }
-                        };
-                    }
-                    match mr {
-                        6 => call!(6),
-                        5 => call!(5),
-                        4 => call!(4),
-                        3 => call!(3),
-                        2 => call!(2),
-                        _ => call!(1),
+                    if wide {
+                        by_rows!(mr, micro, 4, kc, a0, rsa, csa, b0, ldb, c0, ldc);
+                    } else {
+                        by_rows!(mr, micro, 1, kc, a0, rsa, csa, b0, ldb, c0, ldc);
                     }
                     j += if wide { 64 } else { 16 };
-                }
-                i += mr;
-            }
-            p0 += kc;
-        }
-    }
-
-    /// From this depth on (the weight gradient's thousands of stored
-    /// steps), [`gemm_avx2`] packs its panels first.
-    const PACK_FROM_K: usize = 512;
-
-    /// [`gemm_avx2`] for a deep product: each panel of `KC` rows of B is
-    /// first copied into contiguous blocks of 16 (or 8) columns, and each
-    /// block of 6 rows of A into `[p][row]` order, so that the
-    /// micro-kernel reads both sequentially (A is read transposed in the
-    /// weight gradient, a cache line per value of `p` otherwise). The
-    /// arithmetic is that of [`gemm_avx2`], in the same order: the results
-    /// are the same bits.
-    #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn gemm_avx2_packed(
-        m: usize,
-        n: usize,
-        k: usize,
-        a: &[f32],
-        rsa: usize,
-        csa: usize,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-    ) {
-        const KC: usize = 256;
-        const MR: usize = 6;
-        let (ap, bsrc, cp) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
-        let mut bpack = vec![0f32; KC * n];
-        let mut apack = [0f32; KC * MR];
-        // Column blocks: (first column, width).
-        let blocks: Vec<(usize, usize)> =
-            (0..n).step_by(16).map(|j| (j, (n - j).min(16))).collect();
-        let mut p0 = 0;
-        while p0 < k {
-            let kc = (k - p0).min(KC);
-            for &(j, w) in &blocks {
-                let dst = &mut bpack[j * kc..j * kc + kc * w];
-                for (p, row) in dst.chunks_exact_mut(w).enumerate() {
-                    let src = std::slice::from_raw_parts(bsrc.add((p0 + p) * ldb + j), w);
-                    row.copy_from_slice(src);
-                }
-            }
-            let mut i = 0;
-            while i < m {
-                let mr = (m - i).min(MR);
-                for p in 0..kc {
-                    for r in 0..mr {
-                        apack[p * mr + r] = *ap.add((i + r) * rsa + (p0 + p) * csa);
-                    }
-                }
-                let a0 = apack.as_ptr();
-                for &(j, w) in &blocks {
-                    let b0 = bpack.as_ptr().add(j * kc);
-                    let c0 = cp.add(i * ldc + j);
-                    macro_rules! call {
-                        ($r:literal) => {
-                            if w == 16 {
-                                micro2::<$r, 2>(kc, a0, 1, mr, b0, 16, c0, ldc)
-                            } else {
-                                micro2::<$r, 1>(kc, a0, 1, mr, b0, 8, c0, ldc)
-                            }
-                        };
-                    }
-                    match mr {
-                        6 => call!(6),
-                        5 => call!(5),
-                        4 => call!(4),
-                        3 => call!(3),
-                        2 => call!(2),
-                        _ => call!(1),
-                    }
                 }
                 i += mr;
             }
@@ -1046,8 +1005,8 @@ mod tests {
             // SAFETY: the CPU has AVX2 and FMA (checked above); the slices
             // hold every element of the shapes.
             unsafe {
-                x86::gemm_avx2_direct(m, n, k, &a, rsa, csa, &b, n, &mut direct, n);
-                x86::gemm_avx2_packed(m, n, k, &a, rsa, csa, &b, n, &mut packed, n);
+                x86::gemm_avx2_blocked(m, n, k, &a, rsa, csa, &b, n, &mut direct, n, false);
+                x86::gemm_avx2_blocked(m, n, k, &a, rsa, csa, &b, n, &mut packed, n, true);
             }
             assert_eq!(direct, packed, "{m}x{n}x{k}");
         }
