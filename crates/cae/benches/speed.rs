@@ -36,6 +36,10 @@ use cae::{Cae, CaeConfig, FrameEncoder, Frames, Isa, Kernels, TrainConfig, Train
 use candle_core::Tensor;
 use candle_nn::Optimizer;
 
+#[path = "../../../benches-common/stats.rs"]
+mod stats;
+use stats::{arg, median};
+
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -59,16 +63,6 @@ const BATCH: usize = 32;
 const BATCH_FRAMES: usize = 256;
 /// Frames per forward pass in the batched encode.
 const ENCODE_CHUNK: usize = 64;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
 
 /// Runs `f` `warmup` times untimed, then `runs` times timed; seconds each.
 fn time(warmup: usize, runs: usize, mut f: impl FnMut()) -> Vec<f64> {
@@ -268,15 +262,8 @@ fn measure(cae: &Cae, frames: &Frames<'_>, scale: usize, label: &str) -> Numbers
 
 fn main() {
     keep_freed_memory();
-    let args: Vec<String> = std::env::args().collect();
-    let scale = args
-        .iter()
-        .position(|a| a == "--runs")
-        .and_then(|i| args.get(i + 1))
-        .and_then(|s| s.parse::<usize>().ok())
-        .unwrap_or(1)
-        .max(1);
-    let with_stock = !args.iter().any(|a| a == "--no-stock");
+    let scale = arg("--runs", 1).max(1);
+    let with_stock = !std::env::args().any(|a| a == "--no-stock");
     println!(
         "cae speed: 112x112, batch {BATCH}, no batch norm; rayon threads {}, RAYON_NUM_THREADS={}, load average {}",
         rayon::current_num_threads(),

@@ -18,24 +18,9 @@ use std::time::Instant;
 
 use mtrnn::{set_isa, Float, Isa};
 
-fn arg(name: &str, default: usize) -> usize {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
+#[path = "../../../benches-common/stats.rs"]
+mod stats;
+use stats::{arg, median};
 
 fn values(len: usize, salt: usize) -> Vec<f32> {
     (0..len)

@@ -23,15 +23,9 @@ use std::time::Instant;
 
 use mtrnn::{Isa, MixSchedule, Mtrnn, MtrnnConfig, Optimizer, Sequence, TrainConfig, Trainer};
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
+#[path = "../../../benches-common/stats.rs"]
+mod stats;
+use stats::median;
 
 fn data() -> Vec<Sequence<f32>> {
     (0..12)
