@@ -65,6 +65,22 @@ fn quick_run_writes_a_complete_run_directory_and_reuses_it() {
     assert_eq!(json["image_mix"], 0.5, "the setting as written");
     // The blind ablation runs the same trials as the sighted loop.
     assert_eq!(json["blind_trials"], report.trials);
+    // A test trial plans up to five grasps (B, A, E one arm each, C two;
+    // fewer where the cloth a quick network left cannot be planned from),
+    // the first always: B, right arm, from the flat shirt.
+    let placement = &json["placement"]["test"];
+    let planned = placement["planned"].as_u64().unwrap();
+    let n = report.trials as u64;
+    assert!((n..=5 * n).contains(&planned), "{placement}");
+    assert!(placement["grasped"].as_u64().unwrap() <= planned);
+    let trials: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("trials.json")).unwrap()).unwrap();
+    let first = &trials[0]["placements"][0];
+    assert_eq!(
+        (&first["attempt"], &first["subtask"], &first["arm"]),
+        (&0.into(), &"B".into(), &0.into()),
+        "{first}"
+    );
 
     // A rerun reuses every trained stage: the weights are not rewritten.
     let modified = |f: &str| std::fs::metadata(out.join(f)).unwrap().modified().unwrap();

@@ -64,6 +64,63 @@ pub struct RecoveryReport {
     pub separation: Vec<(String, f64)>,
 }
 
+/// Where a set of trials took hold of the cloth and let go, against the
+/// demonstrator's plan from the same cloth ([`super::trial::Placement`]):
+/// the judge's pass or fail, resolved into centimetres. The training
+/// patterns' figures are a selection signal that never looks at the test
+/// pattern.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct PlacementSummary {
+    /// Planned grasps (one per moving arm per subtask attempt).
+    pub planned: usize,
+    /// Of those, grasps that took hold.
+    pub grasped: usize,
+    /// Mean distance of the tool at the grasp from the planned grasp point
+    /// (cm).
+    pub grasp_error_cm: f64,
+    /// Mean distance of the tool where it let go from the planned release
+    /// point (cm).
+    pub release_error_cm: f64,
+    /// The mean of both, over every grasp and release (cm).
+    pub mean_error_cm: f64,
+}
+
+impl PlacementSummary {
+    /// The summary of `trials`' placements.
+    pub fn of<'a>(trials: impl IntoIterator<Item = &'a TrialRun>) -> PlacementSummary {
+        let dist = |e: &[f64; 2]| e[0].hypot(e[1]);
+        let (mut planned, mut g, mut r) = (0, Vec::new(), Vec::new());
+        for p in trials.into_iter().flat_map(|t| &t.placements) {
+            planned += 1;
+            g.extend(p.grasp_error_cm.as_ref().map(dist));
+            r.extend(p.release_error_cm.as_ref().map(dist));
+        }
+        let n = (g.len() + r.len()) as f64;
+        PlacementSummary {
+            planned,
+            grasped: g.len(),
+            grasp_error_cm: mean(g.iter().copied()),
+            release_error_cm: mean(r.iter().copied()),
+            mean_error_cm: if n > 0.0 {
+                (g.iter().sum::<f64>() + r.iter().sum::<f64>()) / n
+            } else {
+                f64::NAN
+            },
+        }
+    }
+}
+
+/// [`PlacementSummary`] of each kind of trial.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct PlacementReport {
+    /// The test pattern.
+    pub test: PlacementSummary,
+    /// The training patterns at the training positions.
+    pub train: PlacementSummary,
+    /// The test pattern blind.
+    pub blind: PlacementSummary,
+}
+
 /// The headline results.
 #[derive(Clone, Debug, Serialize)]
 pub struct Report {
@@ -105,6 +162,9 @@ pub struct Report {
     pub blind_trials: usize,
     /// Of those, successes.
     pub blind_successes: usize,
+    /// Where the trials grasped and released, against the demonstrator's
+    /// plan from the same cloth.
+    pub placement: PlacementReport,
     /// Leave-one-out nearest-centroid accuracy of per-subtask mean Cf
     /// labelled by instruction (test trials).
     pub cf_instruction_accuracy: f64,
@@ -309,6 +369,11 @@ pub fn build(i: &Inputs<'_>) -> Result<Report> {
         train_mse_per_joint_step: mean(r.train.iter().map(|t| t.mse_per_joint_step)),
         blind_trials: r.blind.len(),
         blind_successes: r.blind.iter().filter(|t| t.success).count(),
+        placement: PlacementReport {
+            test: PlacementSummary::of(test),
+            train: PlacementSummary::of(&r.train),
+            blind: PlacementSummary::of(&r.blind),
+        },
         cf_instruction_accuracy: dynamics
             .as_ref()
             .map_or(f64::NAN, |d| d.cf_instruction_accuracy),
@@ -384,6 +449,19 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
         s,
         "| test pattern blind (camera features cut off) | {}/{} | - |",
         r.blind_successes, r.blind_trials
+    );
+    let pl = &r.placement;
+    let _ = writeln!(
+        s,
+        "| grasp / release placement error, test (cm) | {} / {} | - |",
+        f(pl.test.grasp_error_cm, 2),
+        f(pl.test.release_error_cm, 2)
+    );
+    let _ = writeln!(
+        s,
+        "| grasp / release placement error, training patterns (cm) | {} / {} | - |",
+        f(pl.train.grasp_error_cm, 2),
+        f(pl.train.release_error_cm, 2)
     );
     let _ = writeln!(
         s,

@@ -243,6 +243,10 @@ pub struct SweepRow {
     pub mse_per_joint_step: f64,
     /// Test-pattern tool-point error, cm (`tip_error_cm`).
     pub tip_error_cm: f64,
+    /// The training patterns' mean grasp and release placement error, cm
+    /// (`placement.train.mean_error_cm`; NaN for a report from before it
+    /// was measured).
+    pub train_placement_cm: f64,
     /// Slipped trials that still succeeded (`recovery.recovered`).
     pub recovered: usize,
     /// Trials where the injected slip happened (`recovery.slipped`).
@@ -290,6 +294,10 @@ impl SweepRow {
             blind_trials: count("blind_trials")?,
             mse_per_joint_step: real("mse_per_joint_step")?,
             tip_error_cm: real("tip_error_cm")?,
+            train_placement_cm: match field("placement.train.mean_error_cm") {
+                Ok(_) => real("placement.train.mean_error_cm")?,
+                Err(_) => f64::NAN,
+            },
             recovered: count("recovery.recovered")?,
             slipped: count("recovery.slipped")?,
             wall_s: real("wall_s")?,
@@ -634,14 +642,16 @@ fn counted(n: usize, thing: &str) -> String {
 }
 
 /// A row's figures as the table and the progress line show them: test,
-/// training patterns, blind, MSE, tool-point error, recovery, wall time.
-fn cells(r: &SweepRow) -> [String; 7] {
+/// training patterns, blind, MSE, tool-point error, training-pattern
+/// placement error, recovery, wall time.
+fn cells(r: &SweepRow) -> [String; 8] {
     [
         ratio(r.test_successes, r.test_trials),
         ratio(r.train_successes, r.train_trials),
         ratio(r.blind_successes, r.blind_trials),
         real(r.mse_per_joint_step, 5),
         real(r.tip_error_cm, 2),
+        real(r.train_placement_cm, 2),
         ratio(r.recovered, r.slipped),
         real(r.wall_s, 1),
     ]
@@ -649,9 +659,9 @@ fn cells(r: &SweepRow) -> [String; 7] {
 
 /// One run on one line.
 fn row_line(r: &SweepRow) -> String {
-    let [test, train, blind, mse, tip, recovery, wall] = cells(r);
+    let [test, train, blind, mse, tip, placement, recovery, wall] = cells(r);
     format!(
-        "CAE {} MTRNN {}: test {test}, training patterns {train}, blind {blind}, MSE {mse}, tip {tip} cm, recovery {recovery}, {wall} s ({})",
+        "CAE {} MTRNN {}: test {test}, training patterns {train} (placement {placement} cm), blind {blind}, MSE {mse}, tip {tip} cm, recovery {recovery}, {wall} s ({})",
         r.cae_seed, r.mtrnn_seed, r.dir
     )
 }
@@ -723,8 +733,8 @@ fn markdown(plan: &SweepPlan, machine: &Machine, rows: &[SweepRow]) -> Result<St
         plan.config_sha256()?
     );
     md.push_str(
-        "| CAE seed | MTRNN seed | test | training patterns | blind | MSE per joint per step | tool-point error (cm) | recovered / slipped | wall (s) | run |\n\
-         |---|---|---|---|---|---|---|---|---|---|\n",
+        "| CAE seed | MTRNN seed | test | training patterns | blind | MSE per joint per step | tool-point error (cm) | training-pattern placement error (cm) | recovered / slipped | wall (s) | run |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         md.push_str(&format!(
@@ -905,6 +915,7 @@ mod tests {
             blind_trials: 2,
             mse_per_joint_step: mse,
             tip_error_cm: mse * 1000.0,
+            train_placement_cm: mse * 500.0,
             recovered: rec.0,
             slipped: rec.1,
             wall_s: 10.0,

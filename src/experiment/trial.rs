@@ -121,6 +121,79 @@ pub struct Attempt {
     pub success: Option<bool>,
 }
 
+/// Where one arm took hold of the cloth and let go of it in one attempt,
+/// against the points the nominal demonstrator plans from the same cloth
+/// (the cloth the robot left before the attempt, the judge's start).
+/// The judge scores the folded cloth; this says where its error came from.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Placement {
+    /// Index of the attempt in [`TrialRun::attempts`].
+    pub attempt: usize,
+    /// The subtask.
+    pub subtask: Subtask,
+    /// The arm: 0 right, 1 left.
+    pub arm: usize,
+    /// The tool point where the gripper closed on the cloth, minus the
+    /// planned grasp point (cm, WAIST x-y); `None` when this arm never took
+    /// hold in the attempt.
+    pub grasp_error_cm: Option<[f64; 2]>,
+    /// The tool point where it let go, minus the planned release point (cm,
+    /// WAIST x-y); `None` when it never let go after taking hold.
+    pub release_error_cm: Option<[f64; 2]>,
+    /// The step of the attempt (0 at the start of its instruction phase) at
+    /// which the gripper took hold.
+    pub grasp_step: Option<u64>,
+    /// The step of the attempt at which it let go.
+    pub release_step: Option<u64>,
+}
+
+/// The [`Placement`]s of one attempt: for each arm the demonstrator would
+/// move from `before`, its first grasp among `events` and the release after
+/// it. Empty when the demonstrator cannot plan the subtask from `before`
+/// (an earlier fold left the cloth degenerate).
+fn placements(
+    demonstrator: &foldsim::Demonstrator,
+    attempt: usize,
+    subtask: Subtask,
+    before: &Snapshot,
+    events: &[GraspEvent],
+) -> Vec<Placement> {
+    // World step `before.step + 1` is the attempt's first command, step 0.
+    let local = |e: &GraspEvent| e.step.saturating_sub(before.step + 1);
+    let Ok(plan) = demonstrator.fold_plan(subtask, &before.cloth) else {
+        return Vec::new();
+    };
+    let cm = |a: [f64; 2], b: [f64; 2]| [100.0 * (a[0] - b[0]), 100.0 * (a[1] - b[1])];
+    plan.grasps
+        .iter()
+        .map(|g| {
+            let mine = events.iter().filter(|e| e.arm == g.arm);
+            let grasp = mine
+                .clone()
+                .position(|e| matches!(e.kind, foldsim::GraspEventKind::Grasped { .. }));
+            let release = grasp.and_then(|k| {
+                mine.clone().skip(k + 1).find(|e| {
+                    matches!(
+                        e.kind,
+                        foldsim::GraspEventKind::Released | foldsim::GraspEventKind::Slipped { .. }
+                    )
+                })
+            });
+            Placement {
+                attempt,
+                subtask,
+                arm: g.arm.index(),
+                grasp_error_cm: grasp
+                    .and_then(|k| mine.clone().nth(k))
+                    .map(|e| cm(e.tool, g.grasp)),
+                release_error_cm: release.map(|e| cm(e.tool, g.release)),
+                grasp_step: grasp.and_then(|k| mine.clone().nth(k)).map(local),
+                release_step: release.map(local),
+            }
+        })
+        .collect()
+}
+
 /// What a trial did.
 #[derive(Clone, Debug, Serialize)]
 pub struct TrialRun {
@@ -149,6 +222,9 @@ pub struct TrialRun {
     pub attempts: Vec<Attempt>,
     /// Whether the injected slip happened.
     pub slipped: bool,
+    /// Where each attempt took hold and let go, against the demonstrator's
+    /// plan from the same cloth.
+    pub placements: Vec<Placement>,
     /// Mean squared error per joint per step against the nominal
     /// demonstration, in the normalised units the network sees.
     pub mse_per_joint_step: f64,
@@ -563,7 +639,10 @@ impl TrialRunner<'_> {
             frames: Vec::new(),
             slipped: false,
             segments: Vec::new(),
+            placements: Vec::new(),
         };
+        let demonstrator =
+            foldsim::Demonstrator::new(std::sync::Arc::new(self.robot.clone()), self.world)?;
         let mut progress = Progress::default();
         let mut t = 0usize;
         while let Some(subtask) =
@@ -604,6 +683,10 @@ impl TrialRunner<'_> {
             d.slipped |= events
                 .iter()
                 .any(|e| matches!(e.kind, foldsim::GraspEventKind::Slipped { .. }));
+            let before = d.snapshots.last().expect("at least the start");
+            let attempt = d.attempts.len() - 1;
+            d.placements
+                .extend(placements(&demonstrator, attempt, subtask, before, &events));
             d.snapshots.push(cell.snapshot()?);
         }
         Ok(d)
@@ -733,6 +816,7 @@ impl TrialRunner<'_> {
             outcome_success: verdict.outcome,
             attempts: driven.attempts,
             slipped: driven.slipped,
+            placements: driven.placements,
             mse_per_joint_step: errors.mse,
             tip_error_cm: errors.tip,
             faults: report.faults.clone(),
@@ -776,6 +860,7 @@ struct Driven {
     frames: Vec<Vec<u8>>,
     slipped: bool,
     segments: Vec<Segment>,
+    placements: Vec<Placement>,
 }
 
 /// Where a trial is in its plan: the subtasks done (in a recovering
@@ -906,6 +991,53 @@ pub fn check_encoder(encoder: &CaeEncoder, world: &WorldConfig) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Replays demonstrations of B-A-C-E and places their grasps.
+    fn replay(seed: Option<u64>) -> Vec<Placement> {
+        let world = WorldConfig::default();
+        let mut w = World::new(world.clone(), &ShirtPosition::new("p", 0.29, 0.01)).unwrap();
+        let robot = std::sync::Arc::new(Nextage::bundled().unwrap());
+        let demonstrator = foldsim::Demonstrator::new(robot, &world).unwrap();
+        let mut out = Vec::new();
+        for (k, s) in [Subtask::B, Subtask::A, Subtask::C, Subtask::E]
+            .into_iter()
+            .enumerate()
+        {
+            let before = w.snapshot();
+            let demo = demonstrator.plan(s, &before.cloth, seed).unwrap();
+            for (q, g) in demo.joints.iter().zip(&demo.grippers) {
+                w.command(q, g).unwrap();
+            }
+            out.extend(placements(&demonstrator, k, s, &before, &w.take_events()));
+        }
+        out
+    }
+
+    #[test]
+    fn the_nominal_demonstrator_places_where_it_plans_and_jitter_stays_within_its_bound() {
+        let nominal = replay(None);
+        assert_eq!(nominal.len(), 5, "B, A and E one arm, C two");
+        let dist = |e: Option<[f64; 2]>| {
+            let e = e.expect("every planned grasp taken and released");
+            e[0].hypot(e[1])
+        };
+        for p in &nominal {
+            assert!(dist(p.grasp_error_cm) < 1e-6, "{p:?}");
+            assert!(dist(p.release_error_cm) < 1e-6, "{p:?}");
+            let (g, r) = (p.grasp_step.unwrap(), p.release_step.unwrap());
+            assert!(g < r && r < 132, "{p:?}");
+        }
+        // The demonstrations' jitter moves grasp and release points by up
+        // to 3 mm along x and y.
+        let bound = 0.3 * 2f64.sqrt() + 1e-6;
+        let jittered = replay(Some(5));
+        assert_eq!(jittered.len(), 5);
+        assert!(jittered.iter().any(|p| dist(p.grasp_error_cm) > 0.01));
+        for p in &jittered {
+            assert!(dist(p.grasp_error_cm) <= bound, "{p:?}");
+            assert!(dist(p.release_error_cm) <= bound, "{p:?}");
+        }
+    }
 
     #[test]
     fn stages_follow_the_folds_in_any_order_with_d_and_e_apart() {

@@ -119,6 +119,10 @@ pub struct GraspEvent {
     pub arm: Arm,
     /// What happened.
     pub kind: GraspEventKind,
+    /// The arm's tool point at that moment (m, WAIST x-y): where it took
+    /// hold, or where it let go.
+    #[serde(default)]
+    pub tool: [f64; 2],
 }
 
 /// The cloth and grasp state at one moment, for judging and for resetting
@@ -647,6 +651,7 @@ impl World {
                 step,
                 arm,
                 kind: GraspEventKind::Missed { distance, height },
+                tool: p,
             });
             return;
         }
@@ -659,6 +664,7 @@ impl World {
                     kind: GraspEventKind::Slipped {
                         mode: SlipMode::HoldNothing,
                     },
+                    tool: p,
                 });
                 return;
             }
@@ -705,6 +711,7 @@ impl World {
             kind: GraspEventKind::Grasped {
                 particles: held.len(),
             },
+            tool: p,
         });
         self.grasps[i] = Some(Grasp {
             start,
@@ -716,10 +723,12 @@ impl World {
 
     fn release(&mut self, arm: Arm, kind: GraspEventKind) {
         self.grasps[arm.index()] = None;
+        let tool = self.tool_xy(arm);
         self.events.push(GraspEvent {
             step: self.step,
             arm,
             kind,
+            tool,
         });
         if self.grasps.iter().all(Option::is_none) {
             self.cloth.flatten();
