@@ -315,7 +315,10 @@ where
     let args = match Args::try_parse_from(args) {
         Ok(a) => a,
         Err(e) if matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion) => {
-            print!("{e}");
+            // Written, not printed: a closed pipe (`--help | head`) is not
+            // worth a panic.
+            use std::io::Write as _;
+            let _ = write!(std::io::stdout(), "{e}");
             return Ok(None);
         }
         Err(e) => return Err(e.into()),
