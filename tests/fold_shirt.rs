@@ -194,6 +194,57 @@ fn the_wide_layout_runs_end_to_end_and_is_named_in_the_report() {
     assert_eq!(json["blind_trials"], json["trials"]);
 }
 
+/// `--budget double` demonstrates each training position twice (the
+/// second shifted by a few millimetres), tries the training patterns at
+/// the named positions only, and says so in the report.
+#[test]
+fn the_double_budget_demonstrates_twice_and_tries_the_named_positions() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("double");
+    let args = [
+        "fold_shirt",
+        "--quick",
+        "--budget",
+        "double",
+        "--quiet",
+        "--no-figures",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let report = main_with_args(args).unwrap().unwrap();
+    assert_eq!(report.budget, "double");
+    let config: ExperimentConfig =
+        serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
+    let labels: Vec<&str> = config
+        .data
+        .train_positions
+        .iter()
+        .map(|p| p.label.as_str())
+        .collect();
+    assert_eq!(labels, ["p1", "p2", "p1b", "p2b"]);
+    // Three training patterns, once each at p1 and p2.
+    assert_eq!(report.train_trials, 6);
+    let train = sequencer::Dataset::load(out.join("train.safetensors")).unwrap();
+    assert_eq!(train.len(), 4 * 3);
+    // A custom position list is no budget's.
+    let e = main_with_args([
+        "fold_shirt",
+        "--quick",
+        "--budget",
+        "paper",
+        "--train-position",
+        "0.3,0.0",
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("--budget") || e.contains("train-position"),
+        "{e}"
+    );
+}
+
 /// `--ensemble 2` trains two MTRNNs (seeds 1000 apart), keys both, runs
 /// the trials on their mean, and reuses both on a rerun.
 #[test]

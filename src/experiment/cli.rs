@@ -10,7 +10,7 @@ use clap::error::ErrorKind;
 use clap::Parser;
 use foldsim::ShirtPosition;
 
-use super::{sweep, Experiment, ExperimentConfig, Layout, Report, RunOptions, TrialRobot};
+use super::{sweep, Budget, Experiment, ExperimentConfig, Layout, Report, RunOptions, TrialRobot};
 
 /// `--robot`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -48,6 +48,12 @@ pub struct Args {
     /// and `--test-position` override it.
     #[arg(long, value_enum)]
     pub layout: Option<Layout>,
+    /// How many demonstrations the MTRNN learns from: `paper` (each
+    /// training pattern once at each training position, 12 sequences) or
+    /// `double` (each twice, the second with the shirt shifted by 3-4 mm).
+    /// Not with `--train-position`.
+    #[arg(long, value_enum, conflicts_with = "train_positions")]
+    pub budget: Option<Budget>,
     /// A training shirt position, `label:x,y` or `x,y` (m); repeatable.
     #[arg(long = "train-position", value_parser = parse_position)]
     pub train_positions: Vec<ShirtPosition>,
@@ -232,8 +238,34 @@ impl Args {
         if let (Some(layout), false) = (self.layout, self.quick) {
             layout.apply(&mut c);
         }
+        if let Some(budget) = self.budget {
+            let Some(layout) = Layout::of(&c) else {
+                bail!("--budget needs a layout's positions, not positions of one's own");
+            };
+            let test = c.data.test_positions.clone();
+            budget.apply(layout, &mut c);
+            if self.quick {
+                // The smoke configuration's subset: its first two positions
+                // (and their second demonstrations).
+                let keep: Vec<String> = layout
+                    .training_positions()
+                    .into_iter()
+                    .take(2)
+                    .map(|p| p.label)
+                    .collect();
+                c.data.train_positions.retain(|p| {
+                    keep.iter()
+                        .any(|k| p.label == *k || p.label == format!("{k}b"))
+                });
+                if let Some(labels) = &mut c.trials.train_trial_positions {
+                    labels.retain(|l| keep.contains(l));
+                }
+                c.data.test_positions = test;
+            }
+        }
         if !self.train_positions.is_empty() {
             c.data.train_positions = self.train_positions.clone();
+            c.trials.train_trial_positions = None;
         }
         if !self.test_positions.is_empty() {
             c.data.test_positions = self.test_positions.clone();

@@ -181,12 +181,27 @@ pub struct TrialConfig {
     /// and shirt shifts, to show what the camera contributes.
     #[serde(default)]
     pub blind_ablation: bool,
+    /// Labels of the training positions at which the training patterns are
+    /// tried; `None`: at every training position. [`Budget::Double`] names
+    /// the layout's four, leaving out the second demonstrations' shifted
+    /// copies (`p1b`..`p4b`): the trials shift the shirt as much themselves.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub train_trial_positions: Option<Vec<String>>,
     /// Seed of the trials' jitter and slips.
     pub seed: u64,
 }
 
 impl Default for ExperimentConfig {
     fn default() -> Self {
+        let mut c = ExperimentConfig::paper_budget();
+        Budget::DEFAULT.apply(Layout::Default, &mut c);
+        c
+    }
+}
+
+impl ExperimentConfig {
+    /// The defaults with the paper's data budget on the default layout.
+    fn paper_budget() -> Self {
         ExperimentConfig {
             data: DataConfig {
                 world: WorldConfig::default(),
@@ -230,9 +245,95 @@ impl Default for ExperimentConfig {
                 max_joint_step: 0.1,
                 recovery_trials: 12,
                 blind_ablation: true,
+                train_trial_positions: None,
                 seed: 11,
             },
         }
+    }
+}
+
+/// How many demonstrations the MTRNN learns from: the paper's budget (each
+/// training pattern once at each training position, 12 sequences) or
+/// twice that, the second demonstration at each position with the shirt
+/// shifted by 3 to 4 mm (as the trials shift it). Demonstrations are cheap
+/// in simulation; see docs/experiment.md for what each budget reaches.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Budget {
+    /// One demonstration of each training pattern per training position.
+    Paper,
+    /// Two: the second at the position shifted by
+    /// [`Budget::SECOND_OFFSETS`] (`p1b`..`p4b`).
+    Double,
+}
+
+impl Budget {
+    /// The default budget.
+    pub const DEFAULT: Budget = Budget::Paper;
+
+    /// Where the second demonstration at the `i`-th training position lies
+    /// relative to it (m, cycling): 3 to 4 mm, in four directions.
+    pub const SECOND_OFFSETS: [[f64; 2]; 4] = [
+        [0.003, -0.002],
+        [-0.003, 0.002],
+        [0.002, 0.003],
+        [-0.002, -0.003],
+    ];
+
+    /// The name used on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Budget::Paper => "paper",
+            Budget::Double => "double",
+        }
+    }
+
+    /// The positions demonstrated for the MTRNN on `layout`: its training
+    /// positions, then for [`Budget::Double`] each once more, shifted,
+    /// labelled with a `b` (coordinates rounded to the micrometre, so that
+    /// `0.27 + 0.003` is written `0.273`).
+    pub fn positions(self, layout: Layout) -> Vec<ShirtPosition> {
+        let named = layout.training_positions();
+        let mut all = named.clone();
+        if self == Budget::Double {
+            let um = |v: f64| (v * 1e6).round() / 1e6;
+            all.extend(named.iter().enumerate().map(|(i, p)| {
+                let d = Budget::SECOND_OFFSETS[i % Budget::SECOND_OFFSETS.len()];
+                ShirtPosition::new(format!("{}b", p.label), um(p.x + d[0]), um(p.y + d[1]))
+            }));
+        }
+        all
+    }
+
+    /// Sets `c`'s training positions to this budget's on `layout`, and the
+    /// training-pattern trials to the layout's own positions.
+    pub fn apply(self, layout: Layout, c: &mut ExperimentConfig) {
+        c.data.train_positions = self.positions(layout);
+        c.trials.train_trial_positions = match self {
+            Budget::Paper => None,
+            Budget::Double => Some(
+                layout
+                    .training_positions()
+                    .into_iter()
+                    .map(|p| p.label)
+                    .collect(),
+            ),
+        };
+    }
+
+    /// The budget `c`'s training positions make on `layout`, if they are
+    /// one of the two (or a subset, as in the smoke configuration).
+    pub fn of(c: &ExperimentConfig, layout: Layout) -> Option<Budget> {
+        [Budget::Paper, Budget::Double].into_iter().find(|b| {
+            let all = b.positions(layout);
+            let seconds = c
+                .data
+                .train_positions
+                .iter()
+                .any(|p| !layout.training_positions().contains(p));
+            (*b == Budget::Double) == seconds
+                && c.data.train_positions.iter().all(|p| all.contains(p))
+        })
     }
 }
 
@@ -307,9 +408,14 @@ impl Layout {
         }
     }
 
-    /// Sets the positions and the reach box of `c` to this layout.
+    /// Sets the positions and the reach box of `c` to this layout, keeping
+    /// the data budget `c` has ([`Budget::of`]; the paper's if its
+    /// positions are one's own).
     pub fn apply(self, c: &mut ExperimentConfig) {
-        c.data.train_positions = self.training_positions();
+        let budget = Layout::of(c)
+            .and_then(|l| Budget::of(c, l))
+            .unwrap_or(Budget::Paper);
+        budget.apply(self, c);
         c.data.test_positions = self.test_positions();
         c.data.world.cell.reach_x = self.reach_x();
     }
@@ -320,7 +426,7 @@ impl Layout {
     /// positions of one's own.
     pub fn of(c: &ExperimentConfig) -> Option<Layout> {
         [Layout::Default, Layout::Wide].into_iter().find(|l| {
-            let (train, test) = (l.training_positions(), l.test_positions());
+            let (train, test) = (Budget::Double.positions(*l), l.test_positions());
             c.data.train_positions.iter().all(|p| train.contains(p))
                 && c.data.test_positions.iter().all(|p| test.contains(p))
         })
@@ -349,6 +455,15 @@ impl ExperimentConfig {
         c.data.world.camera.height = 32;
         c.data.train_positions.truncate(2);
         c.data.test_positions = vec![c.data.train_positions[0].clone()];
+        let kept: Vec<String> = c
+            .data
+            .train_positions
+            .iter()
+            .map(|p| p.label.clone())
+            .collect();
+        if let Some(labels) = &mut c.trials.train_trial_positions {
+            labels.retain(|l| kept.contains(l));
+        }
         c.cae.epochs = 1;
         c.cae.steps_per_epoch = 4;
         c.cae.batch_size = 16;
@@ -389,6 +504,14 @@ impl ExperimentConfig {
             positions.extend(list.iter().map(|p| (what, p)));
         }
         self.check_positions(&positions)?;
+        if let Some(labels) = &self.trials.train_trial_positions {
+            if let Some(l) = labels
+                .iter()
+                .find(|l| !d.train_positions.iter().any(|p| &p.label == *l))
+            {
+                bail!("trials.train_trial_positions names '{l}', which is no training position");
+            }
+        }
         let c = &self.cae;
         check_count("cae.epochs", c.epochs, 0, 100_000)?;
         check_count("cae.steps_per_epoch", c.steps_per_epoch, 1, 1_000_000)?;
@@ -477,4 +600,76 @@ fn check_real(name: &str, v: f64, lo: f64, hi: f64, lo_allowed: bool) -> anyhow:
         anyhow::bail!("{name} = {v} is outside {open}{lo}, {hi}]");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_double_budget_demonstrates_each_position_twice_a_few_millimetres_apart() {
+        let p = Budget::Double.positions(Layout::Default);
+        let at = |l: &str| {
+            let q = p.iter().find(|q| q.label == l).unwrap();
+            (q.x, q.y)
+        };
+        assert_eq!(p.len(), 8);
+        // Written as the screened configuration wrote them (its data, CAE
+        // and MTRNN stages stay valid).
+        assert_eq!(at("p1b"), (0.273, -0.012));
+        assert_eq!(at("p2b"), (0.287, 0.012));
+        assert_eq!(at("p3b"), (0.312, -0.007));
+        assert_eq!(at("p4b"), (0.328, 0.007));
+        for (a, b) in p[..4].iter().zip(&p[4..]) {
+            let d = (a.x - b.x).hypot(a.y - b.y);
+            assert!(
+                (0.0035..0.0037).contains(&d),
+                "{} to {}: {d}",
+                a.label,
+                b.label
+            );
+        }
+        assert_eq!(
+            Budget::Paper.positions(Layout::Wide),
+            Layout::Wide.training_positions()
+        );
+    }
+
+    #[test]
+    fn budgets_are_told_from_the_positions_and_keep_the_trials_at_the_named_ones() {
+        for layout in [Layout::Default, Layout::Wide] {
+            for budget in [Budget::Paper, Budget::Double] {
+                let mut c = ExperimentConfig::with_layout(layout);
+                budget.apply(layout, &mut c);
+                assert_eq!(Layout::of(&c), Some(layout));
+                assert_eq!(Budget::of(&c, layout), Some(budget));
+                c.validate().unwrap();
+                // A layout switch keeps the budget.
+                let other = [Layout::Default, Layout::Wide]
+                    .into_iter()
+                    .find(|l| *l != layout)
+                    .unwrap();
+                other.apply(&mut c);
+                assert_eq!(Budget::of(&c, other), Some(budget));
+            }
+        }
+        let mut c = ExperimentConfig::default();
+        Budget::Double.apply(Layout::Default, &mut c);
+        assert_eq!(
+            c.trials.train_trial_positions.as_deref(),
+            Some(&["p1", "p2", "p3", "p4"].map(String::from)[..])
+        );
+        c.trials.train_trial_positions = Some(vec!["p9".into()]);
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("'p9'"), "{e}");
+    }
+
+    #[test]
+    fn the_paper_budget_writes_no_trial_positions() {
+        let mut c = ExperimentConfig::default();
+        Budget::Paper.apply(Layout::Default, &mut c);
+        let json = serde_json::to_value(&c).unwrap();
+        assert!(json["trials"].get("train_trial_positions").is_none());
+        assert_eq!(c.data.train_positions, training_positions());
+    }
 }

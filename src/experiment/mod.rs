@@ -36,7 +36,7 @@ use mtrnn::Mtrnn;
 use sequencer::{ChannelLayout, Dataset, Normaliser, Role, TaskSet};
 use serde::Serialize;
 
-pub use config::{CaeStage, DataConfig, ExperimentConfig, Layout, MtrnnStage, TrialConfig};
+pub use config::{Budget, CaeStage, DataConfig, ExperimentConfig, Layout, MtrnnStage, TrialConfig};
 pub use report::Report;
 use rundir::{Reuse, RunDir};
 use trial::{Models, SlipPlan, TrialRun, TrialRunner, TrialSpec};
@@ -832,8 +832,14 @@ impl Experiment {
                 },
             ));
         }
+        let tried = |p: &&ShirtPosition| {
+            c.trials
+                .train_trial_positions
+                .as_ref()
+                .is_none_or(|l| l.contains(&p.label))
+        };
         for pat in &train_patterns {
-            for p in &c.data.train_positions {
+            for p in c.data.train_positions.iter().filter(tried) {
                 for i in 0..c.trials.train_trials_per_sequence {
                     specs.push((
                         1,

@@ -127,6 +127,9 @@ pub struct Report {
     /// The shirt positions' preset (`default`, `wide`), or `custom` for
     /// positions given one by one.
     pub layout: String,
+    /// The MTRNN's data budget (`paper`: each training pattern once per
+    /// training position; `double`: twice), or `custom`.
+    pub budget: String,
     /// Share of the network's own prediction in the image channels at run
     /// time (`trials.mix_image`): the camera has `1 - image_mix` of the say.
     /// An `f32` like the setting, so that it is written as set (0.8, not
@@ -354,6 +357,10 @@ pub fn build(i: &Inputs<'_>) -> Result<Report> {
     Ok(Report {
         layout: super::Layout::of(i.config)
             .map_or("custom", |l| l.name())
+            .to_string(),
+        budget: super::Layout::of(i.config)
+            .and_then(|l| super::Budget::of(i.config, l))
+            .map_or("custom", |b| b.name())
             .to_string(),
         image_mix: i.config.trials.mix_image,
         robot: "in-process".into(),
