@@ -269,7 +269,7 @@ pub enum Budget {
 
 impl Budget {
     /// The default budget.
-    pub const DEFAULT: Budget = Budget::Paper;
+    pub const DEFAULT: Budget = Budget::Double;
 
     /// Where the second demonstration at the `i`-th training position lies
     /// relative to it (m, cycling): 3 to 4 mm, in four directions.
