@@ -958,11 +958,11 @@ mod tests {
             4
         );
         assert!(
-            md.contains("| 1 | 8 | 0/4 | 4/6 | 1/2 | - | - | 1/3 | 10.0 | `cae1/mtrnn8` |"),
+            md.contains("| 1 | 8 | 0/4 | 4/6 | 1/2 | - | - | - | 1/3 | 10.0 | `cae1/mtrnn8` |"),
             "{md}"
         );
         assert!(
-            md.contains("| 2 | 7 | 4/4 | 5/6 | 1/2 | 0.00400 | 4.00 | - |"),
+            md.contains("| 2 | 7 | 4/4 | 5/6 | 1/2 | 0.00400 | 4.00 | 2.00 | - |"),
             "{md}"
         );
         let d = tempfile::tempdir().unwrap();
