@@ -253,13 +253,10 @@ impl Args {
                     .take(2)
                     .map(|p| p.label)
                     .collect();
-                c.data.train_positions.retain(|p| {
+                c.keep_training_positions(|p| {
                     keep.iter()
                         .any(|k| p.label == *k || p.label == format!("{k}b"))
                 });
-                if let Some(labels) = &mut c.trials.train_trial_positions {
-                    labels.retain(|l| keep.contains(l));
-                }
                 c.data.test_positions = test;
             }
         }

@@ -324,16 +324,18 @@ impl Budget {
     /// The budget `c`'s training positions make on `layout`, if they are
     /// one of the two (or a subset, as in the smoke configuration).
     pub fn of(c: &ExperimentConfig, layout: Layout) -> Option<Budget> {
-        [Budget::Paper, Budget::Double].into_iter().find(|b| {
-            let all = b.positions(layout);
-            let seconds = c
-                .data
-                .train_positions
-                .iter()
-                .any(|p| !layout.training_positions().contains(p));
-            (*b == Budget::Double) == seconds
-                && c.data.train_positions.iter().all(|p| all.contains(p))
-        })
+        let named = layout.training_positions();
+        let budget = if c.data.train_positions.iter().all(|p| named.contains(p)) {
+            Budget::Paper
+        } else {
+            Budget::Double
+        };
+        let all = budget.positions(layout);
+        c.data
+            .train_positions
+            .iter()
+            .all(|p| all.contains(p))
+            .then_some(budget)
     }
 }
 
@@ -441,6 +443,21 @@ impl ExperimentConfig {
         c
     }
 
+    /// Keeps the training positions `keep` accepts, and the training-pattern
+    /// trials at those of them they named.
+    pub fn keep_training_positions(&mut self, keep: impl Fn(&ShirtPosition) -> bool) {
+        self.data.train_positions.retain(|p| keep(p));
+        let kept: Vec<&str> = self
+            .data
+            .train_positions
+            .iter()
+            .map(|p| p.label.as_str())
+            .collect();
+        if let Some(labels) = &mut self.trials.train_trial_positions {
+            labels.retain(|l| kept.contains(&l.as_str()));
+        }
+    }
+
     /// A smoke configuration for CI: every stage runs, on small images,
     /// two training positions, few epochs and few trials. Its numbers mean
     /// nothing; it shows the pipeline holds together.
@@ -453,17 +470,9 @@ impl ExperimentConfig {
         let mut c = ExperimentConfig::with_layout(layout);
         c.data.world.camera.width = 32;
         c.data.world.camera.height = 32;
-        c.data.train_positions.truncate(2);
+        let first: Vec<ShirtPosition> = c.data.train_positions[..2].to_vec();
+        c.keep_training_positions(|p| first.contains(p));
         c.data.test_positions = vec![c.data.train_positions[0].clone()];
-        let kept: Vec<String> = c
-            .data
-            .train_positions
-            .iter()
-            .map(|p| p.label.clone())
-            .collect();
-        if let Some(labels) = &mut c.trials.train_trial_positions {
-            labels.retain(|l| kept.contains(l));
-        }
         c.cae.epochs = 1;
         c.cae.steps_per_epoch = 4;
         c.cae.batch_size = 16;

@@ -167,12 +167,13 @@ fn placements(
     plan.grasps
         .iter()
         .map(|g| {
-            let mine = events.iter().filter(|e| e.arm == g.arm);
+            let mut mine = events.iter().filter(|e| e.arm == g.arm);
             let grasp = mine
-                .clone()
-                .position(|e| matches!(e.kind, foldsim::GraspEventKind::Grasped { .. }));
-            let release = grasp.and_then(|k| {
-                mine.clone().skip(k + 1).find(|e| {
+                .by_ref()
+                .find(|e| matches!(e.kind, foldsim::GraspEventKind::Grasped { .. }));
+            // The first release after that grasp (the iterator is past it).
+            let release = grasp.and_then(|_| {
+                mine.find(|e| {
                     matches!(
                         e.kind,
                         foldsim::GraspEventKind::Released | foldsim::GraspEventKind::Slipped { .. }
@@ -183,11 +184,9 @@ fn placements(
                 attempt,
                 subtask,
                 arm: g.arm.index(),
-                grasp_error_cm: grasp
-                    .and_then(|k| mine.clone().nth(k))
-                    .map(|e| cm(e.tool, g.grasp)),
+                grasp_error_cm: grasp.map(|e| cm(e.tool, g.grasp)),
                 release_error_cm: release.map(|e| cm(e.tool, g.release)),
-                grasp_step: grasp.and_then(|k| mine.clone().nth(k)).map(local),
+                grasp_step: grasp.map(local),
                 release_step: release.map(local),
             }
         })
