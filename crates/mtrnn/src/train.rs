@@ -162,7 +162,10 @@ impl LrSchedule {
 pub struct TrainConfig {
     /// Total epochs (a resumed run continues up to this count).
     pub epochs: usize,
-    /// Sequences per mini-batch; `None` means all.
+    /// Most sequences per mini-batch; `None` means all (one optimizer step
+    /// per epoch). With a size, each epoch deals its shuffled sequences
+    /// into `ceil(len / batch_size)` batches of near-equal size, each with
+    /// an even share of every sequence length (see [`Trainer::train_epoch`]).
     pub batch_size: Option<usize>,
     /// The optimizer.
     pub optimizer: Optimizer,
@@ -776,23 +779,22 @@ impl<T: Float> Trainer<T> {
     }
 
     /// Runs one epoch (all mini-batches, one optimizer step each) and
-    /// returns its statistics. [`Trainer::fit`] calls this in a loop.
+    /// returns its statistics. With a `batch_size`, the sequences are
+    /// shuffled by a seeded permutation per epoch, ordered by length and
+    /// dealt out in turn into `ceil(len / batch_size)` batches, so that the
+    /// batches differ in size by at most one and each holds an even share
+    /// of every length, longest first (its parallel chunks then group
+    /// sequences of like length, with no steps wasted on padding).
+    /// [`Trainer::fit`] calls this in a loop.
     pub fn train_epoch(&mut self, data: &[Sequence<T>]) -> Result<EpochStats> {
         self.check_data(data, "training")?;
         self.check_init_rows(data.len())?;
         let res = self.resolve()?;
         let epoch = self.state.epoch;
-        let mut ids: Vec<usize> = (0..data.len()).collect();
-        let bs = self.cfg.batch_size.unwrap_or(data.len()).min(data.len());
-        if bs < data.len() {
-            let mut rng =
-                ChaCha8Rng::seed_from_u64(derive_seed(self.cfg.seed, epoch as u64, u64::MAX));
-            ids.shuffle(&mut rng);
-        }
         let mut loss_sum = 0.0;
         let mut batches = 0;
         let mut grad_norm = 0.0;
-        for batch in ids.chunks(bs) {
+        for batch in &self.epoch_batches(data, epoch) {
             let (loss, _) = self.batch_gradients(data, batch, &res, Some(epoch), false)?;
             let g = self.assemble(batch);
             grad_norm = self.apply(g);
@@ -814,6 +816,32 @@ impl<T: Float> Trainer<T> {
             )));
         }
         Ok(stats)
+    }
+
+    /// The mini-batches of `epoch`: all sequences in one batch without
+    /// `batch_size`; otherwise `ceil(len / batch_size)` batches whose sizes
+    /// differ by at most one. The sequences are shuffled (a seeded
+    /// permutation per epoch), ordered by length, longest first, and dealt
+    /// out in turn, so that every batch holds an even share of each length
+    /// and lists its sequences longest first: a batch's parallel chunks
+    /// then group sequences of like length, and no chunk steps a short
+    /// sequence through a long one's padding.
+    fn epoch_batches(&self, data: &[Sequence<T>], epoch: usize) -> Vec<Vec<usize>> {
+        let n = data.len();
+        let bs = self.cfg.batch_size.unwrap_or(n).min(n);
+        if bs >= n {
+            return vec![(0..n).collect()];
+        }
+        let mut ids: Vec<usize> = (0..n).collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(self.cfg.seed, epoch as u64, u64::MAX));
+        ids.shuffle(&mut rng);
+        ids.sort_by_key(|&i| std::cmp::Reverse(data[i].len()));
+        let count = n.div_ceil(bs);
+        let mut batches = vec![Vec::with_capacity(bs); count];
+        for (k, i) in ids.into_iter().enumerate() {
+            batches[k % count].push(i);
+        }
+        batches
     }
 
     /// Weighted mean squared error over `data` under the training mix,
@@ -1152,5 +1180,69 @@ impl CsvLog {
                 path: self.path.clone(),
                 source,
             })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::MtrnnConfig;
+
+    fn trainer(batch_size: Option<usize>) -> Trainer<f32> {
+        let model = Mtrnn::<f32>::new(MtrnnConfig::three_level(2, 3, 2, 1.0, 2.0, 4.0), 1).unwrap();
+        let cfg = TrainConfig {
+            batch_size,
+            seed: 5,
+            ..Default::default()
+        };
+        Trainer::new(model, cfg).unwrap()
+    }
+
+    /// Nine long sequences (30 steps) and five short ones (8 steps).
+    fn mixed_lengths() -> Vec<Sequence<f32>> {
+        (0..14)
+            .map(|i| {
+                let len = if i % 3 == 0 || i < 6 { 30 } else { 8 };
+                Sequence::new(vec![0.5; len * 2], 2).unwrap()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn mini_batches_are_even_in_size_and_in_their_share_of_each_length() {
+        let data = mixed_lengths();
+        let long = data.iter().filter(|s| s.len() == 30).count();
+        assert_eq!(long, 9);
+        let t = trainer(Some(4));
+        let a = t.epoch_batches(&data, 3);
+        // ceil(14 / 4) = 4 batches of 4, 4, 3, 3 sequences.
+        let sizes: Vec<usize> = a.iter().map(Vec::len).collect();
+        assert_eq!(sizes, [4, 4, 3, 3]);
+        // Every sequence exactly once.
+        let mut all: Vec<usize> = a.iter().flatten().copied().collect();
+        all.sort_unstable();
+        assert_eq!(all, (0..14).collect::<Vec<_>>());
+        for b in &a {
+            // Longest first, and the nine long ones spread 3, 2, 2, 2.
+            assert!(
+                b.windows(2).all(|w| data[w[0]].len() >= data[w[1]].len()),
+                "{b:?}"
+            );
+            let n_long = b.iter().filter(|&&i| data[i].len() == 30).count();
+            assert!((2..=3).contains(&n_long), "{b:?}");
+        }
+        // Seeded per epoch: the same epoch deals the same batches, another
+        // epoch (almost surely) others.
+        assert_eq!(a, t.epoch_batches(&data, 3));
+        assert_ne!(a, t.epoch_batches(&data, 4));
+    }
+
+    #[test]
+    fn without_a_batch_size_or_with_one_as_large_as_the_data_there_is_one_batch_in_order() {
+        let data = mixed_lengths();
+        for bs in [None, Some(14), Some(100)] {
+            let b = trainer(bs).epoch_batches(&data, 0);
+            assert_eq!(b, vec![(0..14).collect::<Vec<_>>()], "{bs:?}");
+        }
     }
 }
