@@ -328,12 +328,15 @@ fn the_training_options_keep_old_keys_and_bad_values_are_named() {
     assert!(!json.contains("lr_schedule"), "{json}");
     assert!(!json.contains("motor_loss_weight"), "{json}");
     let mut v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert!(v["mtrnn"].get("batch_size").is_none(), "{json}");
     v["mtrnn"]["lr_schedule"] =
         serde_json::json!({"kind": "cosine_tail", "start": 0.5, "min_factor": 0.05});
     v["mtrnn"]["motor_loss_weight"] = serde_json::json!(2.0);
+    v["mtrnn"]["batch_size"] = serde_json::json!(6);
     let set: ExperimentConfig = serde_json::from_value(v.clone()).unwrap();
     set.validate().unwrap();
     assert_eq!(set.mtrnn.motor_loss_weight, 2.0);
+    assert_eq!(set.mtrnn.batch_size, Some(6));
     assert_ne!(set.mtrnn.lr_schedule, c.mtrnn.lr_schedule);
     for (key, value, says) in [
         (
@@ -346,6 +349,7 @@ fn the_training_options_keep_old_keys_and_bad_values_are_named() {
             serde_json::json!(0.0),
             "mtrnn.motor_loss_weight = 0",
         ),
+        ("batch_size", serde_json::json!(0), "mtrnn.batch_size = 0"),
     ] {
         let mut bad = v.clone();
         bad["mtrnn"][key] = value;

@@ -83,7 +83,7 @@ pub struct MtrnnStage {
     pub cs: usize,
     /// Time constants of IO, Cf and Cs (the paper: 1, 5, 70).
     pub tau: [f64; 3],
-    /// Training epochs (full batch).
+    /// Training epochs (passes over the training sequences).
     pub epochs: usize,
     /// Adam learning rate.
     pub lr: f64,
@@ -124,6 +124,12 @@ pub struct MtrnnStage {
     /// Absent: 1, as before it existed.
     #[serde(default = "unit", skip_serializing_if = "is_unit")]
     pub motor_loss_weight: f64,
+    /// Most sequences per optimizer step ([`mtrnn::TrainConfig::batch_size`]:
+    /// each epoch deals its shuffled sequences into batches of near-equal
+    /// size with an even share of whole sequences and suffixes). Absent:
+    /// full batch, one step per epoch, as before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub batch_size: Option<usize>,
 }
 
 impl MtrnnStage {
@@ -235,6 +241,7 @@ impl ExperimentConfig {
                 suffixes: vec![3],
                 lr_schedule: mtrnn::LrSchedule::Constant,
                 motor_loss_weight: 1.0,
+                batch_size: None,
             },
             trials: TrialConfig {
                 test_trials: 24,
@@ -544,6 +551,9 @@ impl ExperimentConfig {
         check_real("mtrnn.train_mix_motor", m.train_mix_motor, 0.0, 1.0, true)?;
         check_real("mtrnn.train_mix_image", m.train_mix_image, 0.0, 1.0, true)?;
         check_count("mtrnn.ensemble", m.ensemble, 1, 64)?;
+        if let Some(b) = m.batch_size {
+            check_count("mtrnn.batch_size", b, 1, 1_000_000)?;
+        }
         check_real(
             "mtrnn.motor_loss_weight",
             m.motor_loss_weight,

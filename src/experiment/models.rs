@@ -289,6 +289,7 @@ pub fn train_mtrnn(
     let motor = [ChannelLayout::JOINTS, ChannelLayout::GRIPPERS];
     let tc = mtrnn::TrainConfig {
         epochs: stage.epochs,
+        batch_size: stage.batch_size,
         optimizer: Optimizer::adam(stage.lr),
         lr_schedule: stage.lr_schedule,
         clip_grad_norm: Some(stage.clip_grad_norm),
