@@ -328,15 +328,21 @@ fn the_training_options_keep_old_keys_and_bad_values_are_named() {
     assert!(!json.contains("lr_schedule"), "{json}");
     assert!(!json.contains("motor_loss_weight"), "{json}");
     let mut v: serde_json::Value = serde_json::from_str(&json).unwrap();
-    assert!(v["mtrnn"].get("batch_size").is_none(), "{json}");
+    // Mini-batches are the default; a settings file without them (written
+    // before they existed) trains full batch.
+    assert_eq!(v["mtrnn"]["batch_size"], 6, "{json}");
+    let mut old = v.clone();
+    old["mtrnn"].as_object_mut().unwrap().remove("batch_size");
+    let old: ExperimentConfig = serde_json::from_value(old).unwrap();
+    assert_eq!(old.mtrnn.batch_size, None);
     v["mtrnn"]["lr_schedule"] =
         serde_json::json!({"kind": "cosine_tail", "start": 0.5, "min_factor": 0.05});
     v["mtrnn"]["motor_loss_weight"] = serde_json::json!(2.0);
-    v["mtrnn"]["batch_size"] = serde_json::json!(6);
+    v["mtrnn"]["batch_size"] = serde_json::json!(12);
     let set: ExperimentConfig = serde_json::from_value(v.clone()).unwrap();
     set.validate().unwrap();
     assert_eq!(set.mtrnn.motor_loss_weight, 2.0);
-    assert_eq!(set.mtrnn.batch_size, Some(6));
+    assert_eq!(set.mtrnn.batch_size, Some(12));
     assert_ne!(set.mtrnn.lr_schedule, c.mtrnn.lr_schedule);
     for (key, value, says) in [
         (

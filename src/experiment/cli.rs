@@ -96,6 +96,10 @@ pub struct Args {
     /// MTRNN training epochs.
     #[arg(long)]
     pub mtrnn_epochs: Option<usize>,
+    /// Most sequences per MTRNN optimizer step (mini-batch; 0: all of them,
+    /// one step per epoch).
+    #[arg(long)]
+    pub mtrnn_batch: Option<usize>,
     /// CAE epochs (at most; early stopping may end sooner).
     #[arg(long)]
     pub cae_epochs: Option<usize>,
@@ -308,6 +312,9 @@ impl Args {
             c.mtrnn.ensemble => self.ensemble,
             c.trials.mix_image => self.image_mix,
         }
+        if let Some(b) = self.mtrnn_batch {
+            c.mtrnn.batch_size = (b > 0).then_some(b);
+        }
         c.validate()?;
         if let Some(p) = &self.position {
             c.check_positions(&[("--position", p)])?;
@@ -513,4 +520,27 @@ fn interactive(experiment: &Experiment, args: &Args, input: &mut dyn BufRead) ->
     }
     println!("wrote {}", out.join("interactive.gif").display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn batch(args: &[&str]) -> Option<usize> {
+        let args = std::iter::once("fold_shirt").chain(args.iter().copied());
+        Args::try_parse_from(args)
+            .unwrap()
+            .config()
+            .unwrap()
+            .mtrnn
+            .batch_size
+    }
+
+    #[test]
+    fn the_mtrnn_batch_flag_sets_a_mini_batch_and_zero_means_full_batch() {
+        let default = ExperimentConfig::default().mtrnn.batch_size;
+        assert_eq!(batch(&[]), default);
+        assert_eq!(batch(&["--mtrnn-batch", "12"]), Some(12));
+        assert_eq!(batch(&["--mtrnn-batch", "0"]), None);
+    }
 }

@@ -126,8 +126,11 @@ pub struct MtrnnStage {
     pub motor_loss_weight: f64,
     /// Most sequences per optimizer step ([`mtrnn::TrainConfig::batch_size`]:
     /// each epoch deals its shuffled sequences into batches of near-equal
-    /// size with an even share of whole sequences and suffixes). Absent:
-    /// full batch, one step per epoch, as before it existed.
+    /// size with an even share of whole sequences and suffixes). Default 6
+    /// (8 steps per epoch on the 48 sequences of the double budget), with
+    /// 2500 epochs: the full batch's 8000-epoch training loss in a third of
+    /// the time (`docs/experiment.md`, *Mini-batches*). Absent from a
+    /// settings file: full batch, one step per epoch, as before it existed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub batch_size: Option<usize>,
 }
@@ -230,7 +233,7 @@ impl ExperimentConfig {
                 cf: 80,
                 cs: 20,
                 tau: [1.0, 5.0, 70.0],
-                epochs: 8000,
+                epochs: 2500,
                 lr: 2e-3,
                 clip_grad_norm: 1.0,
                 input_noise_std: 0.01,
@@ -241,7 +244,7 @@ impl ExperimentConfig {
                 suffixes: vec![3],
                 lr_schedule: mtrnn::LrSchedule::Constant,
                 motor_loss_weight: 1.0,
-                batch_size: None,
+                batch_size: Some(6),
             },
             trials: TrialConfig {
                 test_trials: 24,
