@@ -784,7 +784,9 @@ impl<T: Float> Trainer<T> {
     /// dealt out in turn into `ceil(len / batch_size)` batches, so that the
     /// batches differ in size by at most one and each holds an even share
     /// of every length, longest first (its parallel chunks then group
-    /// sequences of like length, with no steps wasted on padding).
+    /// sequences of like length: with as many sequences of each length as
+    /// there are chunks per batch, none is stepped through a longer one's
+    /// padding).
     /// [`Trainer::fit`] calls this in a loop.
     pub fn train_epoch(&mut self, data: &[Sequence<T>]) -> Result<EpochStats> {
         self.check_data(data, "training")?;
@@ -824,8 +826,9 @@ impl<T: Float> Trainer<T> {
     /// permutation per epoch), ordered by length, longest first, and dealt
     /// out in turn, so that every batch holds an even share of each length
     /// and lists its sequences longest first: a batch's parallel chunks
-    /// then group sequences of like length, and no chunk steps a short
-    /// sequence through a long one's padding.
+    /// then group sequences of like length (the experiment's batches of 3
+    /// whole sequences and 3 suffixes split into two chunks of one length
+    /// each, so no step is spent on padding).
     fn epoch_batches(&self, data: &[Sequence<T>], epoch: usize) -> Vec<Vec<usize>> {
         let n = data.len();
         let bs = self.cfg.batch_size.unwrap_or(n).min(n);
