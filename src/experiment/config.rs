@@ -128,8 +128,9 @@ pub struct MtrnnStage {
     /// each epoch deals its shuffled sequences into batches of near-equal
     /// size with an even share of whole sequences and suffixes). Default 6
     /// (8 steps per epoch on the 48 sequences of the double budget), with
-    /// 2500 epochs: the full batch's 8000-epoch training loss in a third of
-    /// the time (`docs/experiment.md`, *Mini-batches*). Absent from a
+    /// 2500 epochs (5000 at the paper's budget, [`Budget::apply`]): the
+    /// full batch's 8000-epoch training loss in a third of the time
+    /// (`docs/experiment.md`, *Mini-batches*). Absent from a
     /// settings file: full batch, one step per epoch, as before it existed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub batch_size: Option<usize>,
@@ -233,7 +234,11 @@ impl ExperimentConfig {
                 cf: 80,
                 cs: 20,
                 tau: [1.0, 5.0, 70.0],
-                epochs: 2500,
+                // 20,000 optimizer steps on mini-batches of 6: the paper
+                // budget's 24 sequences make 4 batches per epoch; the
+                // double budget (the default) halves the epochs to 2500
+                // ([`Budget::apply`]).
+                epochs: 5000,
                 lr: 2e-3,
                 clip_grad_norm: 1.0,
                 input_noise_std: 0.01,
@@ -315,9 +320,29 @@ impl Budget {
         all
     }
 
+    /// Demonstrations per training position.
+    pub fn per_position(self) -> usize {
+        match self {
+            Budget::Paper => 1,
+            Budget::Double => 2,
+        }
+    }
+
     /// Sets `c`'s training positions to this budget's on `layout`, and the
-    /// training-pattern trials to the layout's own positions.
+    /// training-pattern trials to the layout's own positions. Switching
+    /// from the other budget on mini-batches (`mtrnn.batch_size`) also
+    /// scales `mtrnn.epochs` by the ratio of demonstrations, so that the
+    /// MTRNN takes as many optimizer steps, and does as much work, on
+    /// either budget (the double budget's epochs hold twice the batches).
+    /// A full batch takes one step per epoch whatever the budget, and its
+    /// epochs stay.
     pub fn apply(self, layout: Layout, c: &mut ExperimentConfig) {
+        if let Some(from) = Budget::of(c, layout) {
+            if from != self && c.mtrnn.batch_size.is_some() {
+                let (num, den) = (from.per_position(), self.per_position());
+                c.mtrnn.epochs = (c.mtrnn.epochs * num).div_ceil(den);
+            }
+        }
         c.data.train_positions = self.positions(layout);
         c.trials.train_trial_positions = match self {
             Budget::Paper => None,
@@ -684,6 +709,29 @@ mod tests {
         c.trials.train_trial_positions = Some(vec!["p9".into()]);
         let e = c.validate().unwrap_err().to_string();
         assert!(e.contains("'p9'"), "{e}");
+    }
+
+    #[test]
+    fn on_mini_batches_a_budget_switch_keeps_the_optimizer_steps() {
+        let double = ExperimentConfig::default();
+        assert_eq!(double.mtrnn.epochs, 2500);
+        for layout in [Layout::Default, Layout::Wide] {
+            let mut c = ExperimentConfig::with_layout(layout);
+            assert_eq!(c.mtrnn.epochs, 2500);
+            Budget::Paper.apply(layout, &mut c);
+            assert_eq!(c.mtrnn.epochs, 5000);
+            // Applying the budget it has changes nothing; back again halves.
+            Budget::Paper.apply(layout, &mut c);
+            assert_eq!(c.mtrnn.epochs, 5000);
+            Budget::Double.apply(layout, &mut c);
+            assert_eq!(c.mtrnn.epochs, 2500);
+        }
+        // A full batch keeps its epochs: one step each on either budget.
+        let mut full = ExperimentConfig::default();
+        full.mtrnn.batch_size = None;
+        full.mtrnn.epochs = 8000;
+        Budget::Paper.apply(Layout::Default, &mut full);
+        assert_eq!(full.mtrnn.epochs, 8000);
     }
 
     #[test]
