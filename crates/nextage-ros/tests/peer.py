@@ -55,6 +55,11 @@ def on_command(topic):
             if msg.points:
                 for n, q in zip(msg.joint_names, msg.points[-1].positions):
                     position[n] = q
+            count = len(received["commands"])
+        # Tells the test how many commands have arrived, so that it stops the
+        # peer only once none is in flight (outside the lock: a test that
+        # does not read these lines never holds up the peer's record).
+        print("commands %d" % count, flush=True)
     return cb
 
 

@@ -120,9 +120,32 @@ impl Peer {
     /// bridge: a command published before then is lost, and the tests
     /// count commands.
     fn connected(&mut self) {
+        self.wait_for("the peer never connected", |l| l == "connected");
+    }
+
+    /// Waits until the peer has received at least `n` commands (it reports
+    /// each on its standard output): a message published just before the
+    /// peer is stopped may otherwise still be in flight, on a loaded
+    /// machine.
+    fn received(&mut self, n: usize) {
+        self.wait_for(&format!("the peer ended before {n} commands"), |l| {
+            l.strip_prefix("commands ")
+                .and_then(|k| k.parse::<usize>().ok())
+                .is_some_and(|k| k >= n)
+        });
+    }
+
+    /// Reads the peer's lines until one `done` accepts; panics with `what`
+    /// when the peer ends first.
+    fn wait_for(&mut self, what: &str, done: impl Fn(&str) -> bool) {
         let mut line = String::new();
-        self.stdout.read_line(&mut line).unwrap();
-        assert_eq!(line.trim(), "connected", "the peer never connected");
+        loop {
+            line.clear();
+            assert!(self.stdout.read_line(&mut line).unwrap() > 0, "{what}");
+            if done(line.trim()) {
+                return;
+            }
+        }
     }
 
     /// Stops the peer and returns what it received.
@@ -267,6 +290,8 @@ fn stale_joint_states_are_a_fault_and_the_robot_holds() {
     assert_eq!(faults.len(), 1);
     assert!(faults[0].held, "the last safe command was published again");
     drop(bridge);
+    // Both arms: the command and its hold.
+    peer.received(4);
     let got = peer.finish();
     let rarm: Vec<_> = got["commands"]
         .as_array()
@@ -356,6 +381,7 @@ fn a_nan_command_is_refused_and_the_last_safe_one_held() {
     assert!(e.contains("non_finite_command: joint 4 is NaN"), "{e}");
     assert!(bridge.faults()[0].held);
     drop(bridge);
+    peer.received(4);
     let got = peer.finish();
     let cmds = got["commands"].as_array().unwrap();
     assert_eq!(cmds.len(), 4, "two groups, the good command and its hold");
