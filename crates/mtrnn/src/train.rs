@@ -165,7 +165,8 @@ pub struct TrainConfig {
     /// Most sequences per mini-batch; `None` means all (one optimizer step
     /// per epoch). With a size, each epoch deals its shuffled sequences
     /// into `ceil(len / batch_size)` batches of near-equal size, each with
-    /// an even share of every sequence length (see [`Trainer::train_epoch`]).
+    /// an even share of every sequence length, longest first, so that a
+    /// batch's parallel chunks group sequences of like length.
     pub batch_size: Option<usize>,
     /// The optimizer.
     pub optimizer: Optimizer,
@@ -778,15 +779,8 @@ impl<T: Float> Trainer<T> {
         norm
     }
 
-    /// Runs one epoch (all mini-batches, one optimizer step each) and
-    /// returns its statistics. With a `batch_size`, the sequences are
-    /// shuffled by a seeded permutation per epoch, ordered by length and
-    /// dealt out in turn into `ceil(len / batch_size)` batches, so that the
-    /// batches differ in size by at most one and each holds an even share
-    /// of every length, longest first (its parallel chunks then group
-    /// sequences of like length: with as many sequences of each length as
-    /// there are chunks per batch, none is stepped through a longer one's
-    /// padding).
+    /// Runs one epoch (the mini-batches [`TrainConfig::batch_size`]
+    /// describes, one optimizer step each) and returns its statistics.
     /// [`Trainer::fit`] calls this in a loop.
     pub fn train_epoch(&mut self, data: &[Sequence<T>]) -> Result<EpochStats> {
         self.check_data(data, "training")?;
@@ -840,7 +834,7 @@ impl<T: Float> Trainer<T> {
         ids.shuffle(&mut rng);
         ids.sort_by_key(|&i| std::cmp::Reverse(data[i].len()));
         let count = n.div_ceil(bs);
-        let mut batches = vec![Vec::with_capacity(bs); count];
+        let mut batches = vec![Vec::new(); count];
         for (k, i) in ids.into_iter().enumerate() {
             batches[k % count].push(i);
         }
