@@ -289,9 +289,9 @@ fn stale_joint_states_are_a_fault_and_the_robot_holds() {
     let faults = bridge.faults();
     assert_eq!(faults.len(), 1);
     assert!(faults[0].held, "the last safe command was published again");
-    drop(bridge);
-    // Both arms: the command and its hold.
+    // Both arms: the command and its hold, delivered while the bridge lives.
     peer.received(4);
+    drop(bridge);
     let got = peer.finish();
     let rarm: Vec<_> = got["commands"]
         .as_array()
@@ -380,8 +380,8 @@ fn a_nan_command_is_refused_and_the_last_safe_one_held() {
     let e = robot.command(&bad).unwrap_err().to_string();
     assert!(e.contains("non_finite_command: joint 4 is NaN"), "{e}");
     assert!(bridge.faults()[0].held);
-    drop(bridge);
     peer.received(4);
+    drop(bridge);
     let got = peer.finish();
     let cmds = got["commands"].as_array().unwrap();
     assert_eq!(cmds.len(), 4, "two groups, the good command and its hold");
