@@ -114,6 +114,21 @@ pub struct JitterConfig {
     /// Each phase's duration varies by up to this many steps (the total is
     /// kept). Default 2.
     pub timing: usize,
+    /// Corrective approaches (in the spirit of DART, Laskey et al. 2017):
+    /// the pre-grasp point above the cloth moves by up to this much along
+    /// x and y (m), so that the arm arrives off target and the descent
+    /// corrects onto the (jittered) grasp point. The recorded frames then
+    /// show the arm away from where it grasps, and what comes next
+    /// depends on the cloth, not on where the arm already is. Default 0
+    /// (straight down, as before it existed).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub approach: f64,
+}
+
+/// Whether `v` is exactly 0 (a setting left at 0 is written as before it
+/// existed, so the keys of cached stages stay valid).
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 impl Default for JitterConfig {
@@ -122,6 +137,7 @@ impl Default for JitterConfig {
             position: 0.003,
             height: 0.008,
             timing: 2,
+            approach: 0.0,
         }
     }
 }
@@ -255,6 +271,7 @@ impl DemoConfig {
             ("side_clearance", self.side_clearance),
             ("jitter.position", self.jitter.position),
             ("jitter.height", self.jitter.height),
+            ("jitter.approach", self.jitter.approach),
         ];
         for (name, v) in non_negative {
             if !(v.is_finite() && (0.0..0.1).contains(&v)) {
@@ -671,6 +688,7 @@ impl Demonstrator {
             g: [f64; 2],
             r: [f64; 2],
             heights: [f64; 3],
+            pre_offset: [f64; 2],
         }
         let mut plans = Vec::new();
         for pg in &nominal.grasps {
@@ -678,6 +696,7 @@ impl Demonstrator {
             let jr = rand2(jit.position);
             let jh = rand2(jit.height);
             let jl = rand2(jit.height);
+            let pre_offset = rand2(jit.approach);
             let g = [pg.grasp[0] + jg[0], pg.grasp[1] + jg[1]];
             let r = [pg.release[0] + jr[0], pg.release[1] + jr[1]];
             grasps.push(PlannedGrasp {
@@ -694,6 +713,7 @@ impl Demonstrator {
                     d.fold_height + jh[1],
                     d.lift_height + jl[0],
                 ],
+                pre_offset,
             });
         }
         for ap in &plans {
@@ -704,7 +724,11 @@ impl Demonstrator {
                 .unwrap_or(thickness);
             let grasp_z = cell.table_top_z + surface + d.grasp_clearance;
             let [h_approach, h_fold, h_lift] = ap.heights;
-            let pre = [ap.g[0], ap.g[1], grasp_z + h_approach];
+            let pre = [
+                ap.g[0] + ap.pre_offset[0],
+                ap.g[1] + ap.pre_offset[1],
+                grasp_z + h_approach,
+            ];
             let grasp = [ap.g[0], ap.g[1], grasp_z];
             let arc_end = [ap.r[0], ap.r[1], release_z + d.lower_height];
             let release = [ap.r[0], ap.r[1], release_z];

@@ -135,6 +135,64 @@ fn seeds_vary_the_demonstrations() {
 }
 
 #[test]
+fn corrective_approaches_arrive_off_target_and_grasp_on_it() {
+    let mut cfg = WorldConfig::default();
+    let plain = demonstrator();
+    cfg.demo.jitter.approach = 0.02;
+    cfg.demo.validate().unwrap();
+    let d = Demonstrator::new(Arc::new(Nextage::bundled().unwrap()), &cfg).unwrap();
+    let mut widest: f64 = 0.0;
+    for p in test_positions() {
+        let mut cloth = Cloth::new(&cfg.shirt, &p).unwrap();
+        for (k, s) in [Subtask::B, Subtask::A, Subtask::C, Subtask::E]
+            .into_iter()
+            .enumerate()
+        {
+            let seed = Some(40 + k as u64);
+            let demo = d.plan(s, &cloth, seed).unwrap();
+            let b = demo.phases.boundaries();
+            for g in &demo.grasps {
+                let i = g.arm.index();
+                let pre = demo.tool_points[b[1]][i];
+                let at = demo.tool_points[b[2]][i];
+                // On the grasp point when the gripper closes ...
+                assert!(
+                    (at[0] - g.grasp[0]).hypot(at[1] - g.grasp[1]) < 1e-3,
+                    "{} {s}: grasps {at:?}, planned {:?}",
+                    p.label,
+                    g.grasp
+                );
+                // ... after arriving above it off target, by at most the
+                // amplitude along each axis.
+                let off = [pre[0] - g.grasp[0], pre[1] - g.grasp[1]];
+                assert!(off.iter().all(|o| o.abs() <= 0.02 + 1e-3), "{off:?}");
+                widest = widest.max(off[0].hypot(off[1]));
+            }
+            assert!(demo.max_joint_step() <= MAX_STEP, "{} {s}", p.label);
+            // Without the setting the arm arrives straight above the grasp.
+            let straight = plain.plan(s, &cloth, seed).unwrap();
+            let b = straight.phases.boundaries();
+            for g in &straight.grasps {
+                let pre = straight.tool_points[b[1]][g.arm.index()];
+                assert!((pre[0] - g.grasp[0]).hypot(pre[1] - g.grasp[1]) < 1e-3);
+            }
+            cloth.fold(&demo.nominal.line);
+        }
+    }
+    assert!(widest > 0.01, "the offsets vary: widest {widest}");
+    // The nominal demonstration has no offset, and a bad amplitude is
+    // named.
+    let cloth = Cloth::new(&cfg.shirt, &test_positions()[0]).unwrap();
+    assert_eq!(
+        d.plan(Subtask::C, &cloth, None).unwrap(),
+        plain.plan(Subtask::C, &cloth, None).unwrap()
+    );
+    cfg.demo.jitter.approach = f64::NAN;
+    let e = cfg.demo.validate().unwrap_err().to_string();
+    assert!(e.contains("jitter.approach"), "{e}");
+}
+
+#[test]
 fn the_fold_plans_follow_the_cloth() {
     let mut world = common::world_at(&test_positions()[3]);
     let d = world.demonstrator().clone();
