@@ -42,6 +42,24 @@ pub struct CameraConfig {
     /// the middle of the shirt positions: the head cannot tilt down far
     /// enough to look straight at it.
     pub center_on: Option<[f64; 2]>,
+    /// Whether the arms and grippers are drawn. Default true. False is an
+    /// idealised ablation no real camera gives: the cloth is seen as if
+    /// the arms were transparent, so that the image features carry the
+    /// cloth and not the arms' echo of the commands (see
+    /// `docs/experiment.md`, *E at p3*).
+    #[serde(default = "yes", skip_serializing_if = "is_yes")]
+    pub draw_arms: bool,
+}
+
+/// The default of [`CameraConfig::draw_arms`].
+fn yes() -> bool {
+    true
+}
+
+/// Whether `b` is the default true (a setting left at its default is
+/// written as before it existed, so the keys of cached stages stay valid).
+fn is_yes(b: &bool) -> bool {
+    *b
 }
 
 impl Default for CameraConfig {
@@ -54,6 +72,7 @@ impl Default for CameraConfig {
             head_pan: 0.0,
             head_tilt: 1.22,
             center_on: Some([0.30, 0.0]),
+            draw_arms: true,
         }
     }
 }

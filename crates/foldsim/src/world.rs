@@ -745,8 +745,13 @@ impl World {
     /// # Errors
     /// [`Error::ImageSize`] for a buffer of the wrong size.
     pub fn render_into(&mut self, out: &mut [u8]) -> Result<()> {
+        let capsules: &[Capsule] = if self.config.camera.draw_arms {
+            &self.capsules
+        } else {
+            &[]
+        };
         self.renderer
-            .render(&self.cloth, self.cloth_version, &self.capsules, out)
+            .render(&self.cloth, self.cloth_version, capsules, out)
     }
 
     /// Renders the head camera image.

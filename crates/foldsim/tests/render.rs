@@ -161,3 +161,34 @@ fn the_camera_is_configurable() {
         Err(Error::ImageSize { expected: 12, .. })
     ));
 }
+
+#[test]
+fn without_the_arms_the_camera_sees_only_the_cloth() {
+    let p = &training_positions()[2];
+    let mut seen = world_at(p);
+    let mut config = WorldConfig::default();
+    config.camera.draw_arms = false;
+    let mut blind_to_arms = World::new(config, p).unwrap();
+    let (home, clear) = (seen.render(), blind_to_arms.render());
+    // Reach over the cloth without touching it: the first steps of A's
+    // approach move only the arm.
+    let demo = seen
+        .demonstrator()
+        .plan(Subtask::A, seen.cloth(), None)
+        .unwrap();
+    for (q, g) in demo.joints.iter().zip(&demo.grippers).take(25) {
+        seen.command(q, g).unwrap();
+        blind_to_arms.command(q, g).unwrap();
+    }
+    assert!(
+        changed_fraction(&home, &seen.render()) > 0.01,
+        "the arm moved in view"
+    );
+    assert_eq!(
+        blind_to_arms.render(),
+        clear,
+        "without the arms, an arm's move changes nothing"
+    );
+    // The cloth is the same in both.
+    assert_eq!(seen.cloth().positions(), blind_to_arms.cloth().positions());
+}
