@@ -42,24 +42,41 @@ pub struct CameraConfig {
     /// the middle of the shirt positions: the head cannot tilt down far
     /// enough to look straight at it.
     pub center_on: Option<[f64; 2]>,
-    /// Whether the arms and grippers are drawn. Default true. False is an
-    /// idealised ablation no real camera gives: the cloth is seen as if
-    /// the arms were transparent, so that the image features carry the
-    /// cloth and not the arms' echo of the commands (see
-    /// `docs/experiment.md`, *E at p3*).
-    #[serde(default = "yes", skip_serializing_if = "is_yes")]
-    pub draw_arms: bool,
+    /// What the frames show of the arms and grippers. Default
+    /// [`ArmView::Drawn`].
+    #[serde(default, skip_serializing_if = "ArmView::is_drawn")]
+    pub arms: ArmView,
 }
 
-/// The default of [`CameraConfig::draw_arms`].
-fn yes() -> bool {
-    true
+/// What the head camera's frames show of the arms (see
+/// `docs/experiment.md`, *E at p3*: the image features echo the arm the
+/// network commands, and the recorded frames leak the demonstrator's arm).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ArmView {
+    /// As a camera sees them.
+    #[default]
+    Drawn,
+    /// Not at all: the cloth is seen as if the arms were transparent. An
+    /// idealised ablation that no real camera gives (it shows cloth that
+    /// an arm hides).
+    Transparent,
+    /// Masked: where an arm covers the view, the frame shows what the
+    /// camera last saw there without it (at the start of an episode, the
+    /// scene without the arms). A real robot can do the same from its
+    /// joint angles, its kinematic model and the calibrated camera; cloth
+    /// that moves under an arm shows where it was until the arm uncovers
+    /// it.
+    Masked,
 }
 
-/// Whether `b` is the default true (a setting left at its default is
-/// written as before it existed, so the keys of cached stages stay valid).
-fn is_yes(b: &bool) -> bool {
-    *b
+impl ArmView {
+    /// Whether this is the default, [`ArmView::Drawn`] (the setting is then
+    /// written as before it existed, so the keys of cached stages stay
+    /// valid).
+    pub fn is_drawn(&self) -> bool {
+        *self == ArmView::Drawn
+    }
 }
 
 impl Default for CameraConfig {
@@ -72,7 +89,7 @@ impl Default for CameraConfig {
             head_pan: 0.0,
             head_tilt: 1.22,
             center_on: Some([0.30, 0.0]),
-            draw_arms: true,
+            arms: ArmView::Drawn,
         }
     }
 }
@@ -526,6 +543,40 @@ impl Renderer {
         }
         out.copy_from_slice(&self.layer);
         self.draw_capsules(capsules, out);
+        Ok(())
+    }
+
+    /// [`Renderer::render`] with the arms masked ([`ArmView::Masked`]):
+    /// every pixel an arm or gripper changes takes its value from `memory`,
+    /// every other pixel updates it. An empty (or wrongly sized) `memory`
+    /// starts from the scene without the arms.
+    ///
+    /// # Errors
+    /// As [`Renderer::render`].
+    pub fn render_masked(
+        &mut self,
+        cloth: &Cloth,
+        cloth_version: u64,
+        capsules: &[Capsule],
+        memory: &mut Vec<u8>,
+        out: &mut [u8],
+    ) -> Result<()> {
+        self.render(cloth, cloth_version, capsules, out)?;
+        if memory.len() != out.len() {
+            memory.clear();
+            memory.extend_from_slice(&self.layer);
+        }
+        for ((o, clear), m) in out
+            .chunks_exact_mut(3)
+            .zip(self.layer.chunks_exact(3))
+            .zip(memory.chunks_exact_mut(3))
+        {
+            if o != clear {
+                o.copy_from_slice(m);
+            } else {
+                m.copy_from_slice(o);
+            }
+        }
         Ok(())
     }
 

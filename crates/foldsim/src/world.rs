@@ -12,7 +12,7 @@ use crate::cell::{CellConfig, FoldLine};
 use crate::cloth::{Cloth, Lift};
 use crate::demo::{DemoConfig, Demonstrator};
 use crate::error::{Error, Result};
-use crate::render::{colours, CameraConfig, Capsule, Image, Renderer};
+use crate::render::{colours, ArmView, CameraConfig, Capsule, Image, Renderer};
 use crate::shirt::{ShirtPosition, ShirtSpec};
 
 /// Everything that defines the cell: shirt, table and grasp rule, camera
@@ -175,6 +175,8 @@ pub struct World {
     closed: [bool; 2],
     tools: [Isometry3<f64>; 2],
     capsules: Vec<Capsule>,
+    /// What the camera last saw where the arms are ([`ArmView::Masked`]).
+    arm_memory: Vec<u8>,
     cloth: Cloth,
     base: Option<Cloth>,
     grasps: [Option<Grasp>; 2],
@@ -240,6 +242,7 @@ impl World {
             grippers: [0.0; 2],
             closed: [false; 2],
             capsules: Vec::new(),
+            arm_memory: Vec::new(),
             cloth,
             base: None,
             grasps: [None, None],
@@ -295,6 +298,8 @@ impl World {
     fn set_cloth(&mut self, cloth: Cloth) -> Result<()> {
         self.cloth = cloth;
         self.cloth_version += 1;
+        // A new episode: the masked camera starts from the scene again.
+        self.arm_memory.clear();
         self.base = None;
         self.grasps = [None, None];
         self.closed = [false; 2];
@@ -745,13 +750,22 @@ impl World {
     /// # Errors
     /// [`Error::ImageSize`] for a buffer of the wrong size.
     pub fn render_into(&mut self, out: &mut [u8]) -> Result<()> {
-        let capsules: &[Capsule] = if self.config.camera.draw_arms {
-            &self.capsules
-        } else {
-            &[]
-        };
-        self.renderer
-            .render(&self.cloth, self.cloth_version, capsules, out)
+        match self.config.camera.arms {
+            ArmView::Drawn => {
+                self.renderer
+                    .render(&self.cloth, self.cloth_version, &self.capsules, out)
+            }
+            ArmView::Transparent => self
+                .renderer
+                .render(&self.cloth, self.cloth_version, &[], out),
+            ArmView::Masked => self.renderer.render_masked(
+                &self.cloth,
+                self.cloth_version,
+                &self.capsules,
+                &mut self.arm_memory,
+                out,
+            ),
+        }
     }
 
     /// Renders the head camera image.

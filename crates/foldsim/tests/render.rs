@@ -4,7 +4,8 @@ mod common;
 
 use common::{perform, world_at};
 use foldsim::{
-    test_positions, training_positions, CameraConfig, Error, Image, Subtask, World, WorldConfig,
+    test_positions, training_positions, ArmView, CameraConfig, Error, Image, Subtask, World,
+    WorldConfig,
 };
 
 /// Fraction of pixels whose channels differ by more than 40 in sum.
@@ -166,29 +167,50 @@ fn the_camera_is_configurable() {
 fn without_the_arms_the_camera_sees_only_the_cloth() {
     let p = &training_positions()[2];
     let mut seen = world_at(p);
-    let mut config = WorldConfig::default();
-    config.camera.draw_arms = false;
-    let mut blind_to_arms = World::new(config, p).unwrap();
-    let (home, clear) = (seen.render(), blind_to_arms.render());
-    // Reach over the cloth without touching it: the first steps of A's
-    // approach move only the arm.
+    let view = |arms| {
+        let mut config = WorldConfig::default();
+        config.camera.arms = arms;
+        World::new(config, p).unwrap()
+    };
+    let (mut clear, mut masked) = (view(ArmView::Transparent), view(ArmView::Masked));
+    let start = clear.render();
+    assert_eq!(
+        masked.render(),
+        start,
+        "the masked view starts from the scene"
+    );
+    // Reach over the cloth without touching it (the first steps of A's
+    // approach), then fold it and go home.
     let demo = seen
         .demonstrator()
         .plan(Subtask::A, seen.cloth(), None)
         .unwrap();
-    for (q, g) in demo.joints.iter().zip(&demo.grippers).take(25) {
-        seen.command(q, g).unwrap();
-        blind_to_arms.command(q, g).unwrap();
+    let reach = 25;
+    for (t, (q, g)) in demo.joints.iter().zip(&demo.grippers).enumerate() {
+        for w in [&mut seen, &mut clear, &mut masked] {
+            w.command(q, g).unwrap();
+        }
+        if t == reach {
+            let arm = seen.render();
+            assert!(
+                changed_fraction(&start, &arm) > 0.01,
+                "the arm moved in view"
+            );
+            assert_eq!(clear.render(), start, "an arm's move changes nothing");
+            assert_eq!(masked.render(), start, "nor behind the mask");
+        }
     }
+    assert_eq!(seen.cloth().positions(), clear.cloth().positions());
+    // Folded: the masked view shows the cloth where the arms have uncovered
+    // it, and the fold is seen.
+    let (folded, now) = (clear.render(), masked.render());
+    assert!(changed_fraction(&start, &folded) > 0.02, "the fold is seen");
     assert!(
-        changed_fraction(&home, &seen.render()) > 0.01,
-        "the arm moved in view"
+        changed_fraction(&folded, &now) < 0.01,
+        "masked and transparent agree once the arms are home: {}",
+        changed_fraction(&folded, &now)
     );
-    assert_eq!(
-        blind_to_arms.render(),
-        clear,
-        "without the arms, an arm's move changes nothing"
-    );
-    // The cloth is the same in both.
-    assert_eq!(seen.cloth().positions(), blind_to_arms.cloth().positions());
+    // A reset starts the mask again.
+    masked.reset(p).unwrap();
+    assert_eq!(masked.render(), start);
 }
