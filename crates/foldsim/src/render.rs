@@ -498,6 +498,20 @@ impl Renderer {
         ])
     }
 
+    /// The pinhole intrinsics of the output image, `[fx, fy, cx, cy]` (px):
+    /// a point `(x, y, z)` of the camera's optical frame (z along the view)
+    /// appears at `(fx x / z + cx, fy y / z + cy)`, pixel centres at
+    /// half-integers.
+    pub fn intrinsics(&self) -> [f64; 4] {
+        let s = self.ss as f64;
+        [
+            self.fx as f64 / s,
+            self.fy as f64 / s,
+            self.cx as f64 / s,
+            self.cy as f64 / s,
+        ]
+    }
+
     /// Image coordinates (px, output resolution) of a WAIST point, if it is
     /// in front of the camera.
     pub fn project(&self, p: [f64; 3]) -> Option<[f64; 2]> {

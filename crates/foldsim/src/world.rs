@@ -3,7 +3,9 @@
 use std::sync::Arc;
 
 use nextage::nalgebra::Isometry3;
-use nextage::{Arm, JointLimits, NamedPose, Nextage, NextageJoints, DUAL_ARM_DOF, LIMIT_TOLERANCE};
+use nextage::{
+    Arm, ArmPart, JointLimits, NamedPose, Nextage, NextageJoints, DUAL_ARM_DOF, LIMIT_TOLERANCE,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -174,7 +176,9 @@ pub struct World {
     grippers: [f64; 2],
     closed: [bool; 2],
     tools: [Isometry3<f64>; 2],
+    camera_pose: Isometry3<f64>,
     capsules: Vec<Capsule>,
+    shape: Vec<nextage::Capsule>,
     /// What the camera last saw where the arms are ([`ArmView::Masked`]).
     arm_memory: Vec<u8>,
     cloth: Cloth,
@@ -231,6 +235,7 @@ impl World {
         }
         let home = NamedPose::Initial.joints().arms();
         let mut w = World {
+            camera_pose,
             tools: [Isometry3::identity(); 2],
             config,
             robot,
@@ -242,6 +247,7 @@ impl World {
             grippers: [0.0; 2],
             closed: [false; 2],
             capsules: Vec::new(),
+            shape: Vec::new(),
             arm_memory: Vec::new(),
             cloth,
             base: None,
@@ -514,49 +520,29 @@ impl World {
     fn update_kinematics(&mut self) -> Result<()> {
         let j = NextageJoints::from_arms(&self.joints);
         self.capsules.clear();
+        self.shape.clear();
         for arm in Arm::BOTH {
-            let frames = self.robot.arm_chain(arm).frames(j.arm(arm))?;
-            let o = |k: usize| {
-                let v = frames[k].translation.vector;
-                [v.x, v.y, v.z]
-            };
-            let tool = frames[6];
-            self.tools[arm.index()] = tool;
-            let z = tool.rotation * nextage::nalgebra::Vector3::z();
-            let y = tool.rotation * nextage::nalgebra::Vector3::y();
-            let tp = o(6);
-            let along = |d: f64| [tp[0] + d * z.x, tp[1] + d * z.y, tp[2] + d * z.z];
-            let cap = |a, b, radius, colour| Capsule {
-                a,
-                b,
-                radius,
-                colour,
-            };
-            self.capsules.push(cap(o(0), o(0), 0.05, colours::JOINT));
-            self.capsules.push(cap(o(1), o(2), 0.045, colours::LINK));
-            self.capsules.push(cap(o(2), o(3), 0.042, colours::JOINT));
-            self.capsules.push(cap(o(3), o(4), 0.038, colours::LINK));
-            self.capsules.push(cap(o(4), o(5), 0.034, colours::JOINT));
-            self.capsules
-                .push(cap(o(5), along(-0.045), 0.03, colours::HAND));
             let g = self.grippers[arm.index()];
-            let half = 0.028 - 0.022 * g;
-            let colour = if g >= self.config.cell.grasp.close_threshold {
+            let frames = self.robot.arm_chain(arm).frames(j.arm(arm))?;
+            self.tools[arm.index()] = frames[6];
+            nextage::capsules_from_frames(&frames, g, &mut self.shape)?;
+            let finger = if g >= self.config.cell.grasp.close_threshold {
                 colours::FINGER_CLOSED
             } else {
                 colours::FINGER_OPEN
             };
-            for s in [-1.0, 1.0] {
-                let off = |p: [f64; 3]| {
-                    [
-                        p[0] + s * half * y.x,
-                        p[1] + s * half * y.y,
-                        p[2] + s * half * y.z,
-                    ]
-                };
-                self.capsules
-                    .push(cap(off(along(-0.045)), off(along(0.012)), 0.0065, colour));
-            }
+            self.capsules.extend(self.shape.iter().map(|c| Capsule {
+                a: c.a,
+                b: c.b,
+                radius: c.radius,
+                colour: match c.part {
+                    ArmPart::Shoulder | ArmPart::Elbow | ArmPart::Wrist => colours::JOINT,
+                    ArmPart::UpperArm | ArmPart::Forearm => colours::LINK,
+                    ArmPart::Hand => colours::HAND,
+                    ArmPart::Finger => finger,
+                },
+            }));
+            self.shape.clear();
         }
         Ok(())
     }
@@ -775,6 +761,20 @@ impl World {
         // The buffer has the camera's size, so this cannot fail.
         let _ = self.render_into(img.data_mut());
         img
+    }
+
+    /// The head camera's pinhole intrinsics at the output resolution,
+    /// `[fx, fy, cx, cy]` (px): a point `(x, y, z)` of [`World::camera_pose`]'s
+    /// frame appears at `(fx x / z + cx, fy y / z + cy)`, pixel centres at
+    /// half-integers.
+    pub fn camera_intrinsics(&self) -> [f64; 4] {
+        self.renderer.intrinsics()
+    }
+
+    /// The head camera's optical frame in WAIST (z along the view, x to the
+    /// image's right, y down it), at the configured head angles.
+    pub fn camera_pose(&self) -> &Isometry3<f64> {
+        &self.camera_pose
     }
 
     /// Where a WAIST point appears in the camera image (px), if it is in

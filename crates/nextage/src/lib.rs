@@ -47,6 +47,7 @@ mod ik;
 mod model;
 mod nextage;
 pub mod safety;
+mod shape;
 
 pub use chain::Chain;
 pub use error::{Error, LinkRole, Result};
@@ -58,6 +59,10 @@ pub use nextage::{
     Reachability, ToolError, ARM_DOF, BUNDLED_URDF, CHEST_JOINT, CHEST_LINK, DUAL_ARM_DOF,
     FLOOR_BELOW_WAIST, HEAD_CAMERA_LINK, HEAD_CAMERA_OFFSET, HEAD_CAMERA_OPTICAL_RPY, HEAD_JOINTS,
     HEAD_LINK, SIDE_MARGIN, TOOL_OFFSET, TOOL_RPY, WAIST,
+};
+pub use shape::{
+    capsules_from_frames, finger_half_spacing, ArmPart, Capsule, FINGERTIP_PAST_TOOL,
+    FINGER_RADIUS, PALM_BEHIND_TOOL,
 };
 
 /// Re-export of the nalgebra version used in the public API.
