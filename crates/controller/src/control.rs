@@ -7,6 +7,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ControlError, DeviceError};
+use crate::mask::FrameFilter;
 use crate::telemetry::{StepRecord, Telemetry, Timings};
 use crate::traits::{
     Camera, Clock, Command, CommandError, FeatureEncoder, Image, InstructionSource, Policy, Robot,
@@ -202,6 +203,7 @@ pub struct Controller<C, E, P, R, I, K> {
     faults: Faults,
     telemetry: Telemetry,
     ended: bool,
+    frame_filter: Option<Box<dyn FrameFilter>>,
 }
 
 impl<C, E, P, R, I, K> Controller<C, E, P, R, I, K>
@@ -289,7 +291,18 @@ where
             faults: Faults::default(),
             telemetry: Telemetry::default(),
             ended: false,
+            frame_filter: None,
         })
+    }
+
+    /// Filters every newly captured frame before it is encoded, with the
+    /// robot's state read right after the capture (for example an
+    /// [`crate::ArmMask`], which masks the arms out). The filter is reset
+    /// here: the controller's first frame starts its memory.
+    pub fn with_frame_filter(mut self, mut filter: Box<dyn FrameFilter>) -> Self {
+        filter.reset();
+        self.frame_filter = Some(filter);
+        self
     }
 
     fn device(part: &'static str, step: usize) -> impl FnOnce(DeviceError) -> ControlError {
@@ -307,10 +320,30 @@ where
         let origin = *self.start.get_or_insert(t0);
         let l = self.config.layout.clone();
 
-        // 1. capture (reusing the last frame when one is missing)
+        // 1. capture (reusing the last frame when one is missing), then
+        //    read the robot at once, so that its state is the frame's.
         let mut reused = false;
-        match self.camera.capture().map_err(Self::device("camera", t))? {
-            Some(frame) => {
+        let captured = self.camera.capture().map_err(Self::device("camera", t))?;
+        let state = self.robot.read().map_err(Self::device("robot", t))?;
+        if state.joints.len() != l.joints.len() || state.grippers.len() != l.grippers.len() {
+            return Err(ControlError::Device {
+                part: "robot",
+                step: t,
+                message: format!(
+                    "reported {} joints and {} grippers; the layout has {} and {}",
+                    state.joints.len(),
+                    state.grippers.len(),
+                    l.joints.len(),
+                    l.grippers.len()
+                ),
+            });
+        }
+        match captured {
+            Some(mut frame) => {
+                if let Some(f) = &mut self.frame_filter {
+                    f.filter(&mut frame, &state)
+                        .map_err(Self::device("frame filter", t))?;
+                }
                 self.last_frame = Some(frame);
                 self.missing = 0;
             }
@@ -337,20 +370,6 @@ where
 
         // 3. assemble: measured joints and grippers, features and the
         //    (always external) instruction, then normalise the row.
-        let state = self.robot.read().map_err(Self::device("robot", t))?;
-        if state.joints.len() != l.joints.len() || state.grippers.len() != l.grippers.len() {
-            return Err(ControlError::Device {
-                part: "robot",
-                step: t,
-                message: format!(
-                    "reported {} joints and {} grippers; the layout has {} and {}",
-                    state.joints.len(),
-                    state.grippers.len(),
-                    l.joints.len(),
-                    l.grippers.len()
-                ),
-            });
-        }
         let last = self.last_command.get_or_insert_with(|| Command {
             joints: state.joints.clone(),
             grippers: state.grippers.clone(),

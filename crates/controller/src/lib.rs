@@ -91,6 +91,7 @@ mod control;
 mod ensemble;
 mod error;
 mod io;
+mod mask;
 pub mod monitor;
 #[cfg(feature = "sim")]
 pub mod sim;
@@ -104,6 +105,7 @@ pub use control::{
 pub use ensemble::Ensemble;
 pub use error::{ControlError, DeviceError};
 pub use io::atomic_write;
+pub use mask::{ArmMask, ArmMaskConfig, FrameFilter, PinholeCamera};
 pub use telemetry::{StepRecord, Telemetry, Timings};
 pub use traits::{
     Camera, Clock, Command, CommandError, FeatureEncoder, Image, InstructionSource, ManualClock,

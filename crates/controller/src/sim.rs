@@ -29,6 +29,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use foldsim::{Error, World};
 
 use crate::error::DeviceError;
+use crate::mask::{ArmMask, ArmMaskConfig, PinholeCamera};
 use crate::traits::{Camera, Command, CommandError, Image, Robot, RobotState};
 
 /// The simulator's command errors in the robot role's terms: a command the
@@ -146,4 +147,33 @@ impl Camera for SimCamera {
     fn capture(&mut self) -> Result<Option<Image>, DeviceError> {
         capture(&mut *lock(&self.world)?)
     }
+}
+
+/// The simulated head camera as a [`PinholeCamera`], with its optical
+/// frame's pose in WAIST: what a real robot has from its camera's
+/// calibration.
+pub fn head_camera(world: &World) -> (PinholeCamera, nextage::nalgebra::Isometry3<f64>) {
+    let c = world.config().camera;
+    let [fx, fy, cx, cy] = world.camera_intrinsics();
+    (
+        PinholeCamera {
+            width: c.width as usize,
+            height: c.height as usize,
+            fx,
+            fy,
+            cx,
+            cy,
+        },
+        *world.camera_pose(),
+    )
+}
+
+/// An [`ArmMask`] for the simulated head camera of `world`, from the
+/// world's kinematic model.
+///
+/// # Errors
+/// As [`ArmMask::new`].
+pub fn arm_mask(world: &World, config: ArmMaskConfig) -> Result<ArmMask, DeviceError> {
+    let (camera, pose) = head_camera(world);
+    ArmMask::new(world.robot().clone(), camera, pose, config)
 }

@@ -79,3 +79,72 @@ fn refused_and_malformed_commands() {
         "{e}"
     );
 }
+
+/// The controller's arm mask, computed from the joint angles and the
+/// camera's calibration alone, covers every pixel where the simulator
+/// draws an arm, over a whole demonstration, and not much more.
+#[test]
+fn the_arm_mask_covers_every_pixel_an_arm_is_drawn_on() {
+    use foldsim::record::{record_sequence, RecordOptions};
+    use foldsim::{ArmView, CameraConfig};
+    let camera = |arms| CameraConfig {
+        arms,
+        ..CameraConfig::default()
+    };
+    let p = &training_positions()[1];
+    let order = Subtask::parse_sequence("B-A").unwrap();
+    let record = |arms| {
+        let config = WorldConfig {
+            camera: camera(arms),
+            ..WorldConfig::default()
+        };
+        let mut w = World::new(config, p).unwrap();
+        let r = record_sequence(&mut w, "p", &order, p, 3, &RecordOptions::default()).unwrap();
+        (w, r)
+    };
+    let (world, drawn) = record(ArmView::Drawn);
+    let (_, clear) = record(ArmView::Transparent);
+    let mut mask = controller::sim::arm_mask(&world, controller::ArmMaskConfig::default()).unwrap();
+    let px = 112 * 112;
+    let (mut changed, mut covered, mut steps) = (0usize, 0usize, 0usize);
+    for (s, c) in drawn.subtasks.iter().zip(&clear.subtasks) {
+        assert_eq!(
+            s.joints, c.joints,
+            "the arms do not change the demonstration"
+        );
+        let (fd, fc) = (s.frames.as_ref().unwrap(), c.frames.as_ref().unwrap());
+        for t in 0..s.steps() {
+            let state = controller::RobotState {
+                joints: s.joints[t * 12..(t + 1) * 12].to_vec(),
+                grippers: s.grippers[t * 2..(t + 1) * 2].to_vec(),
+            };
+            let m = mask.covered(&state).unwrap();
+            let (d, c) = (
+                &fd[t * px * 3..(t + 1) * px * 3],
+                &fc[t * px * 3..(t + 1) * px * 3],
+            );
+            for k in 0..px {
+                if d[k * 3..k * 3 + 3] != c[k * 3..k * 3 + 3] {
+                    assert!(
+                        m[k],
+                        "step {t} of {}: pixel {k} shows an arm the mask misses",
+                        s.subtask
+                    );
+                    changed += 1;
+                }
+            }
+            covered += m.iter().filter(|&&v| v).count();
+            steps += 1;
+        }
+    }
+    println!("{steps} steps: {changed} pixels drawn on, {covered} masked");
+    assert!(
+        changed > 50 * steps,
+        "the arms are in view: {changed} pixels over {steps} steps"
+    );
+    // The mask's rim is a pixel wide: it covers at most half as much again.
+    assert!(
+        (covered as f64) < 1.5 * changed as f64,
+        "{covered} pixels masked for {changed} drawn on"
+    );
+}
