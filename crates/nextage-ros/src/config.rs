@@ -75,6 +75,61 @@ pub struct CameraConfig {
     pub timeout_s: f64,
 }
 
+impl CameraConfig {
+    /// The pinhole model of the frames the controller gets (cropped and
+    /// box-filtered to `output_size`), from the full frame's calibration:
+    /// its size and `K` (row-major, as `sensor_msgs/CameraInfo` has it,
+    /// pixel centres at integers). With it and the camera's pose a
+    /// `controller::ArmMask` masks the arms out of the frames, as in the
+    /// frames the model was trained on.
+    ///
+    /// # Errors
+    /// [`Error::Config`] when `K` is not a pinhole matrix with positive
+    /// focal lengths, or the crop does not fit the frame.
+    pub fn pinhole(
+        &self,
+        width: u32,
+        height: u32,
+        k: &[f64; 9],
+    ) -> Result<controller::PinholeCamera> {
+        let bad = |reason: String| Error::Config {
+            what: "camera calibration".into(),
+            reason,
+        };
+        if k.iter().any(|v| !v.is_finite()) || k[1] != 0.0 || k[3] != 0.0 || k[8] != 1.0 {
+            return Err(bad(format!(
+                "K = {k:?} is not [fx, 0, cx, 0, fy, cy, 0, 0, 1]"
+            )));
+        }
+        let full = controller::PinholeCamera {
+            width: width as usize,
+            height: height as usize,
+            fx: k[0],
+            fy: k[4],
+            cx: k[2] + 0.5,
+            cy: k[5] + 0.5,
+        };
+        full.validate().map_err(|e| bad(e.0))?;
+        let cropped = match &self.crop {
+            Some(c) if c.x + c.width > width || c.y + c.height > height => {
+                return Err(bad(format!(
+                    "the crop {}x{} at ({}, {}) does not fit a {width}x{height} frame",
+                    c.width, c.height, c.x, c.y
+                )));
+            }
+            Some(c) => full.crop(
+                c.x as usize,
+                c.y as usize,
+                c.width as usize,
+                c.height as usize,
+            ),
+            None => full,
+        };
+        let [w, h] = self.output_size;
+        Ok(cropped.resize(w as usize, h as usize))
+    }
+}
+
 /// The grippers: `std_srvs/Empty` services, as `nextage_ros_bridge`'s
 /// `dio_service.py` offers them. Right first, as in the controller's rows.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -411,6 +466,32 @@ impl Default for RosConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_pinhole_model_follows_the_crop_and_the_box_filter() {
+        // The real robot's preset: 800 x 600, the middle 600 x 600, to 112.
+        let c = RosConfig::nextage_open().camera;
+        let k = [700.0, 0.0, 399.5, 0.0, 700.0, 299.5, 0.0, 0.0, 1.0];
+        let p = c.pinhole(800, 600, &k).unwrap();
+        assert_eq!((p.width, p.height), (112, 112));
+        let s = 112.0 / 600.0;
+        assert!((p.fx - 700.0 * s).abs() < 1e-9 && (p.fy - 700.0 * s).abs() < 1e-9);
+        // The optical axis met the middle of the full frame, which is the
+        // middle of the crop and so of the output.
+        assert!(
+            (p.cx - 56.0).abs() < 1e-9 && (p.cy - 56.0).abs() < 1e-9,
+            "{p:?}"
+        );
+        let e = c.pinhole(640, 480, &k).unwrap_err().to_string();
+        assert!(e.contains("does not fit a 640x480 frame"), "{e}");
+        let mut skew = k;
+        skew[1] = 0.1;
+        let e = c.pinhole(800, 600, &skew).unwrap_err().to_string();
+        assert!(e.contains("is not [fx, 0, cx"), "{e}");
+        let mut flat = k;
+        flat[0] = 0.0;
+        assert!(c.pinhole(800, 600, &flat).is_err());
+    }
 
     #[test]
     fn every_preset_is_valid_and_round_trips_through_a_file() {
