@@ -36,7 +36,7 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 use foldsim::record::SequenceRecord;
 use foldsim::{test_positions, training_positions, ShirtPosition, World, WorldConfig};
-use motion_switching::experiment::data::{build_dataset, record_sets, RecordedSet};
+use motion_switching::experiment::data::{build_dataset, record_sets, FrameRecording, RecordedSet};
 use motion_switching::plot;
 use plotters::prelude::*;
 use sequencer::{Role, TaskSet};
@@ -151,7 +151,7 @@ fn main() -> Result<()> {
         &train_positions,
         &test_positions,
         args.seed,
-        true,
+        FrameRecording::AsSeen,
         |role, rec| {
             println!(
                 "{:?} {} ({}) at {}: {} steps",

@@ -364,3 +364,57 @@ fn the_training_options_keep_old_keys_and_bad_values_are_named() {
         assert!(e.contains(says), "{e}");
     }
 }
+
+/// `--arm-mask on` masks the demonstrations' frames (the data stage is
+/// made again: its key names the mask) and runs the trials through the
+/// controller's mask; `off` with a margin is refused.
+#[test]
+fn the_arm_mask_reaches_the_frames_and_the_stage_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("mask");
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "fold_shirt",
+            "--quick",
+            "--quiet",
+            "--no-figures",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        main_with_args(args)
+    };
+    let frames = || {
+        let d = sequencer::Dataset::load(out.join("train.safetensors")).unwrap();
+        d.images().unwrap().data().to_vec()
+    };
+    run(&[]).unwrap().unwrap();
+    let seen = frames();
+    let report = run(&["--arm-mask", "on"]).unwrap().unwrap();
+    let config: ExperimentConfig =
+        serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
+    assert_eq!(
+        config.data.arm_mask,
+        Some(motion_switching::controller::ArmMaskConfig { margin_px: 1.0 })
+    );
+    let masked = frames();
+    assert_eq!(masked.len(), seen.len());
+    let differ = seen.iter().zip(&masked).filter(|(a, b)| a != b).count();
+    assert!(
+        differ > 0 && differ < seen.len() / 2,
+        "{differ} of {} bytes masked",
+        seen.len()
+    );
+    assert!(report.trials > 0);
+    // The key holds the setting: a wider margin is made again, and differs.
+    run(&["--arm-mask-margin", "3"]).unwrap().unwrap();
+    let wider = frames();
+    let differ_more = seen.iter().zip(&wider).filter(|(a, b)| a != b).count();
+    assert!(differ_more > differ, "{differ_more} vs {differ}");
+    let e = run(&["--arm-mask", "off", "--arm-mask-margin", "2"])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("--arm-mask-margin"), "{e}");
+    let e = run(&["--arm-mask", "maybe"]).unwrap_err().to_string();
+    assert!(e.contains("expected on or off"), "{e}");
+}

@@ -123,6 +123,17 @@ pub struct Args {
     /// trials (0: the camera alone; 1: blind).
     #[arg(long)]
     pub image_mix: Option<f32>,
+    /// Mask the robot's arms out of the camera frames (`on`) or not
+    /// (`off`): from the joint angles, the kinematic model and the head
+    /// camera's calibration, every pixel an arm may cover shows what the
+    /// camera last saw there (`controller::ArmMask`), in the
+    /// demonstrations' frames and in the trials alike.
+    #[arg(long, value_name = "on|off", value_parser = parse_on_off)]
+    pub arm_mask: Option<bool>,
+    /// The arm mask's margin around the projected arm (px); sets
+    /// `--arm-mask on`.
+    #[arg(long, value_name = "PX")]
+    pub arm_mask_margin: Option<f64>,
     /// Where the trials' robot and camera are: `sim` (the simulated cell in
     /// this process) or `ros` (a cell served over ROS 1 by
     /// `examples/sim_ros_node.rs`, driven through `nextage-ros` as the real
@@ -191,6 +202,18 @@ pub struct Args {
     /// (default 2). Only with --sweep.
     #[arg(long, value_name = "M", requires = "sweep")]
     pub sweep_cae: Option<usize>,
+}
+
+/// Parses `on` or `off`.
+///
+/// # Errors
+/// For anything else.
+pub fn parse_on_off(s: &str) -> std::result::Result<bool, String> {
+    match s {
+        "on" => Ok(true),
+        "off" => Ok(false),
+        _ => Err(format!("'{s}': expected on or off")),
+    }
 }
 
 /// Parses `label:x,y` or `x,y` (metres).
@@ -311,6 +334,19 @@ impl Args {
             c.cae.extra_positions => self.cae_positions,
             c.mtrnn.ensemble => self.ensemble,
             c.trials.mix_image => self.image_mix,
+        }
+        match (self.arm_mask, self.arm_mask_margin) {
+            (Some(false), Some(_)) => bail!("--arm-mask-margin needs the arm mask on"),
+            (Some(false), None) => c.data.arm_mask = None,
+            (Some(true), None) => {
+                c.data
+                    .arm_mask
+                    .get_or_insert_with(controller::ArmMaskConfig::default);
+            }
+            (_, Some(margin_px)) => {
+                c.data.arm_mask = Some(controller::ArmMaskConfig { margin_px });
+            }
+            (None, None) => {}
         }
         if let Some(b) = self.mtrnn_batch {
             c.mtrnn.batch_size = (b > 0).then_some(b);

@@ -32,6 +32,13 @@ pub struct DataConfig {
     pub test_positions: Vec<ShirtPosition>,
     /// Base seed of the demonstrations' variation.
     pub seed: u64,
+    /// Mask the arms out of the camera frames (`controller::ArmMask`),
+    /// from the joint angles, the kinematic model and the head camera's
+    /// calibration: the demonstrations' frames before anything trains on
+    /// them, and the live frames in every trial. `None` (the default)
+    /// leaves the frames as the camera gives them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub arm_mask: Option<controller::ArmMaskConfig>,
 }
 
 /// CAE training.
@@ -218,6 +225,7 @@ impl ExperimentConfig {
                 train_positions: training_positions(),
                 test_positions: test_positions(),
                 seed: 2024,
+                arm_mask: None,
             },
             cae: CaeStage {
                 epochs: 12,
@@ -555,6 +563,9 @@ impl ExperimentConfig {
             {
                 bail!("trials.train_trial_positions names '{l}', which is no training position");
             }
+        }
+        if let Some(m) = &d.arm_mask {
+            check_real("data.arm_mask.margin_px", m.margin_px, 0.0, 50.0, true)?;
         }
         let c = &self.cae;
         check_count("cae.epochs", c.epochs, 0, 100_000)?;

@@ -4,6 +4,7 @@
 //! the head camera's frame).
 
 use anyhow::{bail, Context, Result};
+use controller::{ArmMask, ArmMaskConfig, FrameFilter, RobotState};
 use foldsim::record::{mix_seed, record_sequence, SequenceRecord};
 use foldsim::{DatasetPlan, Judge, RecordOptions, ShirtPosition, Subtask, SuccessCriteria, World};
 use rand::{Rng, SeedableRng};
@@ -71,6 +72,25 @@ pub struct Judged {
     pub total: usize,
 }
 
+/// Whether [`record_sets`] records the camera's frames, and how.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FrameRecording {
+    /// No frames.
+    Off,
+    /// The frames as the camera gives them.
+    AsSeen,
+    /// The frames with the arms masked out ([`mask_record`]).
+    ArmsMasked(ArmMaskConfig),
+}
+
+impl FrameRecording {
+    /// [`FrameRecording::ArmsMasked`] with `mask`, else
+    /// [`FrameRecording::AsSeen`].
+    pub fn with_mask(mask: Option<ArmMaskConfig>) -> FrameRecording {
+        mask.map_or(FrameRecording::AsSeen, FrameRecording::ArmsMasked)
+    }
+}
+
 /// Records every pattern of each role at its positions: the training
 /// patterns at `train_positions`, the test patterns at `test_positions`
 /// (seeded apart), each subtask judged against the nominal demonstration.
@@ -85,9 +105,17 @@ pub fn record_sets(
     train_positions: &[ShirtPosition],
     test_positions: &[ShirtPosition],
     seed: u64,
-    frames: bool,
+    frames: FrameRecording,
     mut on_sequence: impl FnMut(Role, &SequenceRecord),
 ) -> Result<(Vec<RecordedSet>, Judged)> {
+    let mut mask = match frames {
+        FrameRecording::ArmsMasked(c) => Some(
+            controller::sim::arm_mask(world, c)
+                .map_err(|e| anyhow::anyhow!("the arm mask: {e}"))?,
+        ),
+        _ => None,
+    };
+    let frames = frames != FrameRecording::Off;
     for p in train_positions.iter().chain(test_positions) {
         world
             .demonstrator()
@@ -123,7 +151,7 @@ pub fn record_sets(
                 instruction_steps: seg.instruction_steps,
                 frames,
             };
-            let rec = record_sequence(
+            let mut rec = record_sequence(
                 world,
                 &spec.name,
                 &spec.subtasks,
@@ -145,12 +173,41 @@ pub fn record_sets(
                     );
                 }
             }
+            if let Some(m) = &mut mask {
+                mask_record(m, &mut rec)?;
+            }
             on_sequence(role, &rec);
             records.push(rec);
         }
         sets.push(RecordedSet { role, records });
     }
     Ok((sets, judged))
+}
+
+/// Masks the arms out of a recorded sequence's frames, step by step from
+/// its first frame (the memory runs on across its subtasks, as the
+/// controller's does across a trial), with each step's recorded joints and
+/// grippers: the state the frame shows.
+///
+/// # Errors
+/// When a frame or a state does not fit the mask.
+pub fn mask_record(mask: &mut ArmMask, rec: &mut SequenceRecord) -> Result<()> {
+    mask.reset();
+    let len = rec.width as usize * rec.height as usize * 3;
+    for s in &mut rec.subtasks {
+        let Some(frames) = &mut s.frames else {
+            continue;
+        };
+        for (t, frame) in frames.chunks_exact_mut(len).enumerate() {
+            let state = RobotState {
+                joints: s.joints[t * 12..(t + 1) * 12].to_vec(),
+                grippers: s.grippers[t * 2..(t + 1) * 2].to_vec(),
+            };
+            mask.apply(frame, &state)
+                .map_err(|e| anyhow::anyhow!("masking {} step {t}: {e}", s.subtask))?;
+        }
+    }
+    Ok(())
 }
 
 /// Assembles one role's records into a dataset with the 17-channel layout
@@ -225,7 +282,7 @@ pub fn generate(
         &config.train_positions,
         &config.test_positions,
         config.seed,
-        true,
+        FrameRecording::with_mask(config.arm_mask),
         on_sequence,
     )?;
     let gen = "foldsim (motion_switching::experiment)";
@@ -289,7 +346,15 @@ pub fn cae_demonstrations(
     let positions = scattered_positions(count, &config.train_positions, seed)?;
     let mut world = World::new(config.world.clone(), &positions[0])
         .with_context(|| format!("extra position '{}'", positions[0].label))?;
-    let (sets, judged) = record_sets(&mut world, tasks, &positions, &[], seed, true, on_sequence)?;
+    let (sets, judged) = record_sets(
+        &mut world,
+        tasks,
+        &positions,
+        &[],
+        seed,
+        FrameRecording::with_mask(config.arm_mask),
+        on_sequence,
+    )?;
     let gen = "foldsim (motion_switching::experiment, CAE-only frames)";
     Ok((build_dataset(&sets[0], tasks, &config.world, gen)?, judged))
 }
@@ -313,7 +378,15 @@ pub fn cae_validation_demonstrations(
     let first = positions.first().context("no training positions")?;
     let mut world = World::new(config.world.clone(), first)
         .with_context(|| format!("training position '{}'", first.label))?;
-    let (sets, _) = record_sets(&mut world, tasks, positions, &[], seed, true, on_sequence)?;
+    let (sets, _) = record_sets(
+        &mut world,
+        tasks,
+        positions,
+        &[],
+        seed,
+        FrameRecording::with_mask(config.arm_mask),
+        on_sequence,
+    )?;
     let gen = "foldsim (motion_switching::experiment, CAE validation frames)";
     build_dataset(&sets[0], tasks, &config.world, gen)
 }

@@ -732,6 +732,18 @@ impl Experiment {
             max_joint_step: c.trials.max_joint_step,
             max_repeats: 2,
             single_threaded: false,
+            arm_mask: c
+                .data
+                .arm_mask
+                .map(|m| {
+                    let at = c
+                        .data
+                        .train_positions
+                        .first()
+                        .context("no training positions")?;
+                    trial::ArmMaskSetup::for_world(&c.data.world, at, m)
+                })
+                .transpose()?,
         })
     }
 

@@ -379,6 +379,55 @@ pub struct TrialRunner<'a> {
     /// Encode each frame on the trial's own thread alone (for trials run
     /// side by side, one per core); the features are the same bit for bit.
     pub single_threaded: bool,
+    /// Mask the arms out of every frame before it is encoded (the same
+    /// mask as the training frames had), or not.
+    pub arm_mask: Option<ArmMaskSetup>,
+}
+
+/// What a trial's [`controller::ArmMask`] needs besides the robot model:
+/// the head camera's calibration and the mask's settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ArmMaskSetup {
+    /// The camera's image size and intrinsics.
+    pub camera: controller::PinholeCamera,
+    /// Its optical frame in WAIST.
+    pub pose: nextage::nalgebra::Isometry3<f64>,
+    /// The mask's settings.
+    pub config: controller::ArmMaskConfig,
+}
+
+impl ArmMaskSetup {
+    /// The simulated head camera of `world` with `config`.
+    ///
+    /// # Errors
+    /// When the world cannot be built at its first training position.
+    pub fn for_world(
+        world: &WorldConfig,
+        at: &ShirtPosition,
+        config: controller::ArmMaskConfig,
+    ) -> Result<ArmMaskSetup> {
+        let w = World::new(world.clone(), at)?;
+        let (camera, pose) = controller::sim::head_camera(&w);
+        Ok(ArmMaskSetup {
+            camera,
+            pose,
+            config,
+        })
+    }
+
+    /// A fresh mask (nothing remembered).
+    ///
+    /// # Errors
+    /// When the settings are invalid.
+    pub fn mask(&self, robot: &Nextage) -> Result<controller::ArmMask> {
+        controller::ArmMask::new(
+            std::sync::Arc::new(robot.clone()),
+            self.camera,
+            self.pose,
+            self.config,
+        )
+        .map_err(|e| anyhow::anyhow!("the arm mask: {e}"))
+    }
 }
 
 enum Source {
@@ -456,7 +505,7 @@ impl TrialRunner<'_> {
             timing: Timing::AsFastAsPossible,
             ..ControllerConfig::default()
         };
-        Ok(Controller::new(
+        let ctl = Controller::new(
             cell.camera(),
             encoder,
             policy,
@@ -466,7 +515,11 @@ impl TrialRunner<'_> {
             Box::new(NormaliserScaling(self.models.normaliser.clone())),
             Box::new(NextageSafety::new(self.robot.clone(), self.max_joint_step)),
             config,
-        )?)
+        )?;
+        Ok(match &self.arm_mask {
+            Some(m) => ctl.with_frame_filter(Box::new(m.mask(&self.robot)?)),
+            None => ctl,
+        })
     }
 
     /// An open-ended run steered cycle by cycle: before each instruction
@@ -512,8 +565,19 @@ impl TrialRunner<'_> {
                             self.world.camera.width as usize,
                             self.world.camera.height as usize,
                         );
-                        let image = controller::Image::new(w, h, run.frames[0].clone())
+                        let mut image = controller::Image::new(w, h, run.frames[0].clone())
                             .map_err(|e| anyhow::anyhow!(e.0))?;
+                        if let Some(m) = &self.arm_mask {
+                            let state = cell
+                                .with(|w| controller::RobotState {
+                                    joints: w.joints().to_vec(),
+                                    grippers: w.grippers().to_vec(),
+                                })
+                                .map_err(|e| anyhow::anyhow!(e.0))?;
+                            m.mask(&self.robot)?
+                                .apply(&mut image.data, &state)
+                                .map_err(|e| anyhow::anyhow!(e.0))?;
+                        }
                         let mut f = vec![0.0; m.dim()];
                         CaeEncoder::new(self.models.cae)
                             .and_then(|mut e| e.encode(&image, &mut f))
