@@ -61,19 +61,28 @@ fn the_quick_run_over_ros_matches_the_in_process_one() {
     let node = node_binary();
     assert!(node.is_file(), "{} is not built", node.display());
     let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("run");
-    let out_s = out.to_str().unwrap();
-    let ours = [
-        "fold_shirt",
-        "--quick",
-        "--quiet",
-        "--no-figures",
-        "--out",
-        out_s,
-    ];
-    let local = main_with_args(ours).unwrap().unwrap();
-    let local_trials = trials(&out);
-    assert_eq!(local.robot, "in-process");
+    // As the camera gives the frames, and with the arms masked out (the
+    // controller's mask, from the joints the bridge reads: the real-robot
+    // path masks as the in-process one does).
+    let settings: [&[&str]; 2] = [&[], &["--arm-mask", "on"]];
+    let runs: Vec<(Vec<String>, std::path::PathBuf, _, _)> = settings
+        .iter()
+        .enumerate()
+        .map(|(k, extra)| {
+            let out = dir.path().join(format!("run{k}"));
+            let mut args: Vec<String> =
+                ["fold_shirt", "--quick", "--quiet", "--no-figures", "--out"]
+                    .iter()
+                    .map(|s| s.to_string())
+                    .collect();
+            args.push(out.to_str().unwrap().to_string());
+            args.extend(extra.iter().map(|s| s.to_string()));
+            let local = main_with_args(args.clone()).unwrap().unwrap();
+            assert_eq!(local.robot, "in-process");
+            let t = trials(&out);
+            (args, out, local, t)
+        })
+        .collect();
 
     let mut child = Command::new(&node)
         .arg("--name")
@@ -87,30 +96,40 @@ fn the_quick_run_over_ros_matches_the_in_process_one() {
         .read_line(&mut line)
         .unwrap();
     assert_eq!(line.trim(), "ready");
-    // The same run directory: every stage is reused, the trials run again.
-    let args = [&ours[..], &["--robot", "ros"]].concat();
-    let over_ros = main_with_args(args);
+    // The same run directories: every stage is reused, the trials run again.
+    let over_ros: Vec<_> = runs
+        .iter()
+        .map(|(args, _, _, _)| {
+            let args = [&args[..], &["--robot".to_string(), "ros".to_string()]].concat();
+            main_with_args(args)
+        })
+        .collect();
     let _ = Command::new("kill")
         .args(["-INT", &child.id().to_string()])
         .status();
     let _ = child.wait();
-    let over_ros = over_ros.unwrap().unwrap();
-    assert_eq!(over_ros.robot, "ros");
-    assert_eq!(over_ros.successes, local.successes);
-    assert_eq!(over_ros.mse_per_joint_step, local.mse_per_joint_step);
-    assert_eq!(over_ros.tip_error_cm, local.tip_error_cm);
-    assert_eq!(over_ros.blind_successes, local.blind_successes);
-    let ros_trials = trials(&out);
-    assert_eq!(ros_trials.len(), local_trials.len());
-    for (a, b) in local_trials.iter().zip(&ros_trials) {
-        for key in [
-            "success",
-            "subtask_success",
-            "mse_per_joint_step",
-            "tip_error_cm",
-            "steps",
-        ] {
-            assert_eq!(a[key], b[key], "{key} of {}", a["spec"]["label"]);
+    for ((args, out, local, local_trials), over_ros) in runs.iter().zip(over_ros) {
+        let over_ros = over_ros.unwrap().unwrap();
+        assert_eq!(over_ros.robot, "ros");
+        assert_eq!(over_ros.successes, local.successes, "{args:?}");
+        assert_eq!(
+            over_ros.mse_per_joint_step, local.mse_per_joint_step,
+            "{args:?}"
+        );
+        assert_eq!(over_ros.tip_error_cm, local.tip_error_cm, "{args:?}");
+        assert_eq!(over_ros.blind_successes, local.blind_successes, "{args:?}");
+        let ros_trials = trials(out);
+        assert_eq!(ros_trials.len(), local_trials.len());
+        for (a, b) in local_trials.iter().zip(&ros_trials) {
+            for key in [
+                "success",
+                "subtask_success",
+                "mse_per_joint_step",
+                "tip_error_cm",
+                "steps",
+            ] {
+                assert_eq!(a[key], b[key], "{key} of {} ({args:?})", a["spec"]["label"]);
+            }
         }
     }
 }
