@@ -395,7 +395,10 @@ fn the_arm_mask_reaches_the_frames_and_the_stage_keys() {
         serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
     assert_eq!(
         config.data.arm_mask,
-        Some(motion_switching::controller::ArmMaskConfig { margin_px: 1.0 })
+        Some(motion_switching::controller::ArmMaskConfig {
+            margin_px: 1.0,
+            background: false
+        })
     );
     let masked = frames();
     assert_eq!(masked.len(), seen.len());
@@ -416,5 +419,9 @@ fn the_arm_mask_reaches_the_frames_and_the_stage_keys() {
         .to_string();
     assert!(e.contains("--arm-mask-margin"), "{e}");
     let e = run(&["--arm-mask", "maybe"]).unwrap_err().to_string();
-    assert!(e.contains("expected on or off"), "{e}");
+    assert!(e.contains("maybe"), "{e}");
+    // Started from the scene without the arms, the masked pixels differ.
+    run(&["--arm-mask", "background"]).unwrap().unwrap();
+    let from_background = frames();
+    assert_ne!(from_background, masked);
 }

@@ -21,6 +21,18 @@ pub enum RobotArg {
     Ros,
 }
 
+/// `--arm-mask`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ArmMaskArg {
+    /// The frames as the camera gives them.
+    Off,
+    /// The arms masked out; an episode's first frame fills what they cover
+    /// with its median colour.
+    On,
+    /// The arms masked out; an episode starts from the scene without them.
+    Background,
+}
+
 /// Command-line options of the folding experiment.
 #[derive(Parser, Debug)]
 #[command(
@@ -127,9 +139,12 @@ pub struct Args {
     /// (`off`): from the joint angles, the kinematic model and the head
     /// camera's calibration, every pixel an arm may cover shows what the
     /// camera last saw there (`controller::ArmMask`), in the
-    /// demonstrations' frames and in the trials alike.
-    #[arg(long, value_name = "on|off", value_parser = parse_on_off)]
-    pub arm_mask: Option<bool>,
+    /// demonstrations' frames and in the trials alike. `background`: as
+    /// `on`, each episode starting from a view of the scene without the
+    /// arms (rendered by the simulator; a real robot takes it with its
+    /// arms out of view) instead of the first frame's median colour.
+    #[arg(long, value_enum)]
+    pub arm_mask: Option<ArmMaskArg>,
     /// The arm mask's margin around the projected arm (px); sets
     /// `--arm-mask on`.
     #[arg(long, value_name = "PX")]
@@ -202,18 +217,6 @@ pub struct Args {
     /// (default 2). Only with --sweep.
     #[arg(long, value_name = "M", requires = "sweep")]
     pub sweep_cae: Option<usize>,
-}
-
-/// Parses `on` or `off`.
-///
-/// # Errors
-/// For anything else.
-pub fn parse_on_off(s: &str) -> std::result::Result<bool, String> {
-    match s {
-        "on" => Ok(true),
-        "off" => Ok(false),
-        _ => Err(format!("'{s}': expected on or off")),
-    }
 }
 
 /// Parses `label:x,y` or `x,y` (metres).
@@ -335,18 +338,24 @@ impl Args {
             c.mtrnn.ensemble => self.ensemble,
             c.trials.mix_image => self.image_mix,
         }
-        match (self.arm_mask, self.arm_mask_margin) {
-            (Some(false), Some(_)) => bail!("--arm-mask-margin needs the arm mask on"),
-            (Some(false), None) => c.data.arm_mask = None,
-            (Some(true), None) => {
+        match self.arm_mask {
+            Some(ArmMaskArg::Off) if self.arm_mask_margin.is_some() => {
+                bail!("--arm-mask-margin needs the arm mask on")
+            }
+            Some(ArmMaskArg::Off) => c.data.arm_mask = None,
+            Some(arg) => {
                 c.data
                     .arm_mask
-                    .get_or_insert_with(controller::ArmMaskConfig::default);
+                    .get_or_insert_with(controller::ArmMaskConfig::default)
+                    .background = arg == ArmMaskArg::Background;
             }
-            (_, Some(margin_px)) => {
-                c.data.arm_mask = Some(controller::ArmMaskConfig { margin_px });
-            }
-            (None, None) => {}
+            None => {}
+        }
+        if let Some(margin_px) = self.arm_mask_margin {
+            c.data
+                .arm_mask
+                .get_or_insert_with(controller::ArmMaskConfig::default)
+                .margin_px = margin_px;
         }
         if let Some(b) = self.mtrnn_batch {
             c.mtrnn.batch_size = (b > 0).then_some(b);

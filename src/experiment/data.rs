@@ -151,6 +151,18 @@ pub fn record_sets(
                 instruction_steps: seg.instruction_steps,
                 frames,
             };
+            // The scene without the arms at the sequence's start, for a
+            // mask that starts from it.
+            let background = match &mask {
+                Some(m) if m.config().background => {
+                    world.reset(&spec.position)?;
+                    let c = world.config().camera;
+                    let mut b = vec![0u8; c.frame_len()];
+                    world.render_without_arms_into(&mut b)?;
+                    Some(b)
+                }
+                _ => None,
+            };
             let mut rec = record_sequence(
                 world,
                 &spec.name,
@@ -174,7 +186,7 @@ pub fn record_sets(
                 }
             }
             if let Some(m) = &mut mask {
-                mask_record(m, &mut rec)?;
+                mask_record(m, &mut rec, background.as_deref())?;
             }
             on_sequence(role, &rec);
             records.push(rec);
@@ -187,12 +199,20 @@ pub fn record_sets(
 /// Masks the arms out of a recorded sequence's frames, step by step from
 /// its first frame (the memory runs on across its subtasks, as the
 /// controller's does across a trial), with each step's recorded joints and
-/// grippers: the state the frame shows.
+/// grippers: the state the frame shows. `background`, when given, is the
+/// scene without the arms at the start ([`ArmMask::start_from`]).
 ///
 /// # Errors
 /// When a frame or a state does not fit the mask.
-pub fn mask_record(mask: &mut ArmMask, rec: &mut SequenceRecord) -> Result<()> {
+pub fn mask_record(
+    mask: &mut ArmMask,
+    rec: &mut SequenceRecord,
+    background: Option<&[u8]>,
+) -> Result<()> {
     mask.reset();
+    if let Some(b) = background {
+        mask.start_from(b).map_err(|e| anyhow::anyhow!(e.0))?;
+    }
     let len = rec.width as usize * rec.height as usize * 3;
     for s in &mut rec.subtasks {
         let Some(frames) = &mut s.frames else {

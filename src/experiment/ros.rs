@@ -120,6 +120,11 @@ impl TrialCell for RosCell<'_> {
     fn render(&self) -> Result<Vec<u8>> {
         self.call(json!({"op": "render"}))
     }
+    fn background(&self) -> Result<Option<Vec<u8>>> {
+        // The node renders only what its camera sees; a real robot would
+        // take this frame with its arms out of view.
+        Ok(None)
+    }
     fn inject_slip(&self, slip: Slip) -> Result<()> {
         let _: String = self.call(json!({"op": "slip", "slip": slip}))?;
         Ok(())

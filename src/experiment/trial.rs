@@ -323,6 +323,13 @@ pub trait TrialCell {
     /// # Errors
     /// When the cell cannot be reached.
     fn render(&self) -> Result<Vec<u8>>;
+    /// The head camera's view of the scene without the arms now (RGB8),
+    /// for an arm mask that starts from it; `None` where the cell cannot
+    /// show it.
+    ///
+    /// # Errors
+    /// When the cell cannot be reached.
+    fn background(&self) -> Result<Option<Vec<u8>>>;
     /// Makes the next grasp slip.
     ///
     /// # Errors
@@ -349,6 +356,13 @@ impl TrialCell for SimCell {
     }
     fn render(&self) -> Result<Vec<u8>> {
         Ok(self.with(|w| w.render().into_data())?)
+    }
+    fn background(&self) -> Result<Option<Vec<u8>>> {
+        let b = self.with(|w| {
+            let mut b = vec![0u8; w.config().camera.frame_len()];
+            w.render_without_arms_into(&mut b).map(|()| b)
+        })??;
+        Ok(Some(b))
     }
     fn inject_slip(&self, slip: Slip) -> Result<()> {
         Ok(self.with(|w| w.inject_slip(slip))?)
@@ -517,7 +531,16 @@ impl TrialRunner<'_> {
             config,
         )?;
         Ok(match &self.arm_mask {
-            Some(m) => ctl.with_frame_filter(Box::new(m.mask(&self.robot)?)),
+            Some(m) => {
+                let mut mask = m.mask(&self.robot)?;
+                if m.config.background {
+                    let b = cell.background()?.context(
+                        "the arm mask starts from the scene without the arms, which this cell cannot show",
+                    )?;
+                    mask.start_from(&b).map_err(|e| anyhow::anyhow!(e.0))?;
+                }
+                ctl.with_frame_filter(Box::new(mask))
+            }
             None => ctl,
         })
     }
@@ -574,8 +597,13 @@ impl TrialRunner<'_> {
                                     grippers: w.grippers().to_vec(),
                                 })
                                 .map_err(|e| anyhow::anyhow!(e.0))?;
-                            m.mask(&self.robot)?
-                                .apply(&mut image.data, &state)
+                            let mut mask = m.mask(&self.robot)?;
+                            if m.config.background {
+                                if let Some(b) = cell.background()? {
+                                    mask.start_from(&b).map_err(|e| anyhow::anyhow!(e.0))?;
+                                }
+                            }
+                            mask.apply(&mut image.data, &state)
                                 .map_err(|e| anyhow::anyhow!(e.0))?;
                         }
                         let mut f = vec![0.0; m.dim()];

@@ -122,11 +122,22 @@ pub struct ArmMaskConfig {
     /// pixel) with half a pixel to spare; a real camera wants its
     /// calibration error on top.
     pub margin_px: f64,
+    /// Whether each episode's memory starts from a view of the scene
+    /// without the arms, which the caller gives with
+    /// [`ArmMask::start_from`] (a frame taken with the arms out of the
+    /// camera's view; the simulator renders it). Default false: the
+    /// covered pixels of the first frame take the median colour of the
+    /// others.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub background: bool,
 }
 
 impl Default for ArmMaskConfig {
     fn default() -> Self {
-        ArmMaskConfig { margin_px: 1.0 }
+        ArmMaskConfig {
+            margin_px: 1.0,
+            background: false,
+        }
     }
 }
 
@@ -175,6 +186,30 @@ impl ArmMask {
             covered: vec![false; camera.width * camera.height],
             memory: None,
         })
+    }
+
+    /// Starts the memory from `background` (RGB8, the camera's size): the
+    /// scene without the arms, as a frame taken with the arms out of the
+    /// camera's view shows it. Until the next [`FrameFilter::reset`],
+    /// covered pixels show it where nothing newer was seen.
+    ///
+    /// # Errors
+    /// When the frame is not the camera's size.
+    pub fn start_from(&mut self, background: &[u8]) -> Result<(), DeviceError> {
+        let n = self.camera.width * self.camera.height * 3;
+        if background.len() != n {
+            return Err(DeviceError::new(format!(
+                "the arm mask's background must be {n} bytes, got {}",
+                background.len()
+            )));
+        }
+        self.memory = Some(background.to_vec());
+        Ok(())
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &ArmMaskConfig {
+        &self.config
     }
 
     /// The camera it masks for.
@@ -413,6 +448,21 @@ mod tests {
             let want: &[u8] = if c { &fill } else { &[255; 3] };
             assert_eq!(&white[k * 3..k * 3 + 3], want);
         }
+        // A background given: the covered pixels show it from the start.
+        mask.reset();
+        let background = vec![7u8; 64 * 48 * 3];
+        mask.start_from(&background).unwrap();
+        let mut white = vec![255u8; 64 * 48 * 3];
+        mask.apply(&mut white, &home).unwrap();
+        for (k, &c) in covered.iter().enumerate() {
+            let want: &[u8] = if c { &[7; 3] } else { &[255; 3] };
+            assert_eq!(&white[k * 3..k * 3 + 3], want);
+        }
+        assert!(mask
+            .start_from(&[0u8; 5])
+            .unwrap_err()
+            .0
+            .contains("9216 bytes"));
         // After a reset, the fill is the new frame's median.
         mask.reset();
         let mut white = vec![255u8; 64 * 48 * 3];
@@ -426,8 +476,16 @@ mod tests {
         let pose = head_camera(&robot);
         let home = state(&NamedPose::Initial.joints(), 0.0);
         let count = |margin_px| {
-            let mut m =
-                ArmMask::new(robot.clone(), camera(), pose, ArmMaskConfig { margin_px }).unwrap();
+            let mut m = ArmMask::new(
+                robot.clone(),
+                camera(),
+                pose,
+                ArmMaskConfig {
+                    margin_px,
+                    ..ArmMaskConfig::default()
+                },
+            )
+            .unwrap();
             let n = m.covered(&home).unwrap().iter().filter(|&&c| c).count();
             n
         };
@@ -461,7 +519,16 @@ mod tests {
         ] {
             assert!(ArmMask::new(robot.clone(), bad, pose, ArmMaskConfig::default()).is_err());
         }
-        let e = ArmMask::new(robot, camera(), pose, ArmMaskConfig { margin_px: -1.0 }).unwrap_err();
+        let e = ArmMask::new(
+            robot,
+            camera(),
+            pose,
+            ArmMaskConfig {
+                margin_px: -1.0,
+                ..ArmMaskConfig::default()
+            },
+        )
+        .unwrap_err();
         assert!(e.0.contains("margin"), "{}", e.0);
     }
 

@@ -754,6 +754,17 @@ impl World {
         }
     }
 
+    /// Renders the head camera's view of the scene without the arms (what
+    /// a camera sees with the arms out of its view): the background an
+    /// arm mask can start from.
+    ///
+    /// # Errors
+    /// [`Error::ImageSize`] for a buffer of the wrong size.
+    pub fn render_without_arms_into(&mut self, out: &mut [u8]) -> Result<()> {
+        self.renderer
+            .render(&self.cloth, self.cloth_version, &[], out)
+    }
+
     /// Renders the head camera image.
     pub fn render(&mut self) -> Image {
         let c = self.config.camera;
