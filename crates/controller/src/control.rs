@@ -297,10 +297,11 @@ where
 
     /// Filters every newly captured frame before it is encoded, with the
     /// robot's state read right after the capture (for example an
-    /// [`crate::ArmMask`], which masks the arms out). The filter is reset
-    /// here: the controller's first frame starts its memory.
-    pub fn with_frame_filter(mut self, mut filter: Box<dyn FrameFilter>) -> Self {
-        filter.reset();
+    /// [`crate::ArmMask`], which masks the arms out). The filter is taken
+    /// as it is: whatever it remembers (a fresh mask nothing, a mask given
+    /// a background with [`crate::ArmMask::start_from`] that) carries
+    /// into the first frame.
+    pub fn with_frame_filter(mut self, filter: Box<dyn FrameFilter>) -> Self {
         self.frame_filter = Some(filter);
         self
     }

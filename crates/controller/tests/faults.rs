@@ -492,3 +492,58 @@ fn the_mtrnn_policy_saves_and_restores_its_state() {
     p.reset().unwrap();
     assert_eq!(p.state().steps(), 0);
 }
+
+/// A frame filter that paints each frame with its own value and logs the
+/// first joint of the state it was given.
+struct Paint {
+    value: u8,
+    seen: Rc<RefCell<Vec<f64>>>,
+}
+
+impl FrameFilter for Paint {
+    fn reset(&mut self) {
+        self.value = 0;
+    }
+    fn filter(&mut self, frame: &mut Image, state: &RobotState) -> Result<(), DeviceError> {
+        frame.data.iter_mut().for_each(|v| *v = self.value);
+        self.seen.borrow_mut().push(state.joints[0]);
+        Ok(())
+    }
+}
+
+#[test]
+fn a_frame_filter_sees_each_new_frame_with_the_state_read_beside_it() {
+    let log = Rc::new(RefCell::new(Log::default()));
+    let seen = Rc::new(RefCell::new(Vec::new()));
+    let cam = FakeCamera {
+        missing: vec![2],
+        ..camera()
+    };
+    let mut ctl = build(
+        cam,
+        drift(),
+        FakeRobot::new(12, log.clone()),
+        Zeros(3),
+        ManualClock::new(),
+        ControllerConfig::default(),
+    )
+    // Taken as it is, not reset: the value set here is the one used.
+    .with_frame_filter(Box::new(Paint {
+        value: 51,
+        seen: seen.clone(),
+    }));
+    for _ in 0..4 {
+        ctl.step().unwrap();
+        // The encoder saw the painted frame, never the camera's.
+        assert!(ctl.features().iter().all(|&f| (f - 0.2).abs() < 1e-6));
+    }
+    // Not called for the missing frame at step 2 (the filtered frame of
+    // step 1 is reused); each call got the state of its own step: the
+    // joints the previous step commanded.
+    let seen = seen.borrow();
+    assert_eq!(seen.len(), 3);
+    let commanded: Vec<f64> = log.borrow().commands.iter().map(|c| c.joints[0]).collect();
+    assert_eq!(seen[0], 0.0);
+    assert_eq!(seen[1], commanded[0]);
+    assert_eq!(seen[2], commanded[2]);
+}
