@@ -591,11 +591,7 @@ impl TrialRunner<'_> {
                         let mut image = controller::Image::new(w, h, run.frames[0].clone())
                             .map_err(|e| anyhow::anyhow!(e.0))?;
                         if let Some(m) = &self.arm_mask {
-                            let state = cell
-                                .with(|w| controller::RobotState {
-                                    joints: w.joints().to_vec(),
-                                    grippers: w.grippers().to_vec(),
-                                })
+                            let state = controller::Robot::read(&mut cell.robot())
                                 .map_err(|e| anyhow::anyhow!(e.0))?;
                             let mut mask = m.mask(&self.robot)?;
                             if m.config.background {
