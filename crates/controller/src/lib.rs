@@ -87,6 +87,7 @@
 #![deny(missing_docs)]
 
 pub mod adapters;
+mod clear;
 mod control;
 mod ensemble;
 mod error;
@@ -98,6 +99,7 @@ pub mod sim;
 mod telemetry;
 mod traits;
 
+pub use clear::{ClearView, ClearViewError};
 pub use control::{
     Controller, ControllerConfig, Faults, Filtered, Identity, OnSourceEnd, RowLayout, RunReport,
     Safety, Scaling, Timing,

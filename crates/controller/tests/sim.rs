@@ -148,3 +148,48 @@ fn the_arm_mask_covers_every_pixel_an_arm_is_drawn_on() {
         "{covered} pixels masked for {changed} drawn on"
     );
 }
+
+#[test]
+fn the_view_with_the_arms_folded_away_is_the_scene_rendered_without_them() {
+    use controller::adapters::NextageSafety;
+    use controller::{ArmMaskConfig, ClearView, SystemClock};
+    use nextage::NamedPose;
+    for p in training_positions() {
+        let w = World::new(WorldConfig::default(), &p).unwrap();
+        let mut mask = controller::sim::arm_mask(&w, ArmMaskConfig::default()).unwrap();
+        let off = w.robot().clamp_arms(&NamedPose::Off.joints().arms());
+        let mut safety = NextageSafety::new(w.robot().as_ref().clone(), 0.1);
+        let cell = SimCell::new(w);
+        let (start, cloth, arm_free) = cell
+            .with(|w| {
+                let mut b = vec![0u8; w.config().camera.frame_len()];
+                w.render_without_arms_into(&mut b).unwrap();
+                (w.joints().to_vec(), w.cloth().clone(), b)
+            })
+            .unwrap();
+        assert_ne!(
+            arm_free,
+            cell.with(|w| w.render().into_data()).unwrap(),
+            "the arms are in view at the start"
+        );
+        let frame = ClearView::new(off.to_vec())
+            .take(
+                &mut cell.robot(),
+                &mut cell.camera(),
+                &mut SystemClock::default(),
+                &mut safety,
+                &mut mask,
+            )
+            .unwrap();
+        assert!(
+            frame.data == arm_free,
+            "at {p:?}: the frame is the arm-free render, bit for bit"
+        );
+        cell.with(|w| {
+            assert_eq!(w.joints().to_vec(), start, "back where they were");
+            assert_eq!(w.cloth(), &cloth, "the shirt did not move");
+            assert!(w.events().is_empty());
+        })
+        .unwrap();
+    }
+}
