@@ -365,11 +365,14 @@ fn the_training_options_keep_old_keys_and_bad_values_are_named() {
     }
 }
 
-/// `--arm-mask on` masks the demonstrations' frames (the data stage is
-/// made again: its key names the mask) and runs the trials through the
-/// controller's mask; `off` with a margin is refused.
+/// The arm mask (by default from the view without the arms) masks the
+/// demonstrations' frames (the data stage is made again: its key names the
+/// mask) and runs the trials through the controller's mask; `--arm-mask
+/// off` leaves the frames as drawn, and is written as such; `off` with a
+/// margin is refused.
 #[test]
 fn the_arm_mask_reaches_the_frames_and_the_stage_keys() {
+    use motion_switching::controller::ArmMaskConfig;
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("mask");
     let run = |extra: &[&str]| {
@@ -388,18 +391,20 @@ fn the_arm_mask_reaches_the_frames_and_the_stage_keys() {
         let d = sequencer::Dataset::load(out.join("train.safetensors")).unwrap();
         d.images().unwrap().data().to_vec()
     };
-    run(&[]).unwrap().unwrap();
+    let config = || -> ExperimentConfig {
+        serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap()
+    };
+    run(&["--arm-mask", "off"]).unwrap().unwrap();
     let seen = frames();
-    let report = run(&["--arm-mask", "on"]).unwrap().unwrap();
-    let config: ExperimentConfig =
-        serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
-    assert_eq!(
-        config.data.arm_mask,
-        Some(motion_switching::controller::ArmMaskConfig {
-            margin_px: 1.0,
-            background: false
+    assert_eq!(config().data.arm_mask, None, "off is read back as off");
+    let report = run(&[]).unwrap().unwrap();
+    let mask = |margin_px, background| {
+        Some(ArmMaskConfig {
+            margin_px,
+            background,
         })
-    );
+    };
+    assert_eq!(config().data.arm_mask, mask(1.0, true));
     let masked = frames();
     assert_eq!(masked.len(), seen.len());
     let differ = seen.iter().zip(&masked).filter(|(a, b)| a != b).count();
@@ -411,6 +416,7 @@ fn the_arm_mask_reaches_the_frames_and_the_stage_keys() {
     assert!(report.trials > 0);
     // The key holds the setting: a wider margin is made again, and differs.
     run(&["--arm-mask-margin", "3"]).unwrap().unwrap();
+    assert_eq!(config().data.arm_mask, mask(3.0, true));
     let wider = frames();
     let differ_more = seen.iter().zip(&wider).filter(|(a, b)| a != b).count();
     assert!(differ_more > differ, "{differ_more} vs {differ}");
@@ -420,8 +426,8 @@ fn the_arm_mask_reaches_the_frames_and_the_stage_keys() {
     assert!(e.contains("--arm-mask-margin"), "{e}");
     let e = run(&["--arm-mask", "maybe"]).unwrap_err().to_string();
     assert!(e.contains("maybe"), "{e}");
-    // Started from the scene without the arms, the masked pixels differ.
-    run(&["--arm-mask", "background"]).unwrap().unwrap();
-    let from_background = frames();
-    assert_ne!(from_background, masked);
+    // Started from the first frame's median colour, the masked pixels differ.
+    run(&["--arm-mask", "on"]).unwrap().unwrap();
+    assert_eq!(config().data.arm_mask, mask(1.0, false));
+    assert_ne!(frames(), masked);
 }

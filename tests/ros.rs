@@ -61,10 +61,12 @@ fn the_quick_run_over_ros_matches_the_in_process_one() {
     let node = node_binary();
     assert!(node.is_file(), "{} is not built", node.display());
     let dir = tempfile::tempdir().unwrap();
-    // As the camera gives the frames, and with the arms masked out (the
-    // controller's mask, from the joints the bridge reads: the real-robot
-    // path masks as the in-process one does).
-    let settings: [&[&str]; 2] = [&[], &["--arm-mask", "on"]];
+    // As the camera gives the frames, and with the arms masked out as by
+    // default (the controller's mask, from the joints the bridge reads,
+    // started from a frame taken with the arms moved out of the camera's
+    // view over ROS and back, where the in-process cell renders the scene
+    // without them: the real-robot path masks as the in-process one does).
+    let settings: [&[&str]; 2] = [&["--arm-mask", "off"], &[]];
     let runs: Vec<(Vec<String>, std::path::PathBuf, _, _)> = settings
         .iter()
         .enumerate()

@@ -29,7 +29,8 @@ pub enum ArmMaskArg {
     /// The arms masked out; an episode's first frame fills what they cover
     /// with its median colour.
     On,
-    /// The arms masked out; an episode starts from the scene without them.
+    /// The arms masked out; an episode starts from the scene without them
+    /// (the default).
     Background,
 }
 
@@ -135,18 +136,19 @@ pub struct Args {
     /// trials (0: the camera alone; 1: blind).
     #[arg(long)]
     pub image_mix: Option<f32>,
-    /// Mask the robot's arms out of the camera frames (`on`) or not
-    /// (`off`): from the joint angles, the kinematic model and the head
-    /// camera's calibration, every pixel an arm may cover shows what the
-    /// camera last saw there (`controller::ArmMask`), in the
-    /// demonstrations' frames and in the trials alike. `background`: as
-    /// `on`, each episode starting from a view of the scene without the
-    /// arms (rendered by the simulator; a real robot takes it with its
-    /// arms out of view) instead of the first frame's median colour.
+    /// Mask the robot's arms out of the camera frames or not (`off`): from
+    /// the joint angles, the kinematic model and the head camera's
+    /// calibration, every pixel an arm may cover shows what the camera
+    /// last saw there (`controller::ArmMask`), in the demonstrations'
+    /// frames and in the trials alike. `background` (the default): each
+    /// episode's mask starts from a view of the scene without the arms
+    /// (over ROS taken by moving the arms to the OffPose, out of the
+    /// camera's view, and back; the simulator renders the same frame);
+    /// `on`: from the first frame, covered pixels taking the median colour
+    /// of the others.
     #[arg(long, value_enum)]
     pub arm_mask: Option<ArmMaskArg>,
-    /// The arm mask's margin around the projected arm (px); sets
-    /// `--arm-mask on`.
+    /// The arm mask's margin around the projected arm (px; default 1).
     #[arg(long, value_name = "PX")]
     pub arm_mask_margin: Option<f64>,
     /// Where the trials' robot and camera are: `sim` (the simulated cell in

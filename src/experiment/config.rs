@@ -35,10 +35,22 @@ pub struct DataConfig {
     /// Mask the arms out of the camera frames (`controller::ArmMask`),
     /// from the joint angles, the kinematic model and the head camera's
     /// calibration: the demonstrations' frames before anything trains on
-    /// them, and the live frames in every trial. `None` (the default)
+    /// them, and the live frames in every trial. The default
+    /// ([`default_arm_mask`]): a 1 px margin, each episode's mask starting
+    /// from the view without the arms (`background`). `None` (`null`)
     /// leaves the frames as the camera gives them.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default = "default_arm_mask")]
     pub arm_mask: Option<controller::ArmMaskConfig>,
+}
+
+/// The experiment's arm mask (session 14's default, `docs/experiment.md`,
+/// *The arm mask from the view without the arms*): a 1 px margin, and each
+/// episode's mask started from the view without the arms.
+pub fn default_arm_mask() -> Option<controller::ArmMaskConfig> {
+    Some(controller::ArmMaskConfig {
+        background: true,
+        ..controller::ArmMaskConfig::default()
+    })
 }
 
 /// CAE training.
@@ -225,7 +237,7 @@ impl ExperimentConfig {
                 train_positions: training_positions(),
                 test_positions: test_positions(),
                 seed: 2024,
-                arm_mask: None,
+                arm_mask: default_arm_mask(),
             },
             cae: CaeStage {
                 epochs: 12,

@@ -120,11 +120,8 @@ impl TrialCell for RosCell<'_> {
     fn render(&self) -> Result<Vec<u8>> {
         self.call(json!({"op": "render"}))
     }
-    fn background(&self) -> Result<Option<Vec<u8>>> {
-        // The node renders only what its camera sees; a real robot would
-        // take this frame with its arms out of view.
-        Ok(None)
-    }
+    // The view without the arms: the trait's default, taken as on the real
+    // robot, by moving the arms out of the camera's view over ROS and back.
     fn inject_slip(&self, slip: Slip) -> Result<()> {
         let _: String = self.call(json!({"op": "slip", "slip": slip}))?;
         Ok(())

@@ -10,8 +10,8 @@ use controller::adapters::{
 use controller::monitor::{StageCheck, StageMonitor};
 use controller::sim::SimCell;
 use controller::{
-    Camera, Controller, ControllerConfig, Ensemble, Faults, FeatureEncoder, InstructionSource,
-    Policy, Robot, RowLayout, SystemClock, Timing,
+    ArmMask, Camera, ClearView, Controller, ControllerConfig, Ensemble, Faults, FeatureEncoder,
+    InstructionSource, Policy, Robot, RowLayout, Safety, SystemClock, Timing,
 };
 use foldsim::record::record_subtask;
 use foldsim::{
@@ -323,13 +323,32 @@ pub trait TrialCell {
     /// # Errors
     /// When the cell cannot be reached.
     fn render(&self) -> Result<Vec<u8>>;
-    /// The head camera's view of the scene without the arms now (RGB8),
-    /// for an arm mask that starts from it; `None` where the cell cannot
-    /// show it.
+    /// The head camera's view of the scene without the arms (RGB8), for
+    /// an arm mask that starts from it. By default it is taken as a real
+    /// robot takes it, through the cell's robot and camera: `view` moves
+    /// the arms out of the camera's view, keeps a frame, and brings them
+    /// back ([`controller::ClearView::take`], every command through
+    /// `safety`, the clear pose checked with `mask`).
     ///
     /// # Errors
-    /// When the cell cannot be reached.
-    fn background(&self) -> Result<Option<Vec<u8>>>;
+    /// When the cell cannot be reached or the view cannot be taken.
+    fn background(
+        &self,
+        view: &ClearView,
+        mask: &mut ArmMask,
+        safety: &mut dyn Safety,
+    ) -> Result<Vec<u8>> {
+        let frame = view
+            .take(
+                &mut self.robot(),
+                &mut self.camera(),
+                &mut SystemClock::default(),
+                safety,
+                mask,
+            )
+            .context("taking the view without the arms")?;
+        Ok(frame.data)
+    }
     /// Makes the next grasp slip.
     ///
     /// # Errors
@@ -357,12 +376,15 @@ impl TrialCell for SimCell {
     fn render(&self) -> Result<Vec<u8>> {
         Ok(self.with(|w| w.render().into_data())?)
     }
-    fn background(&self) -> Result<Option<Vec<u8>>> {
+    /// The scene rendered without the arms: the frame [`ClearView::take`]
+    /// gives in the simulator bit for bit (`controller/tests/sim.rs`),
+    /// without moving the arms.
+    fn background(&self, _: &ClearView, _: &mut ArmMask, _: &mut dyn Safety) -> Result<Vec<u8>> {
         let b = self.with(|w| {
             let mut b = vec![0u8; w.config().camera.frame_len()];
             w.render_without_arms_into(&mut b).map(|()| b)
         })??;
-        Ok(Some(b))
+        Ok(b)
     }
     fn inject_slip(&self, slip: Slip) -> Result<()> {
         Ok(self.with(|w| w.inject_slip(slip))?)
@@ -530,19 +552,37 @@ impl TrialRunner<'_> {
             Box::new(NextageSafety::new(self.robot.clone(), self.max_joint_step)),
             config,
         )?;
-        Ok(match &self.arm_mask {
-            Some(m) => {
-                let mut mask = m.mask(&self.robot)?;
-                if m.config.background {
-                    let b = cell.background()?.context(
-                        "the arm mask starts from the scene without the arms, which this cell cannot show",
-                    )?;
-                    mask.start_from(&b).map_err(|e| anyhow::anyhow!(e.0))?;
-                }
-                ctl.with_frame_filter(Box::new(mask))
-            }
+        Ok(match self.arm_mask_for(cell)? {
+            Some(mask) => ctl.with_frame_filter(Box::new(mask)),
             None => ctl,
         })
+    }
+
+    /// Where the arms go for the view without them: the Nextage's OffPose
+    /// (arms folded up beside the head, out of the head camera's view),
+    /// inside the URDF's limits, in steps of at most 0.05 rad.
+    pub fn clear_view(&self) -> ClearView {
+        let off = self
+            .robot
+            .clamp_arms(&nextage::NamedPose::Off.joints().arms());
+        let mut view = ClearView::new(off.to_vec());
+        view.max_joint_step = view.max_joint_step.min(self.max_joint_step);
+        view
+    }
+
+    /// The trial's arm mask, started from the cell's view without the arms
+    /// when its settings say so; `None` without a mask.
+    fn arm_mask_for<C: TrialCell>(&self, cell: &C) -> Result<Option<ArmMask>> {
+        let Some(m) = &self.arm_mask else {
+            return Ok(None);
+        };
+        let mut mask = m.mask(&self.robot)?;
+        if m.config.background {
+            let mut safety = NextageSafety::new(self.robot.clone(), self.max_joint_step);
+            let b = cell.background(&self.clear_view(), &mut mask, &mut safety)?;
+            mask.start_from(&b).map_err(|e| anyhow::anyhow!(e.0))?;
+        }
+        Ok(Some(mask))
     }
 
     /// An open-ended run steered cycle by cycle: before each instruction
@@ -590,15 +630,9 @@ impl TrialRunner<'_> {
                         );
                         let mut image = controller::Image::new(w, h, run.frames[0].clone())
                             .map_err(|e| anyhow::anyhow!(e.0))?;
-                        if let Some(m) = &self.arm_mask {
+                        if let Some(mut mask) = self.arm_mask_for(&cell)? {
                             let state = controller::Robot::read(&mut cell.robot())
                                 .map_err(|e| anyhow::anyhow!(e.0))?;
-                            let mut mask = m.mask(&self.robot)?;
-                            if m.config.background {
-                                if let Some(b) = cell.background()? {
-                                    mask.start_from(&b).map_err(|e| anyhow::anyhow!(e.0))?;
-                                }
-                            }
                             mask.apply(&mut image.data, &state)
                                 .map_err(|e| anyhow::anyhow!(e.0))?;
                         }
@@ -686,7 +720,6 @@ impl TrialRunner<'_> {
             std::sync::Arc::new(self.robot.clone()),
             SuccessCriteria::default(),
         )?;
-        let start = cell.snapshot()?;
         let (sender, source) = if spec.recover {
             let (tx, src) = self.channel(&seg0)?;
             (Some(tx), src)
@@ -695,6 +728,9 @@ impl TrialRunner<'_> {
             (None, Source::Scripted(scripted))
         };
         let mut ctl = self.controller(cell, source)?;
+        // After the controller's set-up, which may have moved the arms out
+        // of view and back for the arm mask's background.
+        let start = cell.snapshot()?;
         let mut driven = self.drive(spec, cell, &mut ctl, sender.as_ref(), &seg0, start)?;
         let verdict = if spec.recover {
             judge_recovering(&mut judge, spec, &mut driven)?
