@@ -11,7 +11,7 @@ use crate::mask::FrameFilter;
 use crate::telemetry::{StepRecord, Telemetry, Timings};
 use crate::traits::{
     Camera, Clock, Command, CommandError, FeatureEncoder, Image, InstructionSource, Policy, Robot,
-    SourceError,
+    RobotState, SourceError,
 };
 
 /// Where each part of the policy's row lives.
@@ -319,48 +319,10 @@ where
         let t = self.step;
         let t0 = self.clock.now();
         let origin = *self.start.get_or_insert(t0);
-        let l = self.config.layout.clone();
 
         // 1. capture (reusing the last frame when one is missing), then
         //    read the robot at once, so that its state is the frame's.
-        let mut reused = false;
-        let captured = self.camera.capture().map_err(Self::device("camera", t))?;
-        let state = self.robot.read().map_err(Self::device("robot", t))?;
-        if state.joints.len() != l.joints.len() || state.grippers.len() != l.grippers.len() {
-            return Err(ControlError::Device {
-                part: "robot",
-                step: t,
-                message: format!(
-                    "reported {} joints and {} grippers; the layout has {} and {}",
-                    state.joints.len(),
-                    state.grippers.len(),
-                    l.joints.len(),
-                    l.grippers.len()
-                ),
-            });
-        }
-        match captured {
-            Some(mut frame) => {
-                if let Some(f) = &mut self.frame_filter {
-                    f.filter(&mut frame, &state)
-                        .map_err(Self::device("frame filter", t))?;
-                }
-                self.last_frame = Some(frame);
-                self.missing = 0;
-            }
-            None => {
-                self.missing += 1;
-                if self.last_frame.is_none() || self.missing > self.config.max_frame_reuse {
-                    return Err(ControlError::NoFrame {
-                        step: t,
-                        missing: self.missing,
-                        limit: self.config.max_frame_reuse,
-                    });
-                }
-                self.faults.frames_reused += 1;
-                reused = true;
-            }
-        }
+        let (state, reused) = self.capture(t)?;
         let t1 = self.clock.now();
         // 2. encode
         let frame = self.last_frame.as_ref().expect("a frame is present");
@@ -371,58 +333,14 @@ where
 
         // 3. assemble: measured joints and grippers, features and the
         //    (always external) instruction, then normalise the row.
-        let last = self.last_command.get_or_insert_with(|| Command {
-            joints: state.joints.clone(),
-            grippers: state.grippers.clone(),
-        });
-        let last = last.clone();
-        let mut row = vec![0.0f32; l.width()];
-        for (d, s) in row[l.joints.clone()].iter_mut().zip(&state.joints) {
-            *d = *s as f32;
-        }
-        for (d, s) in row[l.grippers.clone()].iter_mut().zip(&state.grippers) {
-            *d = *s as f32;
-        }
-        row[l.image.clone()].copy_from_slice(&self.features);
-        let instruction = match self.source.instruction(t) {
-            Ok(v) => v,
-            Err(SourceError::Ended { .. }) => {
-                self.faults.source_ended = true;
-                match self.config.on_source_end {
-                    OnSourceEnd::Stop => {
-                        self.ended = true;
-                        return Err(ControlError::SourceEnded { step: t });
-                    }
-                    OnSourceEnd::ContinueWithZero => vec![0.0; l.instruction.len()],
-                }
-            }
-            Err(SourceError::Failed(m)) => {
-                return Err(ControlError::Device {
-                    part: "instruction source",
-                    step: t,
-                    message: m,
-                })
-            }
-        };
-        if instruction.len() != l.instruction.len() {
-            return Err(ControlError::Device {
-                part: "instruction source",
-                step: t,
-                message: format!(
-                    "gave {} values, expected {}",
-                    instruction.len(),
-                    l.instruction.len()
-                ),
-            });
-        }
-        row[l.instruction.clone()].copy_from_slice(&instruction);
-        self.scaling
-            .normalise(t, &mut row)
-            .map_err(|message| ControlError::Device {
-                part: "normaliser",
-                step: t,
-                message,
-            })?;
+        let last = self
+            .last_command
+            .get_or_insert_with(|| Command {
+                joints: state.joints.clone(),
+                grippers: state.grippers.clone(),
+            })
+            .clone();
+        let row = self.assemble(t, &state)?;
 
         // 4. policy step
         let output = self
@@ -432,71 +350,14 @@ where
         let t3 = self.clock.now();
 
         // 5. denormalise; 6. safety
-        if let Some((channel, &value)) = output.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            // Hold the last safe command, then stop.
-            let _ = self.robot.command(&last);
-            return Err(ControlError::NonFinite {
-                step: t,
-                channel,
-                value,
-            });
-        }
-        let mut raw = output.clone();
-        self.scaling
-            .denormalise(t, &mut raw)
-            .map_err(|message| ControlError::Device {
-                part: "normaliser",
-                step: t,
-                message,
-            })?;
-        let proposed = Command {
-            joints: raw[l.joints.clone()].iter().map(|&v| v as f64).collect(),
-            grippers: raw[l.grippers.clone()].iter().map(|&v| v as f64).collect(),
-        };
-        let filtered = match self.safety.filter(&last, &proposed) {
-            Ok(f) => f,
-            Err(message) => {
-                let _ = self.robot.command(&last);
-                return Err(ControlError::Device {
-                    part: "safety",
-                    step: t,
-                    message,
-                });
-            }
-        };
-        self.faults.joints_clamped += filtered.clamped;
-        self.faults.steps_capped += filtered.capped;
+        let filtered = self.make_safe(t, &output, &last)?;
         let t4 = self.clock.now();
 
         // 7. command
-        let mut rejected = false;
-        match self.robot.command(&filtered.command) {
-            Ok(()) => self.last_command = Some(filtered.command.clone()),
-            Err(CommandError::Rejected(_)) => {
-                self.faults.commands_rejected += 1;
-                rejected = true;
-            }
-            Err(CommandError::Failed(m)) => {
-                return Err(ControlError::Device {
-                    part: "robot",
-                    step: t,
-                    message: m,
-                })
-            }
-        }
+        let rejected = self.send(t, &filtered.command)?;
         let t5 = self.clock.now();
 
-        // Timing.
-        let mut overran = false;
-        if let Timing::RealTime { period } = self.config.timing {
-            let deadline = origin + period * (t as u32 + 1);
-            if self.clock.now() > deadline {
-                self.faults.overruns += 1;
-                overran = true;
-            } else {
-                self.clock.sleep_until(deadline);
-            }
-        }
+        let overran = self.keep_time(origin, t);
         if self.config.telemetry {
             self.telemetry.push(StepRecord {
                 step: t,
@@ -521,6 +382,189 @@ where
         }
         self.step += 1;
         Ok(())
+    }
+
+    /// Step 1: a new frame (filtered) or the last one reused, and the
+    /// robot's state read right after; whether the frame was reused.
+    fn capture(&mut self, t: usize) -> Result<(RobotState, bool), ControlError> {
+        let l = &self.config.layout;
+        let captured = self.camera.capture().map_err(Self::device("camera", t))?;
+        let state = self.robot.read().map_err(Self::device("robot", t))?;
+        if state.joints.len() != l.joints.len() || state.grippers.len() != l.grippers.len() {
+            return Err(ControlError::Device {
+                part: "robot",
+                step: t,
+                message: format!(
+                    "reported {} joints and {} grippers; the layout has {} and {}",
+                    state.joints.len(),
+                    state.grippers.len(),
+                    l.joints.len(),
+                    l.grippers.len()
+                ),
+            });
+        }
+        match captured {
+            Some(mut frame) => {
+                if let Some(f) = &mut self.frame_filter {
+                    f.filter(&mut frame, &state)
+                        .map_err(Self::device("frame filter", t))?;
+                }
+                self.last_frame = Some(frame);
+                self.missing = 0;
+                Ok((state, false))
+            }
+            None => {
+                self.missing += 1;
+                if self.last_frame.is_none() || self.missing > self.config.max_frame_reuse {
+                    return Err(ControlError::NoFrame {
+                        step: t,
+                        missing: self.missing,
+                        limit: self.config.max_frame_reuse,
+                    });
+                }
+                self.faults.frames_reused += 1;
+                Ok((state, true))
+            }
+        }
+    }
+
+    /// Step 3: the normalised input row from `state`, the features and the
+    /// instruction source.
+    fn assemble(&mut self, t: usize, state: &RobotState) -> Result<Vec<f32>, ControlError> {
+        let l = self.config.layout.clone();
+        let mut row = vec![0.0f32; l.width()];
+        for (d, s) in row[l.joints.clone()].iter_mut().zip(&state.joints) {
+            *d = *s as f32;
+        }
+        for (d, s) in row[l.grippers.clone()].iter_mut().zip(&state.grippers) {
+            *d = *s as f32;
+        }
+        row[l.image.clone()].copy_from_slice(&self.features);
+        let instruction = self.instruction(t)?;
+        if instruction.len() != l.instruction.len() {
+            return Err(ControlError::Device {
+                part: "instruction source",
+                step: t,
+                message: format!(
+                    "gave {} values, expected {}",
+                    instruction.len(),
+                    l.instruction.len()
+                ),
+            });
+        }
+        row[l.instruction.clone()].copy_from_slice(&instruction);
+        self.scaling
+            .normalise(t, &mut row)
+            .map_err(|message| ControlError::Device {
+                part: "normaliser",
+                step: t,
+                message,
+            })?;
+        Ok(row)
+    }
+
+    /// The instruction at step `t`, or what an ended source means.
+    fn instruction(&mut self, t: usize) -> Result<Vec<f32>, ControlError> {
+        match self.source.instruction(t) {
+            Ok(v) => Ok(v),
+            Err(SourceError::Ended { .. }) => {
+                self.faults.source_ended = true;
+                match self.config.on_source_end {
+                    OnSourceEnd::Stop => {
+                        self.ended = true;
+                        Err(ControlError::SourceEnded { step: t })
+                    }
+                    OnSourceEnd::ContinueWithZero => {
+                        Ok(vec![0.0; self.config.layout.instruction.len()])
+                    }
+                }
+            }
+            Err(SourceError::Failed(m)) => Err(ControlError::Device {
+                part: "instruction source",
+                step: t,
+                message: m,
+            }),
+        }
+    }
+
+    /// Steps 5 and 6: the policy's output denormalised into a command and
+    /// passed through the safety filter; a non-finite output or a refusal
+    /// holds `last` and stops.
+    fn make_safe(
+        &mut self,
+        t: usize,
+        output: &[f32],
+        last: &Command,
+    ) -> Result<Filtered, ControlError> {
+        if let Some((channel, &value)) = output.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            // Hold the last safe command, then stop.
+            let _ = self.robot.command(last);
+            return Err(ControlError::NonFinite {
+                step: t,
+                channel,
+                value,
+            });
+        }
+        let l = &self.config.layout;
+        let mut raw = output.to_vec();
+        self.scaling
+            .denormalise(t, &mut raw)
+            .map_err(|message| ControlError::Device {
+                part: "normaliser",
+                step: t,
+                message,
+            })?;
+        let proposed = Command {
+            joints: raw[l.joints.clone()].iter().map(|&v| v as f64).collect(),
+            grippers: raw[l.grippers.clone()].iter().map(|&v| v as f64).collect(),
+        };
+        let filtered = match self.safety.filter(last, &proposed) {
+            Ok(f) => f,
+            Err(message) => {
+                let _ = self.robot.command(last);
+                return Err(ControlError::Device {
+                    part: "safety",
+                    step: t,
+                    message,
+                });
+            }
+        };
+        self.faults.joints_clamped += filtered.clamped;
+        self.faults.steps_capped += filtered.capped;
+        Ok(filtered)
+    }
+
+    /// Step 7: sends `command`; whether the robot rejected it (the last
+    /// accepted command then stays in force).
+    fn send(&mut self, t: usize, command: &Command) -> Result<bool, ControlError> {
+        match self.robot.command(command) {
+            Ok(()) => {
+                self.last_command = Some(command.clone());
+                Ok(false)
+            }
+            Err(CommandError::Rejected(_)) => {
+                self.faults.commands_rejected += 1;
+                Ok(true)
+            }
+            Err(CommandError::Failed(m)) => Err(ControlError::Device {
+                part: "robot",
+                step: t,
+                message: m,
+            }),
+        }
+    }
+
+    /// In real time, sleeps to step `t`'s deadline; whether it was missed.
+    fn keep_time(&mut self, origin: Duration, t: usize) -> bool {
+        if let Timing::RealTime { period } = self.config.timing {
+            let deadline = origin + period * (t as u32 + 1);
+            if self.clock.now() > deadline {
+                self.faults.overruns += 1;
+                return true;
+            }
+            self.clock.sleep_until(deadline);
+        }
+        false
     }
 
     /// Runs `steps` steps (fewer if the instruction source ends and the
