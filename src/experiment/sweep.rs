@@ -853,9 +853,17 @@ fn figure(path: &Path, plan: &SweepPlan, rows: &[SweepRow]) -> Result<()> {
                     ))
                     .map_err(err)?;
             }
+            // The legend in the half the dots leave free (most runs succeed
+            // often, so usually the lower one).
+            let high = rows.iter().filter(|r| 2 * get(r).0 > of).count();
+            let corner = if 2 * high >= rows.len() {
+                SeriesLabelPosition::LowerRight
+            } else {
+                SeriesLabelPosition::UpperRight
+            };
             chart
                 .configure_series_labels()
-                .position(SeriesLabelPosition::UpperRight)
+                .position(corner)
                 .background_style(WHITE.mix(0.85))
                 .border_style(BLACK)
                 .label_font((FONT, 14))
