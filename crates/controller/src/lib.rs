@@ -22,6 +22,11 @@
 //! in real time at a fixed period with deadline-miss counting, or as fast
 //! as possible in simulation ([`Timing`]).
 //!
+//! Between capture and encoding a [`FrameFilter`] may prepare each new
+//! frame: [`ArmMask`] masks the robot's own arms out of it, starting each
+//! episode from the view without the arms that [`ClearView`] takes (the
+//! arms moved out of the camera's view for one frame, and back).
+//!
 //! The workspace's crates take the roles through the thin adapters in
 //! [`adapters`]: the MTRNN is the policy, the sequencer gives instructions
 //! and scaling, `nextage` gives safety. A real robot driver implements
