@@ -10,6 +10,7 @@ use clap::error::ErrorKind;
 use clap::Parser;
 use foldsim::ShirtPosition;
 
+use super::config::DEFAULT_MASK;
 use super::{sweep, Budget, Experiment, ExperimentConfig, Layout, Report, RunOptions, TrialRobot};
 
 /// `--robot`.
@@ -346,18 +347,15 @@ impl Args {
             }
             Some(ArmMaskArg::Off) => c.data.arm_mask = None,
             Some(arg) => {
-                c.data
-                    .arm_mask
-                    .get_or_insert_with(controller::ArmMaskConfig::default)
-                    .background = arg == ArmMaskArg::Background;
+                let m = c.data.arm_mask.get_or_insert(DEFAULT_MASK);
+                m.background = arg == ArmMaskArg::Background;
             }
             None => {}
         }
         if let Some(margin_px) = self.arm_mask_margin {
-            c.data
-                .arm_mask
-                .get_or_insert_with(controller::ArmMaskConfig::default)
-                .margin_px = margin_px;
+            // A margin alone turns a mask that a config left off on as the
+            // default is.
+            c.data.arm_mask.get_or_insert(DEFAULT_MASK).margin_px = margin_px;
         }
         if let Some(b) = self.mtrnn_batch {
             c.mtrnn.batch_size = (b > 0).then_some(b);

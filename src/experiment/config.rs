@@ -47,11 +47,14 @@ pub struct DataConfig {
 /// *The arm mask from the view without the arms*): a 1 px margin, and each
 /// episode's mask started from the view without the arms.
 pub fn default_arm_mask() -> Option<controller::ArmMaskConfig> {
-    Some(controller::ArmMaskConfig {
-        background: true,
-        ..controller::ArmMaskConfig::default()
-    })
+    Some(DEFAULT_MASK)
 }
+
+/// [`default_arm_mask`]'s settings.
+pub const DEFAULT_MASK: controller::ArmMaskConfig = controller::ArmMaskConfig {
+    margin_px: 1.0,
+    background: true,
+};
 
 /// CAE training.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
