@@ -63,6 +63,7 @@ pub mod nn;
 pub mod ops;
 pub mod optim;
 pub mod synthetic;
+pub mod tape;
 pub mod train;
 
 pub use augment::Augment;

@@ -531,7 +531,8 @@ impl Cae {
                 h = bn.forward_t(&h, train)?;
             }
         }
-        let h = h.flatten_from(1)?;
+        let n = h.dim(0)?;
+        let h = ops::reshape(&h, (n, ()))?;
         let h = self.enc_fc[0].forward(&h)?;
         Ok(self.enc_fc[1].forward(&h)?)
     }
@@ -556,7 +557,7 @@ impl Cae {
         let h = self.dec_fc[0].forward(z)?;
         let h = self.dec_fc[1].forward(&h)?;
         let (c, hh, ww) = self.config.bottleneck();
-        let mut h = h.reshape((z.dim(0)?, c, hh, ww))?;
+        let mut h = ops::reshape(&h, (z.dim(0)?, c, hh, ww))?;
         for b in &self.decoder {
             h = b.layer.forward(&h)?;
             if let Some(bn) = &b.bn {
@@ -593,6 +594,34 @@ impl Cae {
             Kernels::Fast => ops::mse(&y, target)?,
             Kernels::Stock => candle_nn::loss::mse(&y, target)?,
         })
+    }
+
+    /// The training loss ([`Cae::loss`] in training mode) and its gradients
+    /// with respect to the parameters, for one optimiser step. With the
+    /// fast kernels the backward pass runs on a [`crate::tape::Tape`] (the
+    /// ops' own backward passes without candle's zero-filled gradient
+    /// buffers: the same gradients, in less time); with the stock ops it is
+    /// candle's `backward()`.
+    ///
+    /// # Errors
+    /// Wrong input shapes, or a failing kernel.
+    pub fn loss_and_grads(
+        &self,
+        input: &Tensor,
+        target: &Tensor,
+    ) -> Result<(Tensor, candle_core::backprop::GradStore)> {
+        match self.kernels {
+            Kernels::Fast => {
+                let (loss, tape) = crate::tape::Tape::record(|| self.loss(input, target, true))?;
+                let grads = tape.backward(&loss)?;
+                Ok((loss, grads))
+            }
+            Kernels::Stock => {
+                let loss = self.loss(input, target, true)?;
+                let grads = loss.backward()?;
+                Ok((loss, grads))
+            }
+        }
     }
 
     /// Features of every frame, `[frames.len() * features]` row-major,

@@ -7,7 +7,9 @@
 //! the bias and activation fused into the output pass, and the activation's
 //! derivative fused into the backward pass. Every op plugs into candle's
 //! autograd through [`CustomOp2`]/[`CustomOp3`]`::bwd`, so a model built
-//! from them trains with `loss.backward()` like any candle model.
+//! from them trains with `loss.backward()` like any candle model, or, with
+//! the same gradients in less time, on a [`crate::tape::Tape`] (with
+//! [`reshape`] for the reshapes between them).
 //!
 //! All ops take `f32` tensors on the CPU device; inputs that are not
 //! contiguous are made contiguous first.
@@ -108,7 +110,9 @@ fn check_input(t: &Tensor, what: &str) -> Result<Tensor> {
     if !t.device().is_cpu() {
         bail!("{what}: the cae kernels run on the CPU device only")
     }
-    t.contiguous()
+    let c = t.contiguous()?;
+    crate::tape::record_reshape(t, &c);
+    Ok(c)
 }
 
 fn bias_or_zeros(b: Option<&Tensor>, n: usize, what: &str) -> Result<Tensor> {
@@ -129,6 +133,19 @@ macro_rules! read {
 
 fn from_vec(v: Vec<f32>, shape: &[usize]) -> Result<Tensor> {
     Tensor::from_vec(v, shape, &Device::Cpu)
+}
+
+/// `n` zeros, written by rayon's pool when `n` is large: the activations
+/// and gradients of a training step are tens of MB each, and a single
+/// thread zeroing them (`vec![0.0; n]` through the allocator) left the
+/// other core idle for about 5% of a Table II step.
+fn zeros(n: usize) -> Vec<f32> {
+    if n < 1 << 16 {
+        return vec![0f32; n];
+    }
+    let mut v = Vec::with_capacity(n);
+    v.par_extend(rayon::iter::repeat_n(0f32, n).with_min_len(1 << 14));
+    v
 }
 
 /// Splits `0..n` into `chunks` contiguous ranges of `ceil(n / chunks)`.
@@ -206,7 +223,7 @@ impl CustomOp3 for Conv2dOp {
         let wt = cpu_slice(s2, l2, "cae-conv2d kernel")?;
         let bias = cpu_slice(s3, l3, "cae-conv2d bias")?;
         let (k, n, pd, il) = (g.rows(), g.wide(), g.positions(), g.image_len());
-        let mut out = vec![0f32; b * cout * pd];
+        let mut out = zeros(b * cout * pd);
         let (chunks, par) = plan(b, cout * k * n);
         let act = self.act;
         let core = ConvCore::new(g, cout, wt);
@@ -255,7 +272,7 @@ impl CustomOp3 for Conv2dOp {
         let [lx, lc, _] = core.scratch();
         let work = |first: usize, mut gx: Option<&mut [f32]>| -> (Vec<f32>, Vec<f64>) {
             let mut acc = if need_w {
-                vec![0f32; core.acc_len()]
+                zeros(core.acc_len())
             } else {
                 Vec::new()
             };
@@ -283,11 +300,7 @@ impl CustomOp3 for Conv2dOp {
             };
             (gw, gb)
         };
-        let mut gx = if need_x {
-            vec![0f32; b * il]
-        } else {
-            Vec::new()
-        };
+        let mut gx = if need_x { zeros(b * il) } else { Vec::new() };
         let parts: Vec<(Vec<f32>, Vec<f64>)> = if need_x {
             gx.par_chunks_mut(per * il)
                 .enumerate()
@@ -364,7 +377,8 @@ pub fn conv2d(
     let x = check_input(x, "conv2d input")?;
     let w = check_input(w, "conv2d kernel")?;
     let b = bias_or_zeros(b, w.dim(0)?, "conv2d bias")?;
-    x.apply_op3(
+    crate::tape::apply3(
+        &x,
         &w,
         &b,
         Conv2dOp {
@@ -474,7 +488,7 @@ impl CustomOp3 for ConvTranspose2dOp {
         let (kc, n, ol) = (g.rows(), g.wide(), g.image_len());
         let il = cin * g.positions();
         let hw = g.h * g.w;
-        let mut out = vec![0f32; b * ol];
+        let mut out = zeros(b * ol);
         let (chunks, par) = plan(b, kc * cin * n);
         let act = self.act;
         let core = ConvCore::new(g, cin, wt);
@@ -529,7 +543,7 @@ impl CustomOp3 for ConvTranspose2dOp {
         let [lx, lc, _] = core.scratch();
         let work = |first: usize, mut gx: Option<&mut [f32]>| -> (Vec<f32>, Vec<f64>) {
             let mut acc = if need_w {
-                vec![0f32; core.acc_len()]
+                zeros(core.acc_len())
             } else {
                 Vec::new()
             };
@@ -563,11 +577,7 @@ impl CustomOp3 for ConvTranspose2dOp {
             };
             (gw, gb)
         };
-        let mut gx = if need_x {
-            vec![0f32; b * il]
-        } else {
-            Vec::new()
-        };
+        let mut gx = if need_x { zeros(b * il) } else { Vec::new() };
         let parts: Vec<(Vec<f32>, Vec<f64>)> = if need_x {
             gx.par_chunks_mut(per * il)
                 .enumerate()
@@ -603,7 +613,8 @@ pub fn conv_transpose2d(
     let x = check_input(x, "conv_transpose2d input")?;
     let w = check_input(w, "conv_transpose2d kernel")?;
     let b = bias_or_zeros(b, w.dim(1)?, "conv_transpose2d bias")?;
-    x.apply_op3(
+    crate::tape::apply3(
+        &x,
         &w,
         &b,
         ConvTranspose2dOp {
@@ -641,7 +652,7 @@ const COL_MAJOR_ROWS: usize = 8;
 
 /// A row-major `rows x cols` matrix from its column-major storage.
 fn untranspose(t: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    let mut out = vec![0f32; rows * cols];
+    let mut out = zeros(rows * cols);
     for (j, col) in t.chunks_exact(rows.max(1)).enumerate().take(cols) {
         for (i, v) in col.iter().enumerate() {
             out[i * cols + j] = *v;
@@ -686,12 +697,12 @@ impl CustomOp3 for LinearOp {
         let w = cpu_slice(s2, l2, "cae-linear weight")?;
         let bias = cpu_slice(s3, l3, "cae-linear bias")?;
         let par = gemm_par(b * fin * fout);
-        let mut out = vec![0f32; b * fout];
+        let mut out = zeros(b * fout);
         let (rm, tr) = (Strides::row_major, Strides::transposed);
         if b >= COL_MAJOR_ROWS {
             // y^T (a column-major y) is much the faster GEMM orientation
             // for these shapes; the transpose back adds the bias.
-            let mut yt = vec![0f32; fout * b];
+            let mut yt = zeros(fout * b);
             matmul(
                 b,
                 fout,
@@ -745,13 +756,13 @@ impl CustomOp3 for LinearOp {
         read!(w, wd, wg, "cae-linear backward weight");
         read!(res, rd, rg, "cae-linear backward result");
         read!(grad, gd, gg, "cae-linear backward gradient");
-        let mut g = vec![0f32; b * fout];
+        let mut g = zeros(b * fout);
         activation_grad(self.act, rd, gd, &mut g);
         let (rm, tr) = (Strides::row_major, Strides::transposed);
         let gx = if x.track_op() {
             let par = gemm_par(b * fin * fout);
             let gx = if b >= COL_MAJOR_ROWS {
-                let mut gxt = vec![0f32; b * fin];
+                let mut gxt = zeros(b * fin);
                 matmul(
                     b,
                     fin,
@@ -767,7 +778,7 @@ impl CustomOp3 for LinearOp {
                 );
                 untranspose(&gxt, b, fin)
             } else {
-                let mut gx = vec![0f32; b * fin];
+                let mut gx = zeros(b * fin);
                 matmul(
                     b,
                     fin,
@@ -788,7 +799,7 @@ impl CustomOp3 for LinearOp {
             None
         };
         let gw = if w.track_op() {
-            let mut gw = vec![0f32; fout * fin];
+            let mut gw = zeros(fout * fin);
             let par = gemm_par(b * fin * fout);
             matmul(
                 fout,
@@ -832,7 +843,7 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>, act: Activation) -> Re
     let x = check_input(x, "linear input")?;
     let w = check_input(w, "linear weight")?;
     let b = bias_or_zeros(b, w.dim(0)?, "linear bias")?;
-    x.apply_op3(&w, &b, LinearOp { act })
+    crate::tape::apply3(&x, &w, &b, LinearOp { act })
 }
 
 /// The same computation as [`linear`] with candle's stock ops
@@ -970,7 +981,7 @@ impl CustomOp3 for BatchNormOp {
         let gamma = cpu_slice(s2, l2, "cae-batch-norm weight")?;
         let beta = cpu_slice(s3, l3, "cae-batch-norm bias")?;
         let (mean, inv) = self.stats(Some(x), n, c, hw)?;
-        let mut out = vec![0f32; x.len()];
+        let mut out = zeros(x.len());
         let act = self.act;
         if hw > 0 {
             out.par_chunks_mut(hw)
@@ -1005,7 +1016,7 @@ impl CustomOp3 for BatchNormOp {
         read!(grad, gd, gg, "cae-batch-norm backward gradient");
         let act = self.act;
         // g' = grad * act'(res); per channel: sum g' and sum g' * xhat.
-        let mut gp = vec![0f32; xd.len()];
+        let mut gp = zeros(xd.len());
         if hw > 0 {
             gp.par_chunks_mut(hw)
                 .zip(rd.par_chunks(hw).zip(gd.par_chunks(hw)))
@@ -1082,7 +1093,8 @@ pub fn batch_norm_train(
     let weight = check_input(weight, "batch_norm weight")?;
     let bias = check_input(bias, "batch_norm bias")?;
     let slot = Arc::new(Mutex::new(None));
-    let y = x.apply_op3(
+    let y = crate::tape::apply3(
+        &x,
         &weight,
         &bias,
         BatchNormOp {
@@ -1115,7 +1127,8 @@ pub fn batch_norm_eval(
     let x = check_input(x, "batch_norm input")?;
     let weight = check_input(weight, "batch_norm weight")?;
     let bias = check_input(bias, "batch_norm bias")?;
-    x.apply_op3(
+    crate::tape::apply3(
+        &x,
         &weight,
         &bias,
         BatchNormOp {
@@ -1193,7 +1206,7 @@ impl CustomOp2 for MseOp {
         read!(pred, pd, pg, "cae-mse backward prediction");
         read!(target, td, tg, "cae-mse backward target");
         let k = 2.0 * scale / pd.len().max(1) as f32;
-        let mut d = vec![0f32; pd.len()];
+        let mut d = zeros(pd.len());
         d.par_chunks_mut(1 << 14)
             .zip(pd.par_chunks(1 << 14).zip(td.par_chunks(1 << 14)))
             .for_each(|(o, (p, t))| {
@@ -1216,9 +1229,17 @@ impl CustomOp2 for MseOp {
     }
 }
 
+/// `x` reshaped to `shape` (candle's `Tensor::reshape`), recorded on a
+/// [`crate::tape::Tape`] so that a taped backward pass goes through it.
+pub fn reshape<S: candle_core::shape::ShapeWithOneHole>(x: &Tensor, shape: S) -> Result<Tensor> {
+    let y = x.reshape(shape)?;
+    crate::tape::record_reshape(x, &y);
+    Ok(y)
+}
+
 /// Mean squared error `mean((pred - target)^2)` as a scalar, summed in f64.
 pub fn mse(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
     let p = check_input(pred, "mse prediction")?;
     let t = check_input(target, "mse target")?;
-    p.apply_op2(&t, MseOp)
+    crate::tape::apply2(&p, &t, MseOp)
 }

@@ -346,8 +346,7 @@ impl Trainer {
     /// the reconstruction of `input` and `target`, backward, Adam. Returns
     /// the loss before the step.
     pub fn train_step(&mut self, cae: &Cae, input: &Tensor, target: &Tensor) -> Result<f64> {
-        let loss = cae.loss(input, target, true)?;
-        let grads = loss.backward()?;
+        let (loss, grads) = cae.loss_and_grads(input, target)?;
         self.adam.step(&grads)?;
         Ok(loss.to_scalar::<f32>()? as f64)
     }

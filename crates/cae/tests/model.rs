@@ -149,6 +149,42 @@ fn fast_model_matches_stock_model() {
     }
 }
 
+/// The taped backward pass (`Cae::loss_and_grads` on the fast kernels)
+/// gives candle's `backward()` gradients bit for bit, with batch norm and
+/// without, and the stock kernels' `loss_and_grads` is candle's.
+#[test]
+fn taped_gradients_equal_candle_backward() {
+    for bn in [false, true] {
+        for kernels in [Kernels::Fast, Kernels::Stock] {
+            let mut cae = Cae::new(small(bn), 5).unwrap();
+            cae.set_kernels(kernels);
+            let x = images(3, 16, 24, 8);
+            let t = images(3, 16, 24, 9);
+            let (lt, gt) = cae.loss_and_grads(&x, &t).unwrap();
+            let lc = cae.loss(&x, &t, true).unwrap();
+            assert_eq!(
+                lt.to_scalar::<f32>().unwrap(),
+                lc.to_scalar::<f32>().unwrap()
+            );
+            let gc = lc.backward().unwrap();
+            let mut checked = 0;
+            for p in cae.params().iter().filter(|p| p.spec.kind.trainable()) {
+                let a = gt.get(&p.var).expect("taped gradient");
+                let b = gc.get(&p.var).expect("candle gradient");
+                let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                assert!(
+                    a == b,
+                    "{} (bn {bn}, {kernels:?}): taped and candle gradients differ",
+                    p.spec.name
+                );
+                checked += 1;
+            }
+            assert!(checked >= 10, "{checked} parameters checked");
+        }
+    }
+}
+
 #[test]
 fn batch_norm_modes() {
     let cae = Cae::new(small(true), 5).unwrap();
