@@ -38,6 +38,8 @@ pub(crate) struct Workspace<T> {
     gu: Vec<T>,
     gu_next: Vec<T>,
     gx: Vec<T>,
+    /// One row of the gradient reaching Y(s), `[np]`.
+    g: Vec<T>,
 }
 
 impl<T: Float> Workspace<T> {
@@ -53,6 +55,7 @@ impl<T: Float> Workspace<T> {
             gu: Vec::new(),
             gu_next: Vec::new(),
             gx: Vec::new(),
+            g: Vec::new(),
         }
     }
 
@@ -67,6 +70,7 @@ impl<T: Float> Workspace<T> {
         resize(&mut self.gu, row);
         resize(&mut self.gu_next, row);
         resize(&mut self.gx, row);
+        resize(&mut self.g, np);
     }
 }
 
@@ -155,9 +159,7 @@ pub(crate) fn forward<T: Float>(
                 &ws.u_prev[b * np..(b + 1) * np],
                 &mut ws.u_cur[b * np..(b + 1) * np],
             );
-            for k in 0..np {
-                uc[k] = d.a[k] * up[k] + d.beta[k] * uc[k];
-            }
+            T::leak_row(&d.a, up, &d.beta, uc);
         }
         let ys = &mut ws.y[s * row..(s + 1) * row];
         ys.copy_from_slice(&ws.u_cur);
@@ -235,13 +237,13 @@ pub(crate) fn backward<T: Float>(
             T::gemm_acc(bc, np, n, dnext, np, 1, &d.w, np, &mut ws.gx, np);
         }
         let r = mix.at(s);
+        let has_next = s < steps;
         for (b, seq) in seqs.iter().enumerate() {
             let yb = &ws.y[s * row + b * np..s * row + (b + 1) * np];
             let gxb = &ws.gx[b * np..(b + 1) * np];
-            let gun = &ws.gu_next[b * np..(b + 1) * np];
-            let gub = &mut ws.gu[b * np..(b + 1) * np];
             let valid = s < seq.len();
-            let has_next = s < steps;
+            // g: the gradient reaching y(s), unit by unit.
+            let g = &mut ws.g[..np];
             for k in 0..n_io {
                 // Loss term: y(s) is compared with o(s) while s < len.
                 let mut g_loss = T::ZERO;
@@ -249,9 +251,9 @@ pub(crate) fn backward<T: Float>(
                     let w = loss_w.map_or(T::ONE, |w| w[k]);
                     g_loss = two_scale * w * (yb[k] - seq.row(s)[k]);
                 }
-                let mut g = g_loss;
+                let mut gk = g_loss;
                 if has_next {
-                    g += r[k] * gxb[k];
+                    gk += r[k] * gxb[k];
                 }
                 if want_input && valid {
                     // o(s) is both the target at s and (a share 1-r of) the input at s.
@@ -262,16 +264,24 @@ pub(crate) fn backward<T: Float>(
                     };
                     grads.input[b][s * n_io + k] = g_in - g_loss;
                 }
-                gub[k] = g * yb[k] * (T::ONE - yb[k]) + d.a[k] * gun[k];
+                g[k] = gk;
             }
-            for k in n_io..np {
-                let g = if has_next && k < n { gxb[k] } else { T::ZERO };
-                gub[k] = g * yb[k] * (T::ONE - yb[k]) + d.a[k] * gun[k];
+            if has_next {
+                g[n_io..n].copy_from_slice(&gxb[n_io..n]);
+            } else {
+                g[n_io..n].fill(T::ZERO);
             }
+            g[n..].fill(T::ZERO);
             let db = &mut ws.delta[(s - 1) * row + b * np..(s - 1) * row + (b + 1) * np];
-            for k in 0..np {
-                db[k] = d.beta[k] * gub[k];
-            }
+            T::adjoint_row(
+                g,
+                yb,
+                &d.a,
+                &ws.gu_next[b * np..(b + 1) * np],
+                &d.beta,
+                &mut ws.gu[b * np..(b + 1) * np],
+                db,
+            );
         }
         std::mem::swap(&mut ws.gu, &mut ws.gu_next);
     }

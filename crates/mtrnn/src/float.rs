@@ -76,6 +76,33 @@ pub trait Float:
     /// between them, so every [`Isa`] gives bit-identical results.
     fn sigmoid_inplace(xs: &mut [Self]);
 
+    /// One row of the leaky integrators' adjoint, element by element:
+    /// `gu[k] = g[k] * y[k] * (1 - y[k]) + a[k] * gn[k]` and
+    /// `d[k] = beta[k] * gu[k]`, for `k < gu.len()` (every other slice at
+    /// least as long).
+    ///
+    /// Multiplies and adds only, each rounded on its own: every [`Isa`]
+    /// gives the same bits (`f32` compiles one loop per level, wider lanes
+    /// only).
+    fn adjoint_row(
+        g: &[Self],
+        y: &[Self],
+        a: &[Self],
+        gn: &[Self],
+        beta: &[Self],
+        gu: &mut [Self],
+        d: &mut [Self],
+    ) {
+        adjoint_row_portable(g, y, a, gn, beta, gu, d)
+    }
+
+    /// One row of the leaky integrators' update, in place:
+    /// `u[k] = a[k] * prev[k] + beta[k] * u[k]` for `k < u.len()`. Bit for
+    /// bit the same on every [`Isa`], as [`Float::adjoint_row`].
+    fn leak_row(a: &[Self], prev: &[Self], beta: &[Self], u: &mut [Self]) {
+        leak_row_portable(a, prev, beta, u)
+    }
+
     /// `C[m x n] += A[m x k] * B[k x n]`.
     ///
     /// `A(i, p)` is `a[i * rsa + p * csa]`, row `p` of `B` starts at
@@ -556,6 +583,47 @@ mod x86 {
     pub(super) unsafe fn sigmoid_avx2(xs: &mut [f32]) {
         super::sigmoid_f32_portable(xs)
     }
+
+    /// The adjoint row compiled for AVX-512 (Rust never fuses a multiply
+    /// and an add on its own: the same bits as the portable loop).
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn adjoint_row_avx512(
+        g: &[f32],
+        y: &[f32],
+        a: &[f32],
+        gn: &[f32],
+        beta: &[f32],
+        gu: &mut [f32],
+        d: &mut [f32],
+    ) {
+        super::adjoint_row_portable(g, y, a, gn, beta, gu, d)
+    }
+
+    /// The adjoint row compiled for AVX2+FMA (the same bits).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn adjoint_row_avx2(
+        g: &[f32],
+        y: &[f32],
+        a: &[f32],
+        gn: &[f32],
+        beta: &[f32],
+        gu: &mut [f32],
+        d: &mut [f32],
+    ) {
+        super::adjoint_row_portable(g, y, a, gn, beta, gu, d)
+    }
+
+    /// The leak row compiled for AVX-512 (the same bits).
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn leak_row_avx512(a: &[f32], prev: &[f32], beta: &[f32], u: &mut [f32]) {
+        super::leak_row_portable(a, prev, beta, u)
+    }
+
+    /// The leak row compiled for AVX2+FMA (the same bits).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn leak_row_avx2(a: &[f32], prev: &[f32], beta: &[f32], u: &mut [f32]) {
+        super::leak_row_portable(a, prev, beta, u)
+    }
 }
 
 // ------------------------------------------------------ ISA selection --
@@ -737,6 +805,12 @@ pub fn kernel_kind() -> KernelKind {
 /// reduction `x = n ln2 + r` with `|r| <= ln2/2`, then the degree-7 Taylor
 /// polynomial of `e^r` (truncation error below 5e-9 relative, under f32
 /// precision), then scaling by `2^n` through the exponent bits.
+///
+/// `n` as an integer is read from the bits of `x log2(e) + 1.5 * 2^23`
+/// (where floats are spaced 1 apart, so the low mantissa bits hold `n`):
+/// integer lanes only. The same value as `n as i32`, whose saturating
+/// conversion LLVM did not vectorise (it went lane by lane through scalar
+/// compares, a third of the sigmoid's time).
 #[inline(always)]
 fn exp_f32(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
@@ -745,7 +819,11 @@ fn exp_f32(x: f32) -> f32 {
     // Rounds to the nearest integer for |v| < 2^22.
     const ROUND: f32 = 12_582_912.0;
     let x = x.clamp(-87.0, 88.0);
-    let n = (x * LOG2E + ROUND) - ROUND;
+    let t = x * LOG2E + ROUND;
+    let n = t - ROUND;
+    // |n| <= 127, so `t` stays in [2^23, 2^24) and its bits are ROUND's
+    // plus `n`.
+    let ni = (t.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
     let r = (x - n * LN2_HI) - n * LN2_LO;
     let p = 1.0 / 5040.0;
     let p = p * r + 1.0 / 720.0;
@@ -755,7 +833,7 @@ fn exp_f32(x: f32) -> f32 {
     let p = p * r + 0.5;
     let p = p * r + 1.0;
     let p = p * r + 1.0;
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    let scale = f32::from_bits((ni.wrapping_add(127) as u32) << 23);
     p * scale
 }
 
@@ -763,6 +841,34 @@ fn exp_f32(x: f32) -> f32 {
 fn sigmoid_f32_portable(xs: &mut [f32]) {
     for x in xs.iter_mut() {
         *x = 1.0 / (1.0 + exp_f32(-*x));
+    }
+}
+
+#[inline(always)]
+fn adjoint_row_portable<T: Float>(
+    g: &[T],
+    y: &[T],
+    a: &[T],
+    gn: &[T],
+    beta: &[T],
+    gu: &mut [T],
+    d: &mut [T],
+) {
+    let n = gu.len();
+    let (g, y, a, gn, beta, d) = (&g[..n], &y[..n], &a[..n], &gn[..n], &beta[..n], &mut d[..n]);
+    for k in 0..n {
+        let v = g[k] * y[k] * (T::ONE - y[k]) + a[k] * gn[k];
+        gu[k] = v;
+        d[k] = beta[k] * v;
+    }
+}
+
+#[inline(always)]
+fn leak_row_portable<T: Float>(a: &[T], prev: &[T], beta: &[T], u: &mut [T]) {
+    let n = u.len();
+    let (a, prev, beta) = (&a[..n], &prev[..n], &beta[..n]);
+    for k in 0..n {
+        u[k] = a[k] * prev[k] + beta[k] * u[k];
     }
 }
 
@@ -814,6 +920,38 @@ impl Float for f32 {
             Isa::Portable => {}
         }
         sigmoid_f32_portable(xs)
+    }
+
+    fn adjoint_row(
+        g: &[Self],
+        y: &[Self],
+        a: &[Self],
+        gn: &[Self],
+        beta: &[Self],
+        gu: &mut [Self],
+        d: &mut [Self],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        match isa() {
+            // SAFETY: `isa()` only returns a level the CPU has: AVX-512F.
+            Isa::Avx512 => return unsafe { x86::adjoint_row_avx512(g, y, a, gn, beta, gu, d) },
+            // SAFETY: as above, AVX2 and FMA.
+            Isa::Avx2 => return unsafe { x86::adjoint_row_avx2(g, y, a, gn, beta, gu, d) },
+            Isa::Portable => {}
+        }
+        adjoint_row_portable(g, y, a, gn, beta, gu, d)
+    }
+
+    fn leak_row(a: &[Self], prev: &[Self], beta: &[Self], u: &mut [Self]) {
+        #[cfg(target_arch = "x86_64")]
+        match isa() {
+            // SAFETY: `isa()` only returns a level the CPU has: AVX-512F.
+            Isa::Avx512 => return unsafe { x86::leak_row_avx512(a, prev, beta, u) },
+            // SAFETY: as above, AVX2 and FMA.
+            Isa::Avx2 => return unsafe { x86::leak_row_avx2(a, prev, beta, u) },
+            Isa::Portable => {}
+        }
+        leak_row_portable(a, prev, beta, u)
     }
 
     fn gemm_acc(
@@ -1009,6 +1147,49 @@ mod tests {
                 x86::gemm_avx2_blocked(m, n, k, &a, rsa, csa, &b, n, &mut packed, n, true);
             }
             assert_eq!(direct, packed, "{m}x{n}x{k}");
+        }
+    }
+
+    /// The exponent from the rounding constant's bits is the saturating
+    /// `n as i32` of the earlier formula: the same bits for every input
+    /// (every 97th f32 bit pattern, both signs, and the edges).
+    #[test]
+    fn exp_exponent_from_bits_equals_the_cast() {
+        fn reference(x: f32) -> f32 {
+            const ROUND: f32 = 12_582_912.0;
+            let x = x.clamp(-87.0, 88.0);
+            let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+            let r = (x - n * 0.693_145_75) - n * 1.428_606_8e-6;
+            let mut p = 1.0 / 5040.0;
+            for c in [
+                1.0 / 720.0,
+                1.0 / 120.0,
+                1.0 / 24.0,
+                1.0 / 6.0,
+                0.5,
+                1.0,
+                1.0,
+            ] {
+                p = p * r + c;
+            }
+            p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+        }
+        let edges = [
+            0.0f32,
+            -0.0,
+            87.0,
+            -87.0,
+            88.0,
+            88.1,
+            -87.5,
+            1e30,
+            -1e30,
+            f32::MAX,
+            f32::MIN,
+        ];
+        let grid = (0..u32::MAX / 97).map(|i| f32::from_bits(i.wrapping_mul(97)));
+        for x in grid.chain(edges).filter(|x| !x.is_nan()) {
+            assert_eq!(exp_f32(x).to_bits(), reference(x).to_bits(), "exp({x})");
         }
     }
 

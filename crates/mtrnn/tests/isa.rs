@@ -273,3 +273,30 @@ fn the_variable_picks_the_default() {
         assert_eq!(warnings, usize::from(warned), "{value:?}: {stderr}");
     }
 }
+
+/// The element-wise row kernels of the adjoint and the leak give the same
+/// bits under every kernel set, at lengths that leave vector remainders.
+#[test]
+fn row_kernels_are_bit_identical_across_kernel_sets() {
+    use mtrnn::Float;
+    use rand::{Rng, SeedableRng};
+    let _guard = lock();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(41);
+    let mut v = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-2.0f32..2.0)).collect() };
+    for n in [1usize, 7, 16, 27, 101, 128, 131] {
+        let (g, y, a, gn, beta, u0, prev) = (v(n), v(n), v(n), v(n), v(n), v(n), v(n));
+        let run = |level: Isa| {
+            set_isa(Some(level));
+            let (mut gu, mut d, mut u) = (vec![0f32; n], vec![0f32; n], u0.clone());
+            f32::adjoint_row(&g, &y, &a, &gn, &beta, &mut gu, &mut d);
+            f32::leak_row(&a, &prev, &beta, &mut u);
+            let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            (bits(&gu), bits(&d), bits(&u))
+        };
+        let want = run(Isa::Portable);
+        for level in Isa::available() {
+            assert_eq!(run(level), want, "{level}, length {n}");
+        }
+    }
+    set_isa(None);
+}
