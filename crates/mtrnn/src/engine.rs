@@ -179,13 +179,20 @@ pub(crate) fn forward<T: Float>(
             if s < steps {
                 let xb = &mut ws.x[s * row + b * np..s * row + (b + 1) * np];
                 if valid {
-                    let o = seq.row(s);
-                    for k in 0..n_io {
-                        let mut obs = o[k];
-                        if let Some(nz) = noise {
-                            obs += nz[b][s * n_io + k];
+                    let (o, r, y, xo) = (seq.row(s), &r[..n_io], &yb[..n_io], &mut xb[..n_io]);
+                    match noise {
+                        Some(nz) => {
+                            let nz = &nz[b][s * n_io..(s + 1) * n_io];
+                            for k in 0..n_io {
+                                let obs = o[k] + nz[k];
+                                xo[k] = r[k] * y[k] + (T::ONE - r[k]) * obs;
+                            }
                         }
-                        xb[k] = r[k] * yb[k] + (T::ONE - r[k]) * obs;
+                        None => {
+                            for k in 0..n_io {
+                                xo[k] = r[k] * y[k] + (T::ONE - r[k]) * o[k];
+                            }
+                        }
                     }
                 } else {
                     xb[..n_io].copy_from_slice(&yb[..n_io]);

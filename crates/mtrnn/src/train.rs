@@ -580,16 +580,17 @@ impl<T: Float> Trainer<T> {
                                 ChaCha8Rng::seed_from_u64(derive_seed(seed, e as u64, i as u64));
                             let normal = Normal::new(0.0, noise_std).expect("valid std");
                             let n_io = model.n_io;
-                            (0..data[i].len() * n_io)
-                                .map(|k| {
+                            let mask = &res.noise_mask[..n_io];
+                            // Step by step, channel by channel (one draw
+                            // each, masked channels included).
+                            let mut nz = Vec::with_capacity(data[i].len() * n_io);
+                            for _ in 0..data[i].len() {
+                                for &on in mask {
                                     let z: f64 = normal.sample(&mut rng);
-                                    if res.noise_mask[k % n_io] {
-                                        T::from_f64(z)
-                                    } else {
-                                        T::ZERO
-                                    }
-                                })
-                                .collect()
+                                    nz.push(if on { T::from_f64(z) } else { T::ZERO });
+                                }
+                            }
+                            nz
                         })
                         .collect(),
                 ),
