@@ -108,11 +108,8 @@ pub fn record_sets(
     frames: FrameRecording,
     mut on_sequence: impl FnMut(Role, &SequenceRecord),
 ) -> Result<(Vec<RecordedSet>, Judged)> {
-    let mut mask = match frames {
-        FrameRecording::ArmsMasked(c) => Some(
-            controller::sim::arm_mask(world, c)
-                .map_err(|e| anyhow::anyhow!("the arm mask: {e}"))?,
-        ),
+    let mask = match frames {
+        FrameRecording::ArmsMasked(c) => Some(c),
         _ => None,
     };
     let frames = frames != FrameRecording::Off;
@@ -135,7 +132,7 @@ pub fn record_sets(
             .map(|p| Ok((p.name.clone(), subtasks_of(p)?)))
             .collect::<Result<_>>()?;
         let plan = DatasetPlan::cross(&patterns, positions, seed);
-        let mut records = Vec::new();
+        let mut jobs = Vec::with_capacity(plan.sequences.len());
         for spec in &plan.sequences {
             let schedule = tasks.schedule(&spec.name)?;
             let seg = &schedule.segments()[0];
@@ -151,26 +148,10 @@ pub fn record_sets(
                 instruction_steps: seg.instruction_steps,
                 frames,
             };
-            // The scene without the arms at the sequence's start, for a
-            // mask that starts from it.
-            let background = match &mask {
-                Some(m) if m.config().background => {
-                    world.reset(&spec.position)?;
-                    let c = world.config().camera;
-                    let mut b = vec![0u8; c.frame_len()];
-                    world.render_without_arms_into(&mut b)?;
-                    Some(b)
-                }
-                _ => None,
-            };
-            let mut rec = record_sequence(
-                world,
-                &spec.name,
-                &spec.subtasks,
-                &spec.position,
-                spec.seed,
-                &options,
-            )?;
+            jobs.push((spec, options));
+        }
+        let mut records = Vec::with_capacity(jobs.len());
+        for rec in record_all(world, mask, &jobs)? {
             for s in &rec.subtasks {
                 let v = judge.subtask(s.subtask, &s.start, &s.end)?;
                 judged.successful += v.success as usize;
@@ -178,15 +159,12 @@ pub fn record_sets(
                 if !v.success {
                     eprintln!(
                         "warning: demonstration {} at {} subtask {}: {}",
-                        spec.name,
-                        spec.position.label,
+                        rec.name,
+                        rec.position.label,
                         s.subtask,
                         v.reason.unwrap_or_default()
                     );
                 }
-            }
-            if let Some(m) = &mut mask {
-                mask_record(m, &mut rec, background.as_deref())?;
             }
             on_sequence(role, &rec);
             records.push(rec);
@@ -194,6 +172,94 @@ pub fn record_sets(
         sets.push(RecordedSet { role, records });
     }
     Ok((sets, judged))
+}
+
+/// Records the sequences `jobs` (each with the arms masked out of its
+/// frames when `mask` is given), in order, side by side on the available
+/// cores, each worker on its own copy of `world`. Every sequence starts
+/// from a reset of the world and its own seed, so the records do not
+/// depend on the worker count.
+fn record_all(
+    world: &World,
+    mask: Option<ArmMaskConfig>,
+    jobs: &[(&foldsim::SequenceSpec, RecordOptions)],
+) -> Result<Vec<SequenceRecord>> {
+    let workers = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(jobs.len())
+        .max(1);
+    let run = |w: usize| -> Result<Vec<(usize, SequenceRecord)>> {
+        let mut world = world.clone();
+        let mut mask = match mask {
+            Some(c) => Some(
+                controller::sim::arm_mask(&world, c)
+                    .map_err(|e| anyhow::anyhow!("the arm mask: {e}"))?,
+            ),
+            None => None,
+        };
+        let mut out = Vec::new();
+        for (i, (spec, options)) in jobs.iter().enumerate().skip(w).step_by(workers) {
+            out.push((i, record_one(&mut world, mask.as_mut(), spec, options)?));
+        }
+        Ok(out)
+    };
+    let parts: Vec<Result<Vec<(usize, SequenceRecord)>>> = if workers == 1 {
+        vec![run(0)]
+    } else {
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..workers).map(|w| scope.spawn(move || run(w))).collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join()
+                        .unwrap_or_else(|_| Err(anyhow::anyhow!("a recording worker panicked")))
+                })
+                .collect()
+        })
+    };
+    let mut slots: Vec<Option<SequenceRecord>> = (0..jobs.len()).map(|_| None).collect();
+    for part in parts {
+        for (i, rec) in part? {
+            slots[i] = Some(rec);
+        }
+    }
+    slots
+        .into_iter()
+        .map(|r| r.context("a sequence was not recorded"))
+        .collect()
+}
+
+/// Records one sequence; with `mask`, the arms are masked out of its
+/// frames, from the scene without the arms at its start when the mask
+/// starts from a background.
+fn record_one(
+    world: &mut World,
+    mask: Option<&mut ArmMask>,
+    spec: &foldsim::SequenceSpec,
+    options: &RecordOptions,
+) -> Result<SequenceRecord> {
+    let background = match &mask {
+        Some(m) if m.config().background => {
+            world.reset(&spec.position)?;
+            let c = world.config().camera;
+            let mut b = vec![0u8; c.frame_len()];
+            world.render_without_arms_into(&mut b)?;
+            Some(b)
+        }
+        _ => None,
+    };
+    let mut rec = record_sequence(
+        world,
+        &spec.name,
+        &spec.subtasks,
+        &spec.position,
+        spec.seed,
+        options,
+    )?;
+    if let Some(m) = mask {
+        mask_record(m, &mut rec, background.as_deref())?;
+    }
+    Ok(rec)
 }
 
 /// Masks the arms out of a recorded sequence's frames, step by step from
