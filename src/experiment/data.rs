@@ -310,6 +310,15 @@ pub fn build_dataset(
 ) -> Result<Dataset> {
     let layout = ChannelLayout::nextage().without(&[ChannelLayout::IMAGE])?;
     let mut builder = DatasetBuilder::new(layout);
+    // The frames, copied once (growing a buffer of hundreds of MB by
+    // doubling copies it again and faults in fresh pages each time).
+    builder.reserve_frames(
+        set.records
+            .iter()
+            .flat_map(|r| &r.subtasks)
+            .map(|s| s.frames.as_ref().map_or(0, |f| f.len()))
+            .sum(),
+    );
     builder
         .attribute("generator", json!(generator))
         .attribute("world_config", serde_json::to_value(world)?)

@@ -60,7 +60,12 @@ pub fn train_cae(
             vi.width()
         );
     }
-    let mut pixels = ti.data().to_vec();
+    let extra_len = extra.and_then(|x| x.images()).map_or(0, |x| x.data().len());
+    let val_len = vi.count().div_ceil(VAL_STRIDE) * vi.frame_len();
+    // One allocation for every frame (regrowing a buffer of a GB copies
+    // it again).
+    let mut pixels = Vec::with_capacity(ti.data().len() + extra_len + val_len);
+    pixels.extend_from_slice(ti.data());
     if let Some(extra) = extra {
         let xi = extra
             .images()

@@ -399,6 +399,14 @@ impl DatasetBuilder {
         self.sequences.is_empty()
     }
 
+    /// Reserves room for `bytes` more bytes of frames (for example the
+    /// total of the recordings about to be pushed), so that pushing them
+    /// copies each frame once instead of regrowing the frame buffer. A hint
+    /// only: pushing more or less is fine.
+    pub fn reserve_frames(&mut self, bytes: usize) {
+        self.pixels.reserve(bytes);
+    }
+
     /// Assembles `recordings` by `meta.schedule` and adds the sequence.
     ///
     /// # Errors
