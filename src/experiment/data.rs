@@ -37,21 +37,38 @@ pub fn subtasks_of(pattern: &Pattern) -> Result<Vec<Subtask>> {
 /// # Errors
 /// When the record's arrays do not fit their shapes.
 pub fn recordings(rec: &SequenceRecord) -> Result<Vec<Recording>> {
-    let (w, h) = (rec.width as usize, rec.height as usize);
     rec.subtasks
         .iter()
-        .map(|s| {
-            let n = s.steps();
-            let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-            let mut r = Recording::new(s.subtask.name(), n)
-                .with_group(ChannelLayout::JOINTS, 12, f32s(&s.joints))?
-                .with_group(ChannelLayout::GRIPPERS, 2, f32s(&s.grippers))?;
-            if let Some(px) = &s.frames {
-                r = r.with_frames(Frames::new(n, h, w, px.clone())?)?;
-            }
-            Ok(r)
-        })
+        .map(|s| recording(rec, s, s.frames.clone()))
         .collect()
+}
+
+/// [`recordings`], moving the frames out of `rec` instead of copying them.
+fn into_recordings(mut rec: SequenceRecord) -> Result<Vec<Recording>> {
+    let frames: Vec<Option<Vec<u8>>> = rec.subtasks.iter_mut().map(|s| s.frames.take()).collect();
+    rec.subtasks
+        .iter()
+        .zip(frames)
+        .map(|(s, f)| recording(&rec, s, f))
+        .collect()
+}
+
+/// One subtask of `rec` as a recording, with `frames` (its own).
+fn recording(
+    rec: &SequenceRecord,
+    s: &foldsim::SubtaskRecord,
+    frames: Option<Vec<u8>>,
+) -> Result<Recording> {
+    let (w, h) = (rec.width as usize, rec.height as usize);
+    let n = s.steps();
+    let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    let mut r = Recording::new(s.subtask.name(), n)
+        .with_group(ChannelLayout::JOINTS, 12, f32s(&s.joints))?
+        .with_group(ChannelLayout::GRIPPERS, 2, f32s(&s.grippers))?;
+    if let Some(px) = frames {
+        r = r.with_frames(Frames::new(n, h, w, px)?)?;
+    }
+    Ok(r)
 }
 
 /// The recorded sequences of one role.
@@ -298,7 +315,8 @@ pub fn mask_record(
 
 /// Assembles one role's records into a dataset with the 17-channel layout
 /// (joints, grippers, instruction; the image features are added once the
-/// CAE is trained) and the frames.
+/// CAE is trained) and the frames, copying the frames ([`into_dataset`]
+/// moves them).
 ///
 /// # Errors
 /// When the records do not fit the task set's schedules.
@@ -308,12 +326,45 @@ pub fn build_dataset(
     world: &foldsim::WorldConfig,
     generator: &str,
 ) -> Result<Dataset> {
+    let mut builder = dataset_builder(&set.records, world, generator)?;
+    for rec in &set.records {
+        builder.push(meta_of(rec, set.role, tasks)?, &recordings(rec)?)?;
+    }
+    Ok(builder.build()?)
+}
+
+/// [`build_dataset`], moving the records' frames into the dataset instead
+/// of copying them.
+///
+/// # Errors
+/// As [`build_dataset`].
+pub fn into_dataset(
+    set: RecordedSet,
+    tasks: &TaskSet,
+    world: &foldsim::WorldConfig,
+    generator: &str,
+) -> Result<Dataset> {
+    let mut builder = dataset_builder(&set.records, world, generator)?;
+    for rec in set.records {
+        let meta = meta_of(&rec, set.role, tasks)?;
+        builder.push(meta, &into_recordings(rec)?)?;
+    }
+    Ok(builder.build()?)
+}
+
+/// A builder for `records` with the dataset's attributes and room for
+/// their frames.
+fn dataset_builder(
+    records: &[SequenceRecord],
+    world: &foldsim::WorldConfig,
+    generator: &str,
+) -> Result<DatasetBuilder> {
     let layout = ChannelLayout::nextage().without(&[ChannelLayout::IMAGE])?;
     let mut builder = DatasetBuilder::new(layout);
     // The frames, copied once (growing a buffer of hundreds of MB by
     // doubling copies it again and faults in fresh pages each time).
     builder.reserve_frames(
-        set.records
+        records
             .iter()
             .flat_map(|r| &r.subtasks)
             .map(|s| s.frames.as_ref().map_or(0, |f| f.len()))
@@ -326,19 +377,21 @@ pub fn build_dataset(
             "image_size",
             json!([world.camera.height, world.camera.width]),
         );
-    for rec in &set.records {
-        let meta = SequenceMeta::new(tasks.schedule(&rec.name)?)
-            .with_role(set.role)
-            .with_position(ObjectPosition {
-                label: rec.position.label.clone(),
-                x: rec.position.x,
-                y: rec.position.y,
-                yaw: rec.position.yaw,
-            })
-            .with_seed(rec.seed);
-        builder.push(meta, &recordings(rec)?)?;
-    }
-    Ok(builder.build()?)
+    Ok(builder)
+}
+
+/// The sequence's metadata: its pattern's schedule, role, shirt position
+/// and seed.
+fn meta_of(rec: &SequenceRecord, role: Role, tasks: &TaskSet) -> Result<SequenceMeta> {
+    Ok(SequenceMeta::new(tasks.schedule(&rec.name)?)
+        .with_role(role)
+        .with_position(ObjectPosition {
+            label: rec.position.label.clone(),
+            x: rec.position.x,
+            y: rec.position.y,
+            yaw: rec.position.yaw,
+        })
+        .with_seed(rec.seed))
 }
 
 /// The training and test datasets of the experiment.
@@ -381,9 +434,13 @@ pub fn generate(
         on_sequence,
     )?;
     let gen = "foldsim (motion_switching::experiment)";
+    let mut sets = sets.into_iter();
+    let (Some(train), Some(test)) = (sets.next(), sets.next()) else {
+        bail!("the recording gave no training or no test set");
+    };
     Ok(Datasets {
-        train: build_dataset(&sets[0], tasks, &config.world, gen)?,
-        test: build_dataset(&sets[1], tasks, &config.world, gen)?,
+        train: into_dataset(train, tasks, &config.world, gen)?,
+        test: into_dataset(test, tasks, &config.world, gen)?,
         judged,
     })
 }
@@ -451,7 +508,11 @@ pub fn cae_demonstrations(
         on_sequence,
     )?;
     let gen = "foldsim (motion_switching::experiment, CAE-only frames)";
-    Ok((build_dataset(&sets[0], tasks, &config.world, gen)?, judged))
+    let set = sets
+        .into_iter()
+        .next()
+        .context("the recording gave no set")?;
+    Ok((into_dataset(set, tasks, &config.world, gen)?, judged))
 }
 
 /// Held-out demonstrations for the CAE's validation (early stopping and
@@ -483,7 +544,11 @@ pub fn cae_validation_demonstrations(
         on_sequence,
     )?;
     let gen = "foldsim (motion_switching::experiment, CAE validation frames)";
-    build_dataset(&sets[0], tasks, &config.world, gen)
+    let set = sets
+        .into_iter()
+        .next()
+        .context("the recording gave no set")?;
+    into_dataset(set, tasks, &config.world, gen)
 }
 
 #[cfg(test)]
