@@ -891,6 +891,58 @@ fn bn_geometry(dims: &[usize]) -> Result<(usize, usize, usize)> {
     Ok((dims[0], dims[1], dims[2..].iter().product()))
 }
 
+/// Channels whose sums [`channel_sums`] runs side by side.
+const SUM_LANES: usize = 4;
+
+/// For each channel `ch` of two `[n, c, hw]` arrays `a` and `b`, the two
+/// f64 sums of `f(ch, a, b)` over the channel's elements, image by image,
+/// each image's positions in order: one fixed order per sum, the same
+/// whatever the grouping, so the bits do not depend on it. `SUM_LANES`
+/// channels are summed side by side, their dependency chains interleaved
+/// (one channel at a time waited on each add's latency).
+fn channel_sums<F>(n: usize, c: usize, hw: usize, a: &[f32], b: &[f32], f: F) -> Vec<(f64, f64)>
+where
+    F: Fn(usize, f32, f32) -> (f64, f64) + Sync,
+{
+    let groups: Vec<Vec<(f64, f64)>> = (0..c.div_ceil(SUM_LANES))
+        .into_par_iter()
+        .map(|group| {
+            let ch0 = group * SUM_LANES;
+            let lanes = SUM_LANES.min(c - ch0);
+            let mut acc = [(0f64, 0f64); SUM_LANES];
+            let row = |i: usize, q: usize| {
+                let o = (i * c + ch0 + q) * hw;
+                (&a[o..o + hw], &b[o..o + hw])
+            };
+            if lanes == SUM_LANES {
+                for i in 0..n {
+                    let rows: [(&[f32], &[f32]); SUM_LANES] = std::array::from_fn(|q| row(i, q));
+                    for j in 0..hw {
+                        for (q, (ra, rb)) in rows.iter().enumerate() {
+                            let (u, v) = f(ch0 + q, ra[j], rb[j]);
+                            acc[q].0 += u;
+                            acc[q].1 += v;
+                        }
+                    }
+                }
+            } else {
+                for (q, sum) in acc.iter_mut().enumerate().take(lanes) {
+                    for i in 0..n {
+                        let (ra, rb) = row(i, q);
+                        for (&x, &y) in ra.iter().zip(rb) {
+                            let (u, v) = f(ch0 + q, x, y);
+                            sum.0 += u;
+                            sum.1 += v;
+                        }
+                    }
+                }
+            }
+            acc[..lanes].to_vec()
+        })
+        .collect();
+    groups.concat()
+}
+
 impl BatchNormOp {
     /// Mean and inverse standard deviation per channel (computing and
     /// recording batch statistics in training mode).
@@ -922,16 +974,12 @@ impl BatchNormOp {
                     if count == 0 {
                         bail!("cae-batch-norm: empty batch")
                     }
-                    let (mean, var): (Vec<f32>, Vec<f32>) = (0..c)
-                        .into_par_iter()
-                        .map(|ch| {
-                            let (mut s, mut s2) = (0f64, 0f64);
-                            for i in 0..n {
-                                for &v in &x[(i * c + ch) * hw..(i * c + ch + 1) * hw] {
-                                    s += v as f64;
-                                    s2 += (v as f64) * (v as f64);
-                                }
-                            }
+                    let (mean, var): (Vec<f32>, Vec<f32>) =
+                        channel_sums(n, c, hw, x, x, |_, v, _| {
+                            (v as f64, (v as f64) * (v as f64))
+                        })
+                        .into_iter()
+                        .map(|(s, s2)| {
                             let m = s / count as f64;
                             ((m as f32), ((s2 / count as f64 - m * m).max(0.0)) as f32)
                         })
@@ -1022,20 +1070,9 @@ impl CustomOp3 for BatchNormOp {
                 .zip(rd.par_chunks(hw).zip(gd.par_chunks(hw)))
                 .for_each(|(o, (r, g))| activation_grad(act, r, g, o));
         }
-        let sums: Vec<(f64, f64)> = (0..c)
-            .into_par_iter()
-            .map(|ch| {
-                let (mut sg, mut sgx) = (0f64, 0f64);
-                for i in 0..n {
-                    let r = (i * c + ch) * hw..(i * c + ch + 1) * hw;
-                    for (&g, &v) in gp[r.clone()].iter().zip(&xd[r]) {
-                        sg += g as f64;
-                        sgx += g as f64 * ((v - mean[ch]) * inv[ch]) as f64;
-                    }
-                }
-                (sg, sgx)
-            })
-            .collect();
+        let sums = channel_sums(n, c, hw, &gp, xd, |ch, g, v| {
+            (g as f64, g as f64 * ((v - mean[ch]) * inv[ch]) as f64)
+        });
         let train = matches!(self.mode, BnMode::Train(_));
         let count = (n * hw) as f64;
         let gx = if x.track_op() && hw > 0 {
@@ -1242,4 +1279,47 @@ pub fn mse(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
     let p = check_input(pred, "mse prediction")?;
     let t = check_input(target, "mse target")?;
     crate::tape::apply2(&p, &t, MseOp)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `channel_sums` gives the bits of one channel at a time, summed
+    /// image by image in order (the loop it replaced), for channel counts
+    /// with and without a remainder of `SUM_LANES`.
+    #[test]
+    fn channel_sums_match_the_one_channel_loop_bit_for_bit() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 7.0
+        };
+        for (n, c, hw) in [(3, 6, 37), (2, 16, 50), (4, 3, 9), (1, 1, 5), (5, 64, 31)] {
+            let a: Vec<f32> = (0..n * c * hw).map(|_| next()).collect();
+            let b: Vec<f32> = (0..n * c * hw).map(|_| next()).collect();
+            let f =
+                |ch: usize, x: f32, y: f32| (x as f64, x as f64 * ((y - 0.3) * ch as f32) as f64);
+            let got = channel_sums(n, c, hw, &a, &b, f);
+            for (ch, &(u, v)) in got.iter().enumerate() {
+                let (mut su, mut sv) = (0f64, 0f64);
+                for i in 0..n {
+                    let r = (i * c + ch) * hw..(i * c + ch + 1) * hw;
+                    for (&x, &y) in a[r.clone()].iter().zip(&b[r]) {
+                        let (p, q) = f(ch, x, y);
+                        su += p;
+                        sv += q;
+                    }
+                }
+                assert_eq!(
+                    (u.to_bits(), v.to_bits()),
+                    (su.to_bits(), sv.to_bits()),
+                    "{n}x{c}x{hw} channel {ch}"
+                );
+            }
+            assert_eq!(got.len(), c);
+        }
+    }
 }
