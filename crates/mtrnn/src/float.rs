@@ -584,46 +584,32 @@ mod x86 {
         super::sigmoid_f32_portable(xs)
     }
 
-    /// The adjoint row compiled for AVX-512 (Rust never fuses a multiply
-    /// and an add on its own: the same bits as the portable loop).
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn adjoint_row_avx512(
-        g: &[f32],
-        y: &[f32],
-        a: &[f32],
-        gn: &[f32],
-        beta: &[f32],
-        gu: &mut [f32],
-        d: &mut [f32],
-    ) {
-        super::adjoint_row_portable(g, y, a, gn, beta, gu, d)
+    /// Compiles a portable element-wise loop once more per x86 level:
+    /// `$avx512` with AVX-512F, `$avx2` with AVX2 and FMA. Rust never fuses
+    /// a multiply and an add on its own, so each gives the portable loop's
+    /// bits, in wider lanes. Callers must check that the CPU has the level.
+    macro_rules! per_level {
+        ($portable:path => $avx512:ident, $avx2:ident ($($arg:ident: $ty:ty),*)) => {
+            /// The portable loop compiled for AVX-512F (the same bits).
+            #[target_feature(enable = "avx512f")]
+            pub(super) unsafe fn $avx512($($arg: $ty),*) {
+                $portable($($arg),*)
+            }
+
+            /// The portable loop compiled for AVX2 and FMA (the same bits).
+            #[target_feature(enable = "avx2,fma")]
+            pub(super) unsafe fn $avx2($($arg: $ty),*) {
+                $portable($($arg),*)
+            }
+        };
     }
 
-    /// The adjoint row compiled for AVX2+FMA (the same bits).
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn adjoint_row_avx2(
-        g: &[f32],
-        y: &[f32],
-        a: &[f32],
-        gn: &[f32],
-        beta: &[f32],
-        gu: &mut [f32],
-        d: &mut [f32],
-    ) {
-        super::adjoint_row_portable(g, y, a, gn, beta, gu, d)
-    }
-
-    /// The leak row compiled for AVX-512 (the same bits).
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn leak_row_avx512(a: &[f32], prev: &[f32], beta: &[f32], u: &mut [f32]) {
-        super::leak_row_portable(a, prev, beta, u)
-    }
-
-    /// The leak row compiled for AVX2+FMA (the same bits).
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn leak_row_avx2(a: &[f32], prev: &[f32], beta: &[f32], u: &mut [f32]) {
-        super::leak_row_portable(a, prev, beta, u)
-    }
+    per_level!(super::adjoint_row_portable => adjoint_row_avx512, adjoint_row_avx2(
+        g: &[f32], y: &[f32], a: &[f32], gn: &[f32], beta: &[f32], gu: &mut [f32], d: &mut [f32]
+    ));
+    per_level!(super::leak_row_portable => leak_row_avx512, leak_row_avx2(
+        a: &[f32], prev: &[f32], beta: &[f32], u: &mut [f32]
+    ));
 }
 
 // ------------------------------------------------------ ISA selection --
