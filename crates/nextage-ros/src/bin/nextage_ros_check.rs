@@ -99,11 +99,15 @@ fn main() {
 }
 
 fn run(bridge: &Bridge, args: &Args) -> i32 {
+    // Ctrl-C is a clean stop whichever call noticed it (a command's
+    // error reads "robot failure: interrupted ...", a read's "interrupted
+    // ..."): one message, exit 0.
     let fail = |e: &dyn std::fmt::Display| {
-        println!("stopped: {e}");
         if bridge.interrupted() {
+            println!("stopped: interrupted (Ctrl-C)");
             0
         } else {
+            println!("stopped: {e}");
             1
         }
     };
