@@ -572,18 +572,6 @@ mod x86 {
         }
     }
 
-    /// The vectorisable sigmoid compiled for AVX-512.
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn sigmoid_avx512(xs: &mut [f32]) {
-        super::sigmoid_f32_portable(xs)
-    }
-
-    /// The vectorisable sigmoid compiled for AVX2+FMA.
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn sigmoid_avx2(xs: &mut [f32]) {
-        super::sigmoid_f32_portable(xs)
-    }
-
     /// Compiles a portable element-wise loop once more per x86 level:
     /// `$avx512` with AVX-512F, `$avx2` with AVX2 and FMA. Rust never fuses
     /// a multiply and an add on its own, so each gives the portable loop's
@@ -604,6 +592,7 @@ mod x86 {
         };
     }
 
+    per_level!(super::sigmoid_f32_portable => sigmoid_avx512, sigmoid_avx2(xs: &mut [f32]));
     per_level!(super::adjoint_row_portable => adjoint_row_avx512, adjoint_row_avx2(
         g: &[f32], y: &[f32], a: &[f32], gn: &[f32], beta: &[f32], gu: &mut [f32], d: &mut [f32]
     ));
@@ -858,6 +847,24 @@ fn leak_row_portable<T: Float>(a: &[T], prev: &[T], beta: &[T], u: &mut [T]) {
     }
 }
 
+/// Runs the `x86` copy of a portable loop ([`x86`]'s `per_level!` pair)
+/// for the level in use, else the portable loop itself; returns from the
+/// calling function.
+macro_rules! by_level {
+    ($portable:ident, $avx512:ident, $avx2:ident, ($($arg:expr),*)) => {{
+        #[cfg(target_arch = "x86_64")]
+        match isa() {
+            // SAFETY: `isa()` only returns a level the CPU has (every
+            // level passes `Isa::clamp_to_cpu`): AVX-512F for `Avx512`,
+            // AVX2 and FMA for `Avx2`.
+            Isa::Avx512 => return unsafe { x86::$avx512($($arg),*) },
+            Isa::Avx2 => return unsafe { x86::$avx2($($arg),*) },
+            Isa::Portable => {}
+        }
+        $portable($($arg),*)
+    }};
+}
+
 impl Float for f32 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
@@ -896,16 +903,7 @@ impl Float for f32 {
     }
 
     fn sigmoid_inplace(xs: &mut [Self]) {
-        #[cfg(target_arch = "x86_64")]
-        match isa() {
-            // SAFETY: `isa()` only returns a level the CPU has (every
-            // level passes `Isa::clamp_to_cpu`): here AVX-512F.
-            Isa::Avx512 => return unsafe { x86::sigmoid_avx512(xs) },
-            // SAFETY: as above, AVX2 and FMA.
-            Isa::Avx2 => return unsafe { x86::sigmoid_avx2(xs) },
-            Isa::Portable => {}
-        }
-        sigmoid_f32_portable(xs)
+        by_level!(sigmoid_f32_portable, sigmoid_avx512, sigmoid_avx2, (xs))
     }
 
     fn adjoint_row(
@@ -917,27 +915,21 @@ impl Float for f32 {
         gu: &mut [Self],
         d: &mut [Self],
     ) {
-        #[cfg(target_arch = "x86_64")]
-        match isa() {
-            // SAFETY: `isa()` only returns a level the CPU has: AVX-512F.
-            Isa::Avx512 => return unsafe { x86::adjoint_row_avx512(g, y, a, gn, beta, gu, d) },
-            // SAFETY: as above, AVX2 and FMA.
-            Isa::Avx2 => return unsafe { x86::adjoint_row_avx2(g, y, a, gn, beta, gu, d) },
-            Isa::Portable => {}
-        }
-        adjoint_row_portable(g, y, a, gn, beta, gu, d)
+        by_level!(
+            adjoint_row_portable,
+            adjoint_row_avx512,
+            adjoint_row_avx2,
+            (g, y, a, gn, beta, gu, d)
+        )
     }
 
     fn leak_row(a: &[Self], prev: &[Self], beta: &[Self], u: &mut [Self]) {
-        #[cfg(target_arch = "x86_64")]
-        match isa() {
-            // SAFETY: `isa()` only returns a level the CPU has: AVX-512F.
-            Isa::Avx512 => return unsafe { x86::leak_row_avx512(a, prev, beta, u) },
-            // SAFETY: as above, AVX2 and FMA.
-            Isa::Avx2 => return unsafe { x86::leak_row_avx2(a, prev, beta, u) },
-            Isa::Portable => {}
-        }
-        leak_row_portable(a, prev, beta, u)
+        by_level!(
+            leak_row_portable,
+            leak_row_avx512,
+            leak_row_avx2,
+            (a, prev, beta, u)
+        )
     }
 
     fn gemm_acc(
