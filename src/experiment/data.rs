@@ -37,29 +37,32 @@ pub fn subtasks_of(pattern: &Pattern) -> Result<Vec<Subtask>> {
 /// # Errors
 /// When the record's arrays do not fit their shapes.
 pub fn recordings(rec: &SequenceRecord) -> Result<Vec<Recording>> {
+    let size = (rec.width as usize, rec.height as usize);
     rec.subtasks
         .iter()
-        .map(|s| recording(rec, s, s.frames.clone()))
+        .map(|s| recording(size, s, s.frames.clone()))
         .collect()
 }
 
 /// [`recordings`], moving the frames out of `rec` instead of copying them.
 fn into_recordings(mut rec: SequenceRecord) -> Result<Vec<Recording>> {
-    let frames: Vec<Option<Vec<u8>>> = rec.subtasks.iter_mut().map(|s| s.frames.take()).collect();
+    let size = (rec.width as usize, rec.height as usize);
     rec.subtasks
-        .iter()
-        .zip(frames)
-        .map(|(s, f)| recording(&rec, s, f))
+        .iter_mut()
+        .map(|s| {
+            let frames = s.frames.take();
+            recording(size, s, frames)
+        })
         .collect()
 }
 
-/// One subtask of `rec` as a recording, with `frames` (its own).
+/// One subtask of a `(width, height)` record as a recording, with
+/// `frames` (its own).
 fn recording(
-    rec: &SequenceRecord,
+    (w, h): (usize, usize),
     s: &foldsim::SubtaskRecord,
     frames: Option<Vec<u8>>,
 ) -> Result<Recording> {
-    let (w, h) = (rec.width as usize, rec.height as usize);
     let n = s.steps();
     let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
     let mut r = Recording::new(s.subtask.name(), n)
