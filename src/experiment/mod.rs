@@ -296,6 +296,12 @@ impl Results {
     }
 }
 
+/// Epochs an ensemble member trains per turn when the members take turns
+/// on fewer cores ([`models::take_turns`]): long enough that moving a
+/// member's state between cores costs nothing measurable, short enough
+/// that the members end within a turn of each other.
+const MEMBER_TURN_EPOCHS: usize = 10;
+
 impl Experiment {
     /// An experiment with the given settings.
     pub fn new(config: ExperimentConfig, options: RunOptions) -> Self {
@@ -579,6 +585,9 @@ impl Experiment {
                 ..c.mtrnn.clone()
             })
             .collect();
+        let workers = std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .min(members);
         println!(
             "mtrnn: training {}/{}/{} on {} sequences for {} epochs{}",
             train.width(),
@@ -589,7 +598,7 @@ impl Experiment {
             if members > 1 {
                 let seeds: Vec<String> = stages.iter().map(|s| s.seed.to_string()).collect();
                 format!(
-                    ", an ensemble of {members} (seeds {}), side by side, one thread each",
+                    ", an ensemble of {members} (seeds {}) taking turns on {workers} threads",
                     seeds.join(", ")
                 )
             } else {
@@ -601,44 +610,50 @@ impl Experiment {
             rd.write(log, b"")?;
         }
         // One member: the trainer's own threads and progress bar. Several:
-        // the members side by side, one thread each (the trainer's results
-        // do not depend on its thread count, and whole members in parallel
-        // waste no time on the per-step hand-offs between threads).
+        // the members take turns on one thread per core, one thread each at
+        // a time (the trainer's results do not depend on its thread count or
+        // on which thread runs an epoch; whole members in parallel waste no
+        // time on the per-step hand-offs between threads, and no more
+        // members run at once than there are cores).
         let (threads, progress) = if members == 1 {
             (0, self.options.progress)
         } else {
             (1, false)
         };
-        let paths: Vec<PathBuf> = logs.iter().map(|l| rd.path(l)).collect();
-        let results: Vec<Result<(Mtrnn<f32>, models::MtrnnOutcome)>> =
-            std::thread::scope(|scope| {
-                let handles: Vec<_> = stages
-                    .iter()
-                    .zip(&paths)
-                    .map(|(stage, log)| {
-                        let seqs = &seqs;
-                        scope.spawn(move || {
-                            let log = Some(log.clone());
-                            models::train_mtrnn(stage, train.layout(), seqs, log, progress, threads)
-                        })
-                    })
-                    .collect();
-                handles
-                    .into_iter()
-                    .map(|h| {
-                        h.join()
-                            .unwrap_or_else(|_| Err(anyhow::anyhow!("an MTRNN trainer panicked")))
-                    })
-                    .collect()
-            });
+        let mut trainers = stages
+            .iter()
+            .zip(&logs)
+            .map(|(stage, log)| {
+                models::mtrnn_trainer(stage, train.layout(), Some(rd.path(log)), progress, threads)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let reports = if members == 1 {
+            vec![trainers[0].fit(&seqs, None)?]
+        } else {
+            let mut runs = trainers
+                .iter_mut()
+                .map(|t| t.begin_fit(&seqs, None))
+                .collect::<mtrnn::Result<Vec<_>>>()?;
+            models::take_turns(&mut runs, workers, |run| {
+                for _ in 0..MEMBER_TURN_EPOCHS {
+                    if !run.epoch()? {
+                        return Ok(false);
+                    }
+                }
+                Ok(!run.done())
+            })?;
+            runs.into_iter()
+                .map(|r| r.finish())
+                .collect::<mtrnn::Result<Vec<_>>>()?
+        };
         let mut trained = Vec::with_capacity(members);
         let mut outcomes = Vec::with_capacity(members);
-        for (k, r) in results.into_iter().enumerate() {
-            let (m, outcome) = r?;
+        for (k, (t, report)) in trainers.into_iter().zip(&reports).enumerate() {
+            let m = t.into_model();
             m.save(rd.path(&weights[k]))?;
             rd.wrote(&weights[k]);
             trained.push(m);
-            outcomes.push(outcome);
+            outcomes.push(models::mtrnn_outcome(report));
         }
         let outcome = models::MtrnnOutcome::of_members(&outcomes, started.elapsed().as_secs_f64());
         rd.write(

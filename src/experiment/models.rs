@@ -271,24 +271,25 @@ impl MtrnnOutcome {
     }
 }
 
-/// Trains the MTRNN on the normalised training sequences. The instruction
-/// channels are inputs only (loss weight 0): predicting when instructions
-/// come would make the network keep time instead of resting in the
-/// instruction phase's point attractor.
+/// The trainer of one MTRNN on the normalised training sequences
+/// ([`Trainer::fit`] it, or take its epochs in turns with
+/// [`Trainer::begin_fit`] and [`take_turns`]). The instruction channels are
+/// inputs only (loss weight 0): predicting when instructions come would make
+/// the network keep time instead of resting in the instruction phase's point
+/// attractor.
 ///
 /// `threads` is the trainer's worker count (0: one per core); the result
 /// does not depend on it.
 ///
 /// # Errors
 /// When the configuration is invalid.
-pub fn train_mtrnn(
+pub fn mtrnn_trainer(
     stage: &MtrnnStage,
     layout: &ChannelLayout,
-    data: &[Sequence<f32>],
     log_csv: Option<std::path::PathBuf>,
     progress: bool,
     threads: usize,
-) -> Result<(Mtrnn<f32>, MtrnnOutcome)> {
+) -> Result<Trainer<f32>> {
     let config = mtrnn_config(stage, layout);
     let model = Mtrnn::<f32>::new(config, stage.seed)?;
     let motor = [ChannelLayout::JOINTS, ChannelLayout::GRIPPERS];
@@ -320,16 +321,71 @@ pub fn train_mtrnn(
         threads,
         ..Default::default()
     };
-    let mut trainer = Trainer::new(model, tc)?;
-    let report = trainer.fit(data, None)?;
-    let final_loss = report.history.last().map(|s| s.train_loss);
-    Ok((
-        trainer.into_model(),
-        MtrnnOutcome {
-            epochs: report.epochs_completed,
-            final_loss,
-            seconds: report.seconds,
-            member_final_losses: Vec::new(),
-        },
-    ))
+    Ok(Trainer::new(model, tc)?)
+}
+
+/// What a trainer's run did, as the MTRNN stage reports it.
+pub fn mtrnn_outcome(report: &mtrnn::TrainReport) -> MtrnnOutcome {
+    MtrnnOutcome {
+        epochs: report.epochs_completed,
+        final_loss: report.history.last().map(|s| s.train_loss),
+        seconds: report.seconds,
+        member_final_losses: Vec::new(),
+    }
+}
+
+/// Drives `jobs` to their ends on `workers` threads: a worker takes the job
+/// that has waited longest, gives it one `turn` and puts it back unless the
+/// turn returned `Ok(false)` (done). A job's turns never overlap and come
+/// in order; every worker is busy while at least as many jobs are left as
+/// there are workers, whatever the job count. The first error stops every
+/// worker at its next turn and is returned.
+///
+/// # Errors
+/// The first turn's error, or a worker's panic.
+pub fn take_turns<J: Send>(
+    jobs: &mut [J],
+    workers: usize,
+    turn: impl Fn(&mut J) -> Result<bool> + Sync,
+) -> Result<()> {
+    use std::collections::VecDeque;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Mutex;
+    let queue: Mutex<VecDeque<&mut J>> = Mutex::new(jobs.iter_mut().collect());
+    let failed = AtomicBool::new(false);
+    let first_error: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    let work = || loop {
+        if failed.load(Ordering::Relaxed) {
+            return;
+        }
+        let Some(job) = queue.lock().unwrap_or_else(|e| e.into_inner()).pop_front() else {
+            return;
+        };
+        match turn(&mut *job) {
+            Ok(true) => queue
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .push_back(job),
+            Ok(false) => {}
+            Err(e) => {
+                failed.store(true, Ordering::Relaxed);
+                first_error
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .get_or_insert(e);
+                return;
+            }
+        }
+    };
+    let panicked = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..workers.max(1)).map(|_| s.spawn(&work)).collect();
+        handles.into_iter().any(|h| h.join().is_err())
+    });
+    if let Some(e) = first_error.into_inner().unwrap_or_else(|e| e.into_inner()) {
+        return Err(e);
+    }
+    if panicked {
+        anyhow::bail!("a training worker panicked");
+    }
+    Ok(())
 }

@@ -114,5 +114,6 @@ pub use model::{Generation, GroupLayout, GroupState, InitialState, Mtrnn, State}
 pub use pca::{pca_group, GroupPca, Pca};
 pub use recognise::{recognise, Recognition, RecognitionConfig};
 pub use train::{
-    EarlyStopping, EpochStats, Gradients, LrSchedule, Optimizer, TrainConfig, TrainReport, Trainer,
+    EarlyStopping, EpochStats, Fit, Gradients, LrSchedule, Optimizer, TrainConfig, TrainReport,
+    Trainer,
 };

@@ -872,12 +872,31 @@ impl<T: Float> Trainer<T> {
 
     /// Trains until `epochs` is reached or early stopping ends the run.
     /// `val`, when given, is the monitored set for early stopping and
-    /// `restore_best`.
+    /// `restore_best`. [`Trainer::begin_fit`] does the same one epoch at a
+    /// time.
     pub fn fit(
         &mut self,
         train: &[Sequence<T>],
         val: Option<&[Sequence<T>]>,
     ) -> Result<TrainReport> {
+        let mut run = self.begin_fit(train, val)?;
+        while run.epoch()? {}
+        run.finish()
+    }
+
+    /// [`Trainer::fit`] as a [`Fit`] to drive by hand, one epoch per
+    /// [`Fit::epoch`]: for callers that schedule several trainers on fewer
+    /// cores (an ensemble's members taking turns on a pool of threads).
+    /// The epochs, their log rows and the trained model are the same as
+    /// `fit`'s, however the calls are spread over time and threads.
+    ///
+    /// # Errors
+    /// When the data does not fit the model, or the log cannot be opened.
+    pub fn begin_fit<'a>(
+        &'a mut self,
+        train: &'a [Sequence<T>],
+        val: Option<&'a [Sequence<T>]>,
+    ) -> Result<Fit<'a, T>> {
         let start = Instant::now();
         self.check_data(train, "training")?;
         if let Some(v) = val {
@@ -896,87 +915,77 @@ impl<T: Float> Trainer<T> {
         } else {
             indicatif::ProgressBar::hidden()
         };
-        let mut history = Vec::new();
-        let mut log = match &self.cfg.log_csv {
+        let log = match &self.cfg.log_csv {
             Some(p) => Some(CsvLog::open(p, self.state.epoch)?),
             None => None,
         };
-        while self.state.epoch < self.cfg.epochs && !self.state.stopped {
-            let mut stats = self.train_epoch(train)?;
-            if let Some(v) = val {
-                stats.val_loss = Some(self.evaluate(v)?);
-            }
-            let monitored = stats.val_loss.unwrap_or(stats.train_loss);
-            let min_delta = self
-                .cfg
-                .early_stopping
-                .as_ref()
-                .map_or(0.0, |e| e.min_delta);
-            let improved = match self.state.best_loss_bits {
-                None => true,
-                Some(b) => monitored < f64::from_bits(b) - min_delta,
-            };
-            if improved {
-                self.state.best_loss_bits = Some(monitored.to_bits());
-                self.state.best_epoch = stats.epoch;
-                self.state.bad_epochs = 0;
-                if self.cfg.restore_best {
-                    self.best_params = Some([
-                        self.model.w.clone(),
-                        self.model.bias.clone(),
-                        self.model.u0.clone(),
-                    ]);
-                }
-            } else {
-                self.state.bad_epochs += 1;
-            }
-            if let Some(es) = &self.cfg.early_stopping {
-                if self.state.bad_epochs >= es.patience.max(1) {
-                    self.state.stopped = true;
-                }
-            }
-            if let Some(l) = log.as_mut() {
-                l.write(&stats, start.elapsed().as_secs_f64())?;
-            }
-            bar.set_position(self.state.epoch as u64);
-            bar.set_message(format!(
-                "loss {:.3e}{}",
-                stats.train_loss,
-                stats
-                    .val_loss
-                    .map_or(String::new(), |v| format!(" val {v:.3e}"))
-            ));
-            history.push(stats);
-            if let Some(p) = self.cfg.checkpoint.clone() {
-                let every = self.cfg.checkpoint_every.max(1);
-                if self.state.epoch.is_multiple_of(every) {
-                    self.save_checkpoint(&p)?;
-                }
-            }
-        }
-        bar.finish_and_clear();
-        let stopped_early = self.state.stopped;
-        if let Some(p) = self.cfg.checkpoint.clone() {
-            self.save_checkpoint(&p)?;
-        }
-        if self.cfg.restore_best {
-            if let Some([w, b, u]) = self.best_params.clone() {
-                self.model.w = w;
-                self.model.bias = b;
-                self.model.u0 = u;
-                self.model.rebuild();
-            }
-        }
-        Ok(TrainReport {
-            epochs_completed: self.state.epoch,
-            stopped_early,
-            best: self
-                .state
-                .best_loss_bits
-                .map(|b| (f64::from_bits(b), self.state.best_epoch)),
-            history,
-            seconds: start.elapsed().as_secs_f64(),
+        Ok(Fit {
+            trainer: self,
+            train,
+            val,
+            start,
+            bar,
+            log,
+            history: Vec::new(),
         })
+    }
+
+    /// Book-keeping after an epoch: the best loss (and parameters), early
+    /// stopping, the log row, the progress bar and the checkpoint.
+    fn after_epoch(
+        &mut self,
+        stats: &EpochStats,
+        log: Option<&mut CsvLog>,
+        bar: &indicatif::ProgressBar,
+        elapsed: f64,
+    ) -> Result<()> {
+        let monitored = stats.val_loss.unwrap_or(stats.train_loss);
+        let min_delta = self
+            .cfg
+            .early_stopping
+            .as_ref()
+            .map_or(0.0, |e| e.min_delta);
+        let improved = match self.state.best_loss_bits {
+            None => true,
+            Some(b) => monitored < f64::from_bits(b) - min_delta,
+        };
+        if improved {
+            self.state.best_loss_bits = Some(monitored.to_bits());
+            self.state.best_epoch = stats.epoch;
+            self.state.bad_epochs = 0;
+            if self.cfg.restore_best {
+                self.best_params = Some([
+                    self.model.w.clone(),
+                    self.model.bias.clone(),
+                    self.model.u0.clone(),
+                ]);
+            }
+        } else {
+            self.state.bad_epochs += 1;
+        }
+        if let Some(es) = &self.cfg.early_stopping {
+            if self.state.bad_epochs >= es.patience.max(1) {
+                self.state.stopped = true;
+            }
+        }
+        if let Some(l) = log {
+            l.write(stats, elapsed)?;
+        }
+        bar.set_position(self.state.epoch as u64);
+        bar.set_message(format!(
+            "loss {:.3e}{}",
+            stats.train_loss,
+            stats
+                .val_loss
+                .map_or(String::new(), |v| format!(" val {v:.3e}"))
+        ));
+        if let Some(p) = self.cfg.checkpoint.clone() {
+            let every = self.cfg.checkpoint_every.max(1);
+            if self.state.epoch.is_multiple_of(every) {
+                self.save_checkpoint(&p)?;
+            }
+        }
+        Ok(())
     }
 
     /// Saves model, optimizer state, counters and settings, atomically, so
@@ -1121,6 +1130,104 @@ fn kept_rows(text: &str, epoch: usize) -> (Vec<&str>, f64) {
 }
 
 /// The MTRNN loss log (see [`TrainConfig::log_csv`]).
+/// A [`Trainer::fit`] in progress, from [`Trainer::begin_fit`]: each
+/// [`Fit::epoch`] trains one epoch, [`Fit::finish`] ends the run as `fit`
+/// does (the last checkpoint, the best parameters restored) and reports.
+///
+/// ```
+/// use mtrnn::{Mtrnn, MtrnnConfig, Sequence, TrainConfig, Trainer};
+/// let rows = [[0.2f32, 0.8], [0.5, 0.5], [0.8, 0.2], [0.5, 0.5]];
+/// let data = vec![Sequence::from_rows(&rows)?];
+/// let config = MtrnnConfig::three_level(2, 6, 3, 1.0, 4.0, 16.0);
+/// let cfg = TrainConfig { epochs: 3, ..Default::default() };
+/// let mut trainer = Trainer::new(Mtrnn::<f32>::new(config, 1)?, cfg)?;
+/// let mut run = trainer.begin_fit(&data, None)?;
+/// let mut epochs = 0;
+/// while run.epoch()? {
+///     epochs += 1; // another trainer could take a turn here
+/// }
+/// assert_eq!((epochs, run.finish()?.epochs_completed), (3, 3));
+/// # Ok::<(), mtrnn::MtrnnError>(())
+/// ```
+pub struct Fit<'a, T: Float> {
+    trainer: &'a mut Trainer<T>,
+    train: &'a [Sequence<T>],
+    val: Option<&'a [Sequence<T>]>,
+    start: Instant,
+    bar: indicatif::ProgressBar,
+    log: Option<CsvLog>,
+    history: Vec<EpochStats>,
+}
+
+impl<T: Float> std::fmt::Debug for Fit<'_, T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Fit")
+            .field("epoch", &self.trainer.state.epoch)
+            .field("epochs", &self.trainer.cfg.epochs)
+            .field("stopped", &self.trainer.state.stopped)
+            .finish_non_exhaustive()
+    }
+}
+
+impl<T: Float> Fit<'_, T> {
+    /// Whether the run is over (the epochs reached or stopped early).
+    pub fn done(&self) -> bool {
+        self.trainer.state.epoch >= self.trainer.cfg.epochs || self.trainer.state.stopped
+    }
+
+    /// Trains one epoch unless the run is over; `Ok(true)` when it did.
+    ///
+    /// # Errors
+    /// As [`Trainer::train_epoch`], [`Trainer::evaluate`], or when the log
+    /// or a checkpoint cannot be written.
+    pub fn epoch(&mut self) -> Result<bool> {
+        if self.done() {
+            return Ok(false);
+        }
+        let t = &mut *self.trainer;
+        let mut stats = t.train_epoch(self.train)?;
+        if let Some(v) = self.val {
+            stats.val_loss = Some(t.evaluate(v)?);
+        }
+        let elapsed = self.start.elapsed().as_secs_f64();
+        t.after_epoch(&stats, self.log.as_mut(), &self.bar, elapsed)?;
+        self.history.push(stats);
+        Ok(true)
+    }
+
+    /// Ends the run as [`Trainer::fit`] does and reports it (`seconds`:
+    /// the wall time since [`Trainer::begin_fit`]).
+    ///
+    /// # Errors
+    /// When the last checkpoint cannot be written.
+    pub fn finish(self) -> Result<TrainReport> {
+        let t = self.trainer;
+        self.bar.finish_and_clear();
+        let stopped_early = t.state.stopped;
+        if let Some(p) = t.cfg.checkpoint.clone() {
+            t.save_checkpoint(&p)?;
+        }
+        if t.cfg.restore_best {
+            if let Some([w, b, u]) = t.best_params.clone() {
+                t.model.w = w;
+                t.model.bias = b;
+                t.model.u0 = u;
+                t.model.rebuild();
+            }
+        }
+        Ok(TrainReport {
+            epochs_completed: t.state.epoch,
+            stopped_early,
+            best: t
+                .state
+                .best_loss_bits
+                .map(|b| (f64::from_bits(b), t.state.best_epoch)),
+            history: self.history,
+            seconds: self.start.elapsed().as_secs_f64(),
+        })
+    }
+}
+
 struct CsvLog {
     file: std::fs::File,
     path: PathBuf,

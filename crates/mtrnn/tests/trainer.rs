@@ -60,6 +60,64 @@ fn a_seed_makes_a_run_bit_reproducible_and_thread_independent() {
 }
 
 #[test]
+fn a_fit_driven_epoch_by_epoch_across_threads_equals_fit() {
+    // Two trainers taking turns on fresh threads, an epoch at a time, as an
+    // ensemble's members do on fewer cores: each ends where its own `fit`
+    // ends, with the same history, and its log has the same rows.
+    let data = data5();
+    let dir = tempfile::tempdir().unwrap();
+    let trainer = |seed: u64, log: &str| {
+        let cfg = TrainConfig {
+            threads: 1,
+            early_stopping: Some(EarlyStopping {
+                patience: 4,
+                min_delta: 0.0,
+            }),
+            log_csv: Some(dir.path().join(log)),
+            ..noisy_minibatch_config(seed)
+        };
+        Trainer::new(Mtrnn::<f32>::new(small_config(5), 3).unwrap(), cfg).unwrap()
+    };
+    let (mut a, mut b) = (trainer(7, "a.csv"), trainer(8, "b.csv"));
+    let ra = a.fit(&data, None).unwrap();
+    let rb = b.fit(&data, None).unwrap();
+
+    let (mut a2, mut b2) = (trainer(7, "a2.csv"), trainer(8, "b2.csv"));
+    let mut runs = vec![
+        a2.begin_fit(&data, None).unwrap(),
+        b2.begin_fit(&data, None).unwrap(),
+    ];
+    let mut turns = 0;
+    while runs.iter().any(|r| !r.done()) {
+        for run in runs.iter_mut() {
+            std::thread::scope(|s| {
+                s.spawn(|| run.epoch().unwrap());
+            });
+            turns += 1;
+        }
+    }
+    assert!(turns >= 2 * ra.history.len().max(rb.history.len()));
+    assert!(!runs[0].epoch().unwrap(), "a finished run trains no more");
+    let reports: Vec<_> = runs.into_iter().map(|r| r.finish().unwrap()).collect();
+    for (r, (straight, name)) in reports.iter().zip([(&ra, "a"), (&rb, "b")]) {
+        assert_eq!(r.history, straight.history, "{name}: the same epochs");
+        assert_eq!(r.epochs_completed, straight.epochs_completed);
+        assert_eq!(r.best, straight.best);
+        assert_eq!(r.stopped_early, straight.stopped_early);
+        let rows = |f: &str| -> Vec<String> {
+            std::fs::read_to_string(dir.path().join(f))
+                .unwrap()
+                .lines()
+                .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+                .collect()
+        };
+        assert_eq!(rows(&format!("{name}2.csv")), rows(&format!("{name}.csv")));
+    }
+    assert_eq!(params(a2.model()), params(a.model()));
+    assert_eq!(params(b2.model()), params(b.model()));
+}
+
+#[test]
 fn a_resumed_run_continues_exactly() {
     let data = data5();
     let dir = tempfile::tempdir().unwrap();
