@@ -389,3 +389,44 @@ pub fn take_turns<J: Send>(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::take_turns;
+
+    #[test]
+    fn take_turns_runs_every_job_to_its_end_in_order() {
+        // Jobs of different lengths on fewer workers than jobs: each job's
+        // turns come one after another (its log counts up), every job ends.
+        for workers in [1, 2, 3, 8] {
+            let mut jobs: Vec<(usize, Vec<usize>)> = (0..5).map(|k| (3 + 2 * k, vec![])).collect();
+            take_turns(&mut jobs, workers, |(len, log)| {
+                log.push(log.len());
+                Ok(log.len() < *len)
+            })
+            .unwrap();
+            for (k, (len, log)) in jobs.iter().enumerate() {
+                assert_eq!(
+                    log,
+                    &(0..*len).collect::<Vec<_>>(),
+                    "job {k}, {workers} workers"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn take_turns_stops_at_the_first_error_and_returns_it() {
+        let mut jobs: Vec<usize> = vec![0; 4];
+        let err = take_turns(&mut jobs, 2, |n| {
+            *n += 1;
+            if *n == 3 {
+                anyhow::bail!("turn {n} failed");
+            }
+            Ok(*n < 100)
+        })
+        .unwrap_err();
+        assert!(err.to_string().contains("turn 3 failed"), "{err}");
+        assert!(jobs.iter().all(|&n| n <= 4), "{jobs:?}: the others stopped");
+    }
+}
