@@ -60,12 +60,11 @@ pub fn train_cae(
             vi.width()
         );
     }
-    let extra_len = extra.and_then(|x| x.images()).map_or(0, |x| x.data().len());
-    let val_len = vi.count().div_ceil(VAL_STRIDE) * vi.frame_len();
-    // One allocation for every frame (regrowing a buffer of a GB copies
-    // it again).
-    let mut pixels = Vec::with_capacity(ti.data().len() + extra_len + val_len);
-    pixels.extend_from_slice(ti.data());
+    // The three sets' frames as one view, not copied into one buffer (the
+    // fresh pages of a GB-sized copy cost seconds on a VM): the training
+    // frames, then the CAE-only ones, then the held-out ones, of which
+    // every VAL_STRIDE-th validates.
+    let mut parts = vec![ti.data()];
     if let Some(extra) = extra {
         let xi = extra
             .images()
@@ -77,15 +76,15 @@ pub fn train_cae(
                 xi.width()
             );
         }
-        pixels.extend_from_slice(xi.data());
+        parts.push(xi.data());
     }
-    let n_train = pixels.len() / ti.frame_len();
-    let mut val = Vec::new();
-    for i in (0..vi.count()).step_by(VAL_STRIDE) {
-        pixels.extend_from_slice(vi.frame(i).context("frame index")?);
-        val.push(n_train + val.len());
-    }
-    let frames = Frames::new(&pixels, h, w, 3)?;
+    let n_train = parts.iter().map(|p| p.len()).sum::<usize>() / ti.frame_len();
+    parts.push(vi.data());
+    let val: Vec<usize> = (0..vi.count())
+        .step_by(VAL_STRIDE)
+        .map(|i| n_train + i)
+        .collect();
+    let frames = Frames::from_parts(&parts, h, w, 3)?;
     let split = Split::new((0..n_train).collect(), val);
     let config = CaeConfig {
         height: h,

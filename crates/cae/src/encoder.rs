@@ -881,9 +881,17 @@ pub(crate) fn features(cae: &Cae, frames: &Frames<'_>) -> Result<Vec<f32>> {
     let mut yt = vec![0f32; m * GEMM_FRAMES];
     let mut hidden = vec![0f32; m];
     let mut z = vec![0f32; plan.fc2.n_out_pad];
-    let chunks = out
-        .chunks_mut(GEMM_FRAMES * d)
-        .zip(frames.data().chunks(GEMM_FRAMES * fl));
+    // Up to GEMM_FRAMES frames at a time, within one buffer of the view.
+    let runs = frames.runs();
+    let mut outs = out.as_mut_slice();
+    let chunks = runs
+        .iter()
+        .flat_map(|r| r.chunks(GEMM_FRAMES * fl))
+        .map(|px| {
+            let (o, rest) = std::mem::take(&mut outs).split_at_mut(px.len() / fl * d);
+            outs = rest;
+            (o, px)
+        });
     for (out, pixels) in chunks {
         let b = pixels.len() / fl;
         x[..b * n_in]

@@ -8,32 +8,86 @@ use crate::error::{Error, Result};
 
 /// A borrowed stack of `u8` frames, `[n, height, width, channels]`
 /// (row-major, channels last), as cameras and the `sequencer` crate's
-/// `Dataset::images()` store them. Nothing is copied.
+/// `Dataset::images()` store them: one buffer ([`Frames::new`]) or several
+/// in a row ([`Frames::from_parts`], numbered across them in order, so that
+/// frames of separate datasets train together without being copied into
+/// one buffer). Nothing is copied.
 #[derive(Clone, Copy, Debug)]
 pub struct Frames<'a> {
-    data: &'a [u8],
+    parts: Parts<'a>,
     len: usize,
     height: usize,
     width: usize,
     channels: usize,
 }
 
+/// Where the frames lie: one buffer, or frames `skip..skip + len` of
+/// several buffers in a row.
+#[derive(Clone, Copy, Debug)]
+enum Parts<'a> {
+    One(&'a [u8]),
+    Many { parts: &'a [&'a [u8]], skip: usize },
+}
+
 impl<'a> Frames<'a> {
     /// A view of `data`, which must hold a whole number of
     /// `height x width x channels` frames.
     pub fn new(data: &'a [u8], height: usize, width: usize, channels: usize) -> Result<Self> {
+        Self::from_parts_inner(Parts::One(data), &[data], height, width, channels)
+    }
+
+    /// A view of the buffers `parts` one after another: frame `i` of the
+    /// view is frame `i` of the first part, then of the second, and so on.
+    /// Each part must hold a whole number of `height x width x channels`
+    /// frames.
+    ///
+    /// ```
+    /// use cae::Frames;
+    /// let (a, b) = (vec![1u8; 2 * 12], vec![2u8; 3 * 12]);
+    /// let parts = [a.as_slice(), b.as_slice()];
+    /// let frames = Frames::from_parts(&parts, 2, 2, 3)?;
+    /// assert_eq!(frames.len(), 5);
+    /// assert_eq!(frames.frame(2), Some(&b[..12]));
+    /// # Ok::<(), cae::Error>(())
+    /// ```
+    pub fn from_parts(
+        parts: &'a [&'a [u8]],
+        height: usize,
+        width: usize,
+        channels: usize,
+    ) -> Result<Self> {
+        Self::from_parts_inner(
+            Parts::Many { parts, skip: 0 },
+            parts,
+            height,
+            width,
+            channels,
+        )
+    }
+
+    fn from_parts_inner(
+        where_: Parts<'a>,
+        parts: &[&[u8]],
+        height: usize,
+        width: usize,
+        channels: usize,
+    ) -> Result<Self> {
         let frame = height * width * channels;
-        if frame == 0 || !data.len().is_multiple_of(frame) {
-            return Err(Error::FrameBuffer {
-                len: data.len(),
-                height,
-                width,
-                channels,
-            });
+        let mut len = 0;
+        for data in parts {
+            if frame == 0 || !data.len().is_multiple_of(frame) {
+                return Err(Error::FrameBuffer {
+                    len: data.len(),
+                    height,
+                    width,
+                    channels,
+                });
+            }
+            len += data.len() / frame;
         }
         Ok(Frames {
-            data,
-            len: data.len() / frame,
+            parts: where_,
+            len,
             height,
             width,
             channels,
@@ -64,14 +118,65 @@ impl<'a> Frames<'a> {
     pub fn frame_len(&self) -> usize {
         self.height * self.width * self.channels
     }
-    /// The whole buffer.
-    pub fn data(&self) -> &'a [u8] {
-        self.data
+    /// The whole buffer, when the frames lie in one ([`Frames::new`], or
+    /// a [`Frames::range`] within one part); `None` otherwise
+    /// ([`Frames::chunks`] goes over every part).
+    pub fn data(&self) -> Option<&'a [u8]> {
+        match self.parts {
+            Parts::One(d) => Some(d),
+            Parts::Many { .. } => match self.runs()[..] {
+                [] => Some(&[]),
+                [one] => Some(one),
+                _ => None,
+            },
+        }
     }
     /// Frame `i`, `[height, width, channels]`.
     pub fn frame(&self, i: usize) -> Option<&'a [u8]> {
+        if i >= self.len {
+            return None;
+        }
         let n = self.frame_len();
-        self.data.get(i * n..(i + 1) * n)
+        match self.parts {
+            Parts::One(d) => d.get(i * n..(i + 1) * n),
+            Parts::Many { parts, skip } => {
+                let mut i = i + skip;
+                for p in parts {
+                    let k = p.len() / n;
+                    if i < k {
+                        return p.get(i * n..(i + 1) * n);
+                    }
+                    i -= k;
+                }
+                None
+            }
+        }
+    }
+    /// The frames as runs of whole frames, each run within one buffer, in
+    /// order (one run for a single buffer; none when empty).
+    pub fn runs(&self) -> Vec<&'a [u8]> {
+        let n = self.frame_len();
+        match self.parts {
+            Parts::One(d) => vec![d].into_iter().filter(|d| !d.is_empty()).collect(),
+            Parts::Many { parts, skip } => {
+                let (mut skip, mut left) = (skip, self.len);
+                let mut runs = Vec::new();
+                for p in parts {
+                    let k = p.len() / n;
+                    if skip >= k {
+                        skip -= k;
+                        continue;
+                    }
+                    let take = (k - skip).min(left);
+                    if take > 0 {
+                        runs.push(&p[skip * n..(skip + take) * n]);
+                    }
+                    skip = 0;
+                    left -= take;
+                }
+                runs
+            }
+        }
     }
     /// Frames `start..end` as a view.
     pub fn range(&self, start: usize, end: usize) -> Result<Frames<'a>> {
@@ -82,11 +187,23 @@ impl<'a> Frames<'a> {
             });
         }
         let n = self.frame_len();
+        let parts = match self.parts {
+            Parts::One(d) => Parts::One(&d[start * n..end * n]),
+            Parts::Many { parts, skip } => Parts::Many {
+                parts,
+                skip: skip + start,
+            },
+        };
         Ok(Frames {
-            data: &self.data[start * n..end * n],
+            parts,
             len: end - start,
             ..*self
         })
+    }
+
+    /// Frame `i`, known to be in range.
+    fn at(&self, i: usize) -> &'a [u8] {
+        self.frame(i).unwrap_or(&[])
     }
 
     fn check(&self, indices: &[usize]) -> Result<()> {
@@ -109,8 +226,7 @@ impl<'a> Frames<'a> {
             out.par_chunks_mut(c * hw)
                 .zip(indices.par_iter())
                 .for_each(|(o, &i)| {
-                    let src = &self.data[i * c * hw..(i + 1) * c * hw];
-                    to_chw(src, c, hw, o);
+                    to_chw(self.at(i), c, hw, o);
                 });
         }
         Ok(Tensor::from_vec(
@@ -149,8 +265,7 @@ impl<'a> Frames<'a> {
                 .zip(noisy.par_chunks_mut(fl))
                 .zip(indices.par_iter().zip(seeds.par_iter()))
                 .try_for_each(|((cl, no), (&i, &seed))| {
-                    let src = &self.data[i * fl..(i + 1) * fl];
-                    to_chw(src, c, h * w, cl);
+                    to_chw(self.at(i), c, h * w, cl);
                     augment.apply(cl, c, h, w, seed, no)
                 })?;
         }

@@ -458,3 +458,71 @@ fn file_errors_name_the_problem() {
         other => panic!("expected CheckpointMismatch, got {other:?}"),
     }
 }
+
+#[test]
+fn frames_in_several_buffers_are_the_frames_of_one() {
+    // The same 7 frames in one buffer and in three (2, 0 and 5 frames):
+    // every accessor, the tensors, the features and the reconstruction loss
+    // agree, whole and in ranges across the buffers' seams.
+    let (h, w) = (16, 24);
+    let fl = h * w * 3;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let px: Vec<u8> = (0..7 * fl).map(|_| rng.random()).collect();
+    let one = Frames::new(&px, h, w, 3).unwrap();
+    let parts = [&px[..2 * fl], &px[2 * fl..2 * fl], &px[2 * fl..]];
+    let many = Frames::from_parts(&parts, h, w, 3).unwrap();
+    assert_eq!((many.len(), many.frame_len()), (7, fl));
+    assert_eq!(one.data(), Some(&px[..]));
+    assert_eq!(many.data(), None, "three buffers are not one");
+    assert_eq!(many.runs(), vec![&px[..2 * fl], &px[2 * fl..]]);
+    for i in 0..8 {
+        assert_eq!(many.frame(i), one.frame(i), "frame {i}");
+    }
+    let idx = [6, 0, 2, 1, 5];
+    let t = |f: &Frames<'_>| {
+        f.to_tensor(&idx)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    assert_eq!(t(&many), t(&one));
+    for (a, b) in [(0, 7), (1, 3), (2, 7), (3, 5), (2, 2)] {
+        let (ro, rm) = (one.range(a, b).unwrap(), many.range(a, b).unwrap());
+        assert_eq!(rm.len(), b - a);
+        for i in 0..b - a {
+            assert_eq!(rm.frame(i), ro.frame(i), "range {a}..{b} frame {i}");
+        }
+        let joined: Vec<u8> = rm.runs().concat();
+        assert_eq!(joined, ro.data().unwrap(), "range {a}..{b}");
+    }
+    assert_eq!(
+        many.range(3, 5).unwrap().data(),
+        Some(&px[3 * fl..5 * fl]),
+        "within one part"
+    );
+    assert!(matches!(
+        many.range(2, 8),
+        Err(Error::FrameIndex { index: 8, len: 7 })
+    ));
+    let cae = Cae::new(small(true), 3).unwrap();
+    let (fo, fm) = (
+        cae.features(&one, 4).unwrap(),
+        cae.features(&many, 4).unwrap(),
+    );
+    assert_eq!(fo.len(), fm.len());
+    let worst = fo
+        .iter()
+        .zip(&fm)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(worst < 1e-6, "features differ by {worst}");
+    let mse = |f: &Frames<'_>| cae.reconstruction_mse(f, Some(&[6, 1, 3]), 2).unwrap();
+    assert_eq!(mse(&many), mse(&one));
+    let bad = [&px[..fl], &px[..fl - 1]];
+    assert!(matches!(
+        Frames::from_parts(&bad, h, w, 3),
+        Err(Error::FrameBuffer { .. })
+    ));
+}
