@@ -128,6 +128,59 @@ pub fn record_sets(
     frames: FrameRecording,
     mut on_sequence: impl FnMut(Role, &SequenceRecord),
 ) -> Result<(Vec<RecordedSet>, Judged)> {
+    let mut sets: Vec<RecordedSet> = Vec::new();
+    let judged = record_sets_into(
+        world,
+        tasks,
+        train_positions,
+        test_positions,
+        seed,
+        frames,
+        |r| {
+            on_sequence(r.role, &r.record);
+            match sets.last_mut() {
+                Some(set) if set.role == r.role => set.records.push(r.record),
+                _ => sets.push(RecordedSet {
+                    role: r.role,
+                    records: vec![r.record],
+                }),
+            }
+            Ok(())
+        },
+    )?;
+    Ok((sets, judged))
+}
+
+/// One recorded sequence as [`record_sets_into`] hands it over.
+#[derive(Debug)]
+pub struct Recorded {
+    /// Training or test.
+    pub role: Role,
+    /// Its place among its role's sequences (pattern-major).
+    pub index: usize,
+    /// How many sequences its role records.
+    pub of: usize,
+    /// The sequence.
+    pub record: SequenceRecord,
+}
+
+/// [`record_sets`], handing each sequence to `consume` as soon as it and
+/// every sequence before it are recorded and judged (the training role's
+/// first), instead of keeping them all: at most a few sequences' frames are
+/// held at once. An error of `consume` stops the recording and is
+/// returned.
+///
+/// # Errors
+/// As [`record_sets`], and `consume`'s.
+pub fn record_sets_into(
+    world: &mut World,
+    tasks: &TaskSet,
+    train_positions: &[ShirtPosition],
+    test_positions: &[ShirtPosition],
+    seed: u64,
+    frames: FrameRecording,
+    mut consume: impl FnMut(Recorded) -> Result<()>,
+) -> Result<Judged> {
     let mask = match frames {
         FrameRecording::ArmsMasked(c) => Some(c),
         _ => None,
@@ -142,7 +195,6 @@ pub fn record_sets(
     let mut judge = Judge::for_world(world, SuccessCriteria::default())?;
     let behaviour_steps = world.config().demo.behaviour_steps;
     let mut judged = Judged::default();
-    let mut sets = Vec::new();
     for (role, positions, seed) in [
         (Role::Train, train_positions, seed),
         (Role::Test, test_positions, mix_seed(seed, 0x7e57)),
@@ -170,8 +222,8 @@ pub fn record_sets(
             };
             jobs.push((spec, options));
         }
-        let mut records = Vec::with_capacity(jobs.len());
-        for rec in record_all(world, mask, &jobs)? {
+        let of = jobs.len();
+        record_each(world, mask, &jobs, |index, rec| {
             for s in &rec.subtasks {
                 let v = judge.subtask(s.subtask, &s.start, &s.end)?;
                 judged.successful += v.success as usize;
@@ -186,67 +238,93 @@ pub fn record_sets(
                     );
                 }
             }
-            on_sequence(role, &rec);
-            records.push(rec);
-        }
-        sets.push(RecordedSet { role, records });
+            consume(Recorded {
+                role,
+                index,
+                of,
+                record: rec,
+            })
+        })?;
     }
-    Ok((sets, judged))
+    Ok(judged)
 }
 
 /// Records the sequences `jobs` (each with the arms masked out of its
-/// frames when `mask` is given), in order, side by side on the available
-/// cores, each worker on its own copy of `world`. Every sequence starts
-/// from a reset of the world and its own seed, so the records do not
-/// depend on the worker count.
-fn record_all(
+/// frames when `mask` is given) side by side on the available cores, each
+/// worker on its own copy of `world`, and hands each to `consume` with its
+/// index, in order, as soon as it and those before it are done. Every
+/// sequence starts from a reset of the world and its own seed, so the
+/// records do not depend on the worker count. An error (a worker's or
+/// `consume`'s) stops the workers before their next sequence.
+fn record_each(
     world: &World,
     mask: Option<ArmMaskConfig>,
     jobs: &[(&foldsim::SequenceSpec, RecordOptions)],
-) -> Result<Vec<SequenceRecord>> {
+    mut consume: impl FnMut(usize, SequenceRecord) -> Result<()>,
+) -> Result<()> {
+    use std::sync::atomic::{AtomicBool, Ordering};
     let workers = std::thread::available_parallelism()
         .map_or(1, |n| n.get())
         .min(jobs.len())
         .max(1);
-    let run = |w: usize| -> Result<Vec<(usize, SequenceRecord)>> {
+    let stop = AtomicBool::new(false);
+    let run = |w: usize, send: &dyn Fn(usize, Result<SequenceRecord>) -> bool| {
         let mut world = world.clone();
         let mut mask = match mask {
-            Some(c) => Some(
-                controller::sim::arm_mask(&world, c)
-                    .map_err(|e| anyhow::anyhow!("the arm mask: {e}"))?,
-            ),
+            Some(c) => match controller::sim::arm_mask(&world, c) {
+                Ok(m) => Some(m),
+                Err(e) => {
+                    send(w, Err(anyhow::anyhow!("the arm mask: {e}")));
+                    return;
+                }
+            },
             None => None,
         };
-        let mut out = Vec::new();
         for (i, (spec, options)) in jobs.iter().enumerate().skip(w).step_by(workers) {
-            out.push((i, record_one(&mut world, mask.as_mut(), spec, options)?));
+            if stop.load(Ordering::Relaxed) {
+                return;
+            }
+            let rec = record_one(&mut world, mask.as_mut(), spec, options);
+            let failed = rec.is_err();
+            if !send(i, rec) || failed {
+                return;
+            }
         }
-        Ok(out)
     };
-    let parts: Vec<Result<Vec<(usize, SequenceRecord)>>> = if workers == 1 {
-        vec![run(0)]
-    } else {
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = (0..workers).map(|w| scope.spawn(move || run(w))).collect();
-            handles
-                .into_iter()
-                .map(|h| {
-                    h.join()
-                        .unwrap_or_else(|_| Err(anyhow::anyhow!("a recording worker panicked")))
-                })
-                .collect()
-        })
-    };
-    let mut slots: Vec<Option<SequenceRecord>> = (0..jobs.len()).map(|_| None).collect();
-    for part in parts {
-        for (i, rec) in part? {
-            slots[i] = Some(rec);
+    let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<SequenceRecord>)>();
+    std::thread::scope(|scope| -> Result<()> {
+        let handles: Vec<_> = (0..workers)
+            .map(|w| {
+                let tx = tx.clone();
+                let run = &run;
+                scope.spawn(move || run(w, &|i, r| tx.send((i, r)).is_ok()))
+            })
+            .collect();
+        drop(tx);
+        let mut pending = std::collections::BTreeMap::new();
+        let mut next = 0;
+        let result = (|| -> Result<()> {
+            for (i, rec) in rx.iter() {
+                pending.insert(i, rec?);
+                while let Some(rec) = pending.remove(&next) {
+                    consume(next, rec)?;
+                    next += 1;
+                }
+            }
+            if next < jobs.len() {
+                bail!("a recording worker stopped before sequence {next}");
+            }
+            Ok(())
+        })();
+        stop.store(true, Ordering::Relaxed);
+        drop(rx);
+        let panicked = handles.into_iter().any(|h| h.join().is_err());
+        match result {
+            Err(e) => Err(e),
+            Ok(()) if panicked => bail!("a recording worker panicked"),
+            Ok(()) => Ok(()),
         }
-    }
-    slots
-        .into_iter()
-        .map(|r| r.context("a sequence was not recorded"))
-        .collect()
+    })
 }
 
 /// Records one sequence; with `mask`, the arms are masked out of its
@@ -318,8 +396,8 @@ pub fn mask_record(
 
 /// Assembles one role's records into a dataset with the 17-channel layout
 /// (joints, grippers, instruction; the image features are added once the
-/// CAE is trained) and the frames, copying the frames ([`into_dataset`]
-/// moves them).
+/// CAE is trained) and the frames, copying the frames (the experiment's
+/// stages assemble theirs as they are recorded, moving them).
 ///
 /// # Errors
 /// When the records do not fit the task set's schedules.
@@ -329,36 +407,77 @@ pub fn build_dataset(
     world: &foldsim::WorldConfig,
     generator: &str,
 ) -> Result<Dataset> {
-    let mut builder = dataset_builder(&set.records, world, generator)?;
+    let frames = set
+        .records
+        .iter()
+        .flat_map(|r| &r.subtasks)
+        .map(frame_bytes)
+        .sum();
+    let mut builder = dataset_builder(frames, world, generator)?;
     for rec in &set.records {
         builder.push(meta_of(rec, set.role, tasks)?, &recordings(rec)?)?;
     }
     Ok(builder.build()?)
 }
 
-/// [`build_dataset`], moving the records' frames into the dataset instead
-/// of copying them.
-///
-/// # Errors
-/// As [`build_dataset`].
-pub fn into_dataset(
-    set: RecordedSet,
-    tasks: &TaskSet,
-    world: &foldsim::WorldConfig,
-    generator: &str,
-) -> Result<Dataset> {
-    let mut builder = dataset_builder(&set.records, world, generator)?;
-    for rec in set.records {
-        let meta = meta_of(&rec, set.role, tasks)?;
-        builder.push(meta, &into_recordings(rec)?)?;
-    }
-    Ok(builder.build()?)
+/// Datasets assembled from [`record_sets_into`]'s sequences as they come,
+/// one per role, each sequence's frames moved in and its record dropped.
+struct Assembly<'a> {
+    tasks: &'a TaskSet,
+    world: &'a foldsim::WorldConfig,
+    generator: &'a str,
+    builders: Vec<(Role, DatasetBuilder)>,
 }
 
-/// A builder for `records` with the dataset's attributes and room for
-/// their frames.
+impl<'a> Assembly<'a> {
+    fn new(tasks: &'a TaskSet, world: &'a foldsim::WorldConfig, generator: &'a str) -> Self {
+        Assembly {
+            tasks,
+            world,
+            generator,
+            builders: Vec::new(),
+        }
+    }
+
+    /// Adds `r` to its role's dataset (a new one, with room for the frames
+    /// of as many sequences as its role records, at its first sequence).
+    fn push(&mut self, r: Recorded) -> Result<()> {
+        if r.index == 0 {
+            let frames: usize = r.record.subtasks.iter().map(frame_bytes).sum();
+            let builder = dataset_builder(frames * r.of, self.world, self.generator)?;
+            self.builders.push((r.role, builder));
+        }
+        let Some((_, builder)) = self.builders.last_mut().filter(|(role, _)| *role == r.role)
+        else {
+            bail!(
+                "sequence {} of the {:?} set came before its first",
+                r.index,
+                r.role
+            );
+        };
+        let meta = meta_of(&r.record, r.role, self.tasks)?;
+        builder.push(meta, &into_recordings(r.record)?)?;
+        Ok(())
+    }
+
+    /// The datasets, by role in recording order.
+    fn finish(self) -> Result<Vec<(Role, Dataset)>> {
+        self.builders
+            .into_iter()
+            .map(|(role, b)| Ok((role, b.build()?)))
+            .collect()
+    }
+}
+
+/// Bytes of a subtask's frames (0 without frames).
+fn frame_bytes(s: &foldsim::SubtaskRecord) -> usize {
+    s.frames.as_ref().map_or(0, |f| f.len())
+}
+
+/// A builder with the dataset's attributes and room for `frame_bytes` of
+/// frames.
 fn dataset_builder(
-    records: &[SequenceRecord],
+    frame_bytes: usize,
     world: &foldsim::WorldConfig,
     generator: &str,
 ) -> Result<DatasetBuilder> {
@@ -366,13 +485,7 @@ fn dataset_builder(
     let mut builder = DatasetBuilder::new(layout);
     // The frames, copied once (growing a buffer of hundreds of MB by
     // doubling copies it again and faults in fresh pages each time).
-    builder.reserve_frames(
-        records
-            .iter()
-            .flat_map(|r| &r.subtasks)
-            .map(|s| s.frames.as_ref().map_or(0, |f| f.len()))
-            .sum(),
-    );
+    builder.reserve_frames(frame_bytes);
     builder
         .attribute("generator", json!(generator))
         .attribute("world_config", serde_json::to_value(world)?)
@@ -427,23 +540,31 @@ pub fn generate(
     }
     let mut world = World::new(config.world.clone(), first)
         .with_context(|| format!("training position '{}'", first.label))?;
-    let (sets, judged) = record_sets(
+    let mut on_sequence = on_sequence;
+    let mut assembly = Assembly::new(
+        tasks,
+        &config.world,
+        "foldsim (motion_switching::experiment)",
+    );
+    let judged = record_sets_into(
         &mut world,
         tasks,
         &config.train_positions,
         &config.test_positions,
         config.seed,
         FrameRecording::with_mask(config.arm_mask),
-        on_sequence,
+        |r| {
+            on_sequence(r.role, &r.record);
+            assembly.push(r)
+        },
     )?;
-    let gen = "foldsim (motion_switching::experiment)";
-    let mut sets = sets.into_iter();
-    let (Some(train), Some(test)) = (sets.next(), sets.next()) else {
+    let mut sets = assembly.finish()?.into_iter();
+    let (Some((Role::Train, train)), Some((Role::Test, test))) = (sets.next(), sets.next()) else {
         bail!("the recording gave no training or no test set");
     };
     Ok(Datasets {
-        train: into_dataset(train, tasks, &config.world, gen)?,
-        test: into_dataset(test, tasks, &config.world, gen)?,
+        train,
+        test,
         judged,
     })
 }
@@ -501,21 +622,49 @@ pub fn cae_demonstrations(
     let positions = scattered_positions(count, &config.train_positions, seed)?;
     let mut world = World::new(config.world.clone(), &positions[0])
         .with_context(|| format!("extra position '{}'", positions[0].label))?;
-    let (sets, judged) = record_sets(
+    let gen = "foldsim (motion_switching::experiment, CAE-only frames)";
+    let (ds, judged) = record_train_set(
         &mut world,
         tasks,
         &positions,
+        seed,
+        config,
+        gen,
+        on_sequence,
+    )?;
+    Ok((ds, judged))
+}
+
+/// The training patterns at `positions` (frames as `config` records them)
+/// as one dataset, assembled as they are recorded.
+fn record_train_set(
+    world: &mut World,
+    tasks: &TaskSet,
+    positions: &[ShirtPosition],
+    seed: u64,
+    config: &DataConfig,
+    generator: &str,
+    mut on_sequence: impl FnMut(Role, &SequenceRecord),
+) -> Result<(Dataset, Judged)> {
+    let mut assembly = Assembly::new(tasks, &config.world, generator);
+    let judged = record_sets_into(
+        world,
+        tasks,
+        positions,
         &[],
         seed,
         FrameRecording::with_mask(config.arm_mask),
-        on_sequence,
+        |r| {
+            on_sequence(r.role, &r.record);
+            assembly.push(r)
+        },
     )?;
-    let gen = "foldsim (motion_switching::experiment, CAE-only frames)";
-    let set = sets
+    let (_, ds) = assembly
+        .finish()?
         .into_iter()
         .next()
         .context("the recording gave no set")?;
-    Ok((into_dataset(set, tasks, &config.world, gen)?, judged))
+    Ok((ds, judged))
 }
 
 /// Held-out demonstrations for the CAE's validation (early stopping and
@@ -537,21 +686,9 @@ pub fn cae_validation_demonstrations(
     let first = positions.first().context("no training positions")?;
     let mut world = World::new(config.world.clone(), first)
         .with_context(|| format!("training position '{}'", first.label))?;
-    let (sets, _) = record_sets(
-        &mut world,
-        tasks,
-        positions,
-        &[],
-        seed,
-        FrameRecording::with_mask(config.arm_mask),
-        on_sequence,
-    )?;
     let gen = "foldsim (motion_switching::experiment, CAE validation frames)";
-    let set = sets
-        .into_iter()
-        .next()
-        .context("the recording gave no set")?;
-    into_dataset(set, tasks, &config.world, gen)
+    let (ds, _) = record_train_set(&mut world, tasks, positions, seed, config, gen, on_sequence)?;
+    Ok(ds)
 }
 
 #[cfg(test)]

@@ -377,7 +377,7 @@ pub fn take_turns<J: Send>(
         }
     };
     let panicked = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..workers.max(1)).map(|_| s.spawn(&work)).collect();
+        let handles: Vec<_> = (0..workers.max(1)).map(|_| s.spawn(work)).collect();
         handles.into_iter().any(|h| h.join().is_err())
     });
     if let Some(e) = first_error.into_inner().unwrap_or_else(|e| e.into_inner()) {
