@@ -696,6 +696,70 @@ mod tests {
     use super::*;
 
     #[test]
+    fn sequences_stream_in_order_and_a_consumer_error_stops_the_recording() {
+        let c = crate::experiment::ExperimentConfig::quick().data;
+        let tasks = TaskSet::table_one();
+        let world = || World::new(c.world.clone(), &c.train_positions[0]).unwrap();
+        let record = |consume: &mut dyn FnMut(Recorded) -> Result<()>| {
+            record_sets_into(
+                &mut world(),
+                &tasks,
+                &c.train_positions,
+                &c.test_positions,
+                c.seed,
+                FrameRecording::AsSeen,
+                consume,
+            )
+        };
+        let mut seen = Vec::new();
+        let judged = record(&mut |r| {
+            seen.push((
+                r.role,
+                r.index,
+                r.of,
+                r.record.seed,
+                r.record.subtasks[0].frames.clone(),
+            ));
+            Ok(())
+        })
+        .unwrap();
+        let (sets, judged2) = record_sets(
+            &mut world(),
+            &tasks,
+            &c.train_positions,
+            &c.test_positions,
+            c.seed,
+            FrameRecording::AsSeen,
+            |_, _| {},
+        )
+        .unwrap();
+        assert_eq!(judged, judged2);
+        let collected: Vec<_> = sets
+            .iter()
+            .flat_map(|s| {
+                let of = s.records.len();
+                s.records
+                    .iter()
+                    .enumerate()
+                    .map(move |(i, r)| (s.role, i, of, r.seed, r.subtasks[0].frames.clone()))
+            })
+            .collect();
+        assert_eq!(seen, collected, "the same sequences, in the same order");
+        assert!(seen.len() >= 4 && seen[0].4.is_some());
+        let mut calls = 0;
+        let err = record(&mut |r| {
+            calls += 1;
+            if r.index == 1 {
+                bail!("no room for sequence {}", r.index);
+            }
+            Ok(())
+        })
+        .unwrap_err();
+        assert!(err.to_string().contains("no room for sequence 1"), "{err}");
+        assert_eq!(calls, 2, "nothing after the failing sequence");
+    }
+
+    #[test]
     fn scattered_positions_fill_the_rectangle_reproducibly() {
         let around = [
             ShirtPosition::new("a", 0.27, -0.01),
