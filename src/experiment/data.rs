@@ -667,28 +667,66 @@ fn record_train_set(
     Ok((ds, judged))
 }
 
-/// Held-out demonstrations for the CAE's validation (early stopping and
-/// the best epoch kept): every training pattern at every training position
-/// once more, seeded apart from the training, test and CAE-only
-/// demonstrations, so the demonstrator's jitter differs. Nothing of the
-/// test pattern or the test positions is in them: no choice in training
-/// is made on the test set.
+/// Every `k`-th frame of the held-out demonstrations validates the CAE
+/// (8: as many frames as every 4th of the test sequences gave before, at
+/// the default layout).
+pub const VAL_STRIDE: usize = 8;
+
+/// Held-out frames for the CAE's validation (early stopping and the best
+/// epoch kept): every training pattern at every training position once
+/// more, seeded apart from the training, test and CAE-only demonstrations,
+/// so the demonstrator's jitter differs; of their frames, every
+/// [`VAL_STRIDE`]-th (counted over the sequences in order), kept as they
+/// are recorded. Nothing of the test pattern or the test positions is in
+/// them: no choice in training is made on the test set. With the number of
+/// sequences.
 ///
 /// # Errors
-/// As [`record_sets`] and [`build_dataset`].
+/// As [`record_sets`], or when the recording gave no frames.
 pub fn cae_validation_demonstrations(
     config: &DataConfig,
     tasks: &TaskSet,
-    on_sequence: impl FnMut(Role, &SequenceRecord),
-) -> Result<Dataset> {
+    mut on_sequence: impl FnMut(Role, &SequenceRecord),
+) -> Result<(Frames, usize)> {
     let seed = mix_seed(config.seed, 0x7a11d);
     let positions = &config.train_positions;
     let first = positions.first().context("no training positions")?;
     let mut world = World::new(config.world.clone(), first)
         .with_context(|| format!("training position '{}'", first.label))?;
-    let gen = "foldsim (motion_switching::experiment, CAE validation frames)";
-    let (ds, _) = record_train_set(&mut world, tasks, positions, seed, config, gen, on_sequence)?;
-    Ok(ds)
+    let (w, h) = (config.world.camera.width, config.world.camera.height);
+    let frame = config.world.camera.frame_len();
+    let (mut kept, mut seen, mut sequences) = (Vec::new(), 0usize, 0usize);
+    record_sets_into(
+        &mut world,
+        tasks,
+        positions,
+        &[],
+        seed,
+        FrameRecording::with_mask(config.arm_mask),
+        |r| {
+            on_sequence(r.role, &r.record);
+            sequences += 1;
+            if r.index == 0 {
+                let steps: usize = r.record.subtasks.iter().map(|s| s.steps()).sum();
+                kept.reserve_exact((steps * r.of).div_ceil(VAL_STRIDE) * frame);
+            }
+            for s in &r.record.subtasks {
+                let px = s
+                    .frames
+                    .as_deref()
+                    .context("a held-out demonstration without frames")?;
+                for f in px.chunks_exact(frame) {
+                    if seen.is_multiple_of(VAL_STRIDE) {
+                        kept.extend_from_slice(f);
+                    }
+                    seen += 1;
+                }
+            }
+            Ok(())
+        },
+    )?;
+    let n = kept.len() / frame.max(1);
+    Ok((Frames::new(n, h as usize, w as usize, kept)?, sequences))
 }
 
 #[cfg(test)]

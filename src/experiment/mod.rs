@@ -491,11 +491,13 @@ impl Experiment {
             "CAE validation demonstrations",
             self.options.progress,
         );
-        let val = data::cae_validation_demonstrations(&c.data, &self.tasks, |_, _| b.inc(1))?;
+        let (val, held_out) =
+            data::cae_validation_demonstrations(&c.data, &self.tasks, |_, _| b.inc(1))?;
         b.finish();
         println!(
-            "cae: {} held-out demonstrations at the training positions, to validate on",
-            val.len()
+            "cae: {held_out} held-out demonstrations at the training positions, every {}th frame to validate on ({} frames)",
+            data::VAL_STRIDE,
+            val.count()
         );
         // A fresh log: the trainer rewrites it from its history each epoch.
         let log = rd.path(files[2]);

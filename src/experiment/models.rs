@@ -8,11 +8,6 @@ use sequencer::{ChannelLayout, Dataset, Normaliser, NormaliserConfig};
 
 use super::config::{CaeStage, MtrnnStage};
 
-/// Every `k`-th frame of the held-out demonstrations goes into the CAE's
-/// validation set (8: as many frames as every 4th of the test sequences
-/// gave before, at the default layout).
-const VAL_STRIDE: usize = 8;
-
 /// What the CAE stage did.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct CaeOutcome {
@@ -34,8 +29,8 @@ pub struct CaeOutcome {
 
 /// Trains the CAE on the training frames (and those of `extra`, the
 /// CAE-only demonstrations, if any), validating (early stopping, best
-/// epoch kept) on every [`VAL_STRIDE`]-th frame of `val`, held-out
-/// demonstrations of the training patterns at the training positions
+/// epoch kept) on the frames `val`, from held-out demonstrations of the
+/// training patterns at the training positions
 /// ([`super::data::cae_validation_demonstrations`]): nothing is chosen on
 /// the test pattern or the test positions.
 ///
@@ -46,12 +41,12 @@ pub fn train_cae(
     stage: &CaeStage,
     train: &Dataset,
     extra: Option<&Dataset>,
-    val: &Dataset,
+    val: &sequencer::Frames,
     log_csv: Option<std::path::PathBuf>,
     progress: bool,
 ) -> Result<(Cae, CaeOutcome)> {
     let ti = train.images().context("the training set has no frames")?;
-    let vi = val.images().context("the validation set has no frames")?;
+    let vi = val;
     let (h, w) = (ti.height(), ti.width());
     if (vi.height(), vi.width()) != (h, w) {
         anyhow::bail!(
@@ -62,8 +57,7 @@ pub fn train_cae(
     }
     // The three sets' frames as one view, not copied into one buffer (the
     // fresh pages of a GB-sized copy cost seconds on a VM): the training
-    // frames, then the CAE-only ones, then the held-out ones, of which
-    // every VAL_STRIDE-th validates.
+    // frames, then the CAE-only ones, then the held-out ones.
     let mut parts = vec![ti.data()];
     if let Some(extra) = extra {
         let xi = extra
@@ -80,10 +74,7 @@ pub fn train_cae(
     }
     let n_train = parts.iter().map(|p| p.len()).sum::<usize>() / ti.frame_len();
     parts.push(vi.data());
-    let val: Vec<usize> = (0..vi.count())
-        .step_by(VAL_STRIDE)
-        .map(|i| n_train + i)
-        .collect();
+    let val: Vec<usize> = (n_train..n_train + vi.count()).collect();
     let frames = Frames::from_parts(&parts, h, w, 3)?;
     let split = Split::new((0..n_train).collect(), val);
     let config = CaeConfig {
