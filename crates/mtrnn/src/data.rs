@@ -13,6 +13,8 @@ use crate::float::Float;
 pub struct Sequence<T> {
     data: Vec<T>,
     width: usize,
+    /// Per-step loss weights ([`Sequence::with_step_weights`]); `None`: 1.
+    step_weights: Option<Vec<T>>,
 }
 
 impl<T: Float> Sequence<T> {
@@ -34,7 +36,63 @@ impl<T: Float> Sequence<T> {
                 value: format!("{:?}", data[i]),
             });
         }
-        Ok(Self { data, width })
+        Ok(Self {
+            data,
+            width,
+            step_weights: None,
+        })
+    }
+
+    /// The sequence with a loss weight per step: the trainer weighs step
+    /// `t`'s squared prediction errors by `weights[t]` (times the channel
+    /// group's weight), for example more at the moments where precision
+    /// matters. One finite, non-negative weight per step.
+    ///
+    /// ```
+    /// use mtrnn::Sequence;
+    /// let s = Sequence::from_rows(&[[0.2f32], [0.5], [0.8]])?;
+    /// let s = s.with_step_weights(vec![1.0, 4.0, 1.0])?;
+    /// assert_eq!(s.step_weight(1), 4.0);
+    /// assert!(Sequence::from_rows(&[[0.2f32]])?.with_step_weights(vec![-1.0]).is_err());
+    /// # Ok::<(), mtrnn::MtrnnError>(())
+    /// ```
+    ///
+    /// # Errors
+    /// When there is not one weight per step, or one is negative or not
+    /// finite.
+    pub fn with_step_weights(mut self, weights: Vec<T>) -> Result<Self> {
+        if weights.len() != self.len() {
+            return Err(MtrnnError::Shape {
+                what: "step weights".into(),
+                expected: format!("one per step ({})", self.len()),
+                got: format!("{}", weights.len()),
+            });
+        }
+        if let Some(i) = weights
+            .iter()
+            .position(|w| !(w.is_finite() && *w >= T::ZERO))
+        {
+            return Err(MtrnnError::NonFinite {
+                what: format!("step weight {i} (weights must be finite and >= 0)"),
+                index: i,
+                value: format!("{:?}", weights[i]),
+            });
+        }
+        self.step_weights = Some(weights);
+        Ok(self)
+    }
+
+    /// The loss weight of step `t` (1 without step weights).
+    pub fn step_weight(&self, t: usize) -> T {
+        self.step_weights
+            .as_ref()
+            .and_then(|w| w.get(t).copied())
+            .unwrap_or(T::ONE)
+    }
+
+    /// The per-step loss weights, if any.
+    pub fn step_weights(&self) -> Option<&[T]> {
+        self.step_weights.as_deref()
     }
 
     /// Builds a sequence from rows; every row must have the same width.
@@ -59,6 +117,10 @@ impl<T: Float> Sequence<T> {
         Self {
             data: other.data.iter().map(|x| T::from_f64(x.to_f64())).collect(),
             width: other.width,
+            step_weights: other
+                .step_weights
+                .as_ref()
+                .map(|w| w.iter().map(|x| T::from_f64(x.to_f64())).collect()),
         }
     }
 
@@ -97,6 +159,7 @@ impl<T: Float> Sequence<T> {
         Self {
             data: self.data[..len * self.width].to_vec(),
             width: self.width,
+            step_weights: self.step_weights.as_ref().map(|w| w[..len].to_vec()),
         }
     }
 }

@@ -170,9 +170,10 @@ pub(crate) fn forward<T: Float>(
             let valid = s < seq.len();
             if valid {
                 let o = seq.row(s);
+                let ws_t = seq.step_weight(s).to_f64();
                 for k in 0..n_io {
                     let e = (yb[k] - o[k]).to_f64();
-                    let w = loss_w.map_or(1.0, |w| w[k].to_f64());
+                    let w = loss_w.map_or(1.0, |w| w[k].to_f64()) * ws_t;
                     sse += w * e * e;
                 }
             }
@@ -251,11 +252,12 @@ pub(crate) fn backward<T: Float>(
             let valid = s < seq.len();
             // g: the gradient reaching y(s), unit by unit.
             let g = &mut ws.g[..np];
+            let w_s = seq.step_weight(s);
             for k in 0..n_io {
                 // Loss term: y(s) is compared with o(s) while s < len.
                 let mut g_loss = T::ZERO;
                 if valid {
-                    let w = loss_w.map_or(T::ONE, |w| w[k]);
+                    let w = loss_w.map_or(T::ONE, |w| w[k]) * w_s;
                     g_loss = two_scale * w * (yb[k] - seq.row(s)[k]);
                 }
                 let mut gk = g_loss;

@@ -134,7 +134,11 @@ fn check(
                 let mut v = s.as_slice().to_vec();
                 v[k] += d;
                 let mut all = data.clone();
-                all[i] = Sequence::new(v, s.width()).unwrap();
+                let mut p = Sequence::new(v, s.width()).unwrap();
+                if let Some(w) = s.step_weights() {
+                    p = p.with_step_weights(w.to_vec()).unwrap();
+                }
+                all[i] = p;
                 loss(&model, &all, &tc)
             };
             note(
@@ -197,4 +201,57 @@ proptest! {
         let (err, what) = check(cfg, data, tc, seed);
         prop_assert!(err < 1e-6, "worst relative error {:e} at {}", err, what);
     }
+}
+
+#[test]
+fn step_weights_match_finite_differences_and_weigh_each_step() {
+    // Per-step loss weights (one sequence weighted, zeros included) on top of
+    // per-group weights and a partly closed loop: the gradient still matches
+    // finite differences, all-ones weights change no bit, and a step of
+    // weight 4 counts four times.
+    let data = wave_data::<f64>(3, &[9, 7, 5], 3);
+    let weighted: Vec<Sequence<f64>> = data
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let w = (0..s.len()).map(|t| [1.0, 4.0, 0.0][(t + i) % 3]).collect();
+            s.clone().with_step_weights(w).unwrap()
+        })
+        .collect();
+    let tc = TrainConfig {
+        mix: MixSchedule::constant(0.3, &[]).with_external(&["instr"]),
+        loss_weights: vec![("motor".into(), 1.5), ("instr".into(), 0.4)],
+        chunks: 2,
+        ..Default::default()
+    };
+    let (err, what) = check(small_config(3), weighted.clone(), tc.clone(), 5);
+    assert!(err < 1e-6, "worst relative error {err:e} at {what}");
+
+    let mut model = Mtrnn::<f64>::new(small_config(3), 5).unwrap();
+    randomise(&mut model, 6);
+    let ones: Vec<Sequence<f64>> = data
+        .iter()
+        .map(|s| s.clone().with_step_weights(vec![1.0; s.len()]).unwrap())
+        .collect();
+    let grads = |d: &[Sequence<f64>]| {
+        let mut t = Trainer::new(model.clone(), tc.clone()).unwrap();
+        let g = t.gradients(d).unwrap();
+        (
+            g.loss.to_bits(),
+            g.weights.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        )
+    };
+    assert_eq!(grads(&ones), grads(&data), "weights of 1 are no weights");
+    // Weight 4 on every step: four times the loss.
+    let four: Vec<Sequence<f64>> = data
+        .iter()
+        .map(|s| s.clone().with_step_weights(vec![4.0; s.len()]).unwrap())
+        .collect();
+    let (l1, l4) = (loss(&model, &data, &tc), loss(&model, &four, &tc));
+    assert!((l4 - 4.0 * l1).abs() <= 1e-12 * l4, "{l4} against 4 x {l1}");
+    assert!(data[0].clone().with_step_weights(vec![1.0; 2]).is_err());
+    assert!(data[0]
+        .clone()
+        .with_step_weights(vec![f64::NAN; data[0].len()])
+        .is_err());
 }
