@@ -156,6 +156,31 @@ pub struct MtrnnStage {
     /// settings file: full batch, one step per epoch, as before it existed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub batch_size: Option<usize>,
+    /// Loss weight of the steps around the contacts: every step within
+    /// [`MtrnnStage::contact_window`] steps of one where a recorded gripper
+    /// value changes (the close and release phases of every fold) weighs
+    /// this much, the others 1 ([`mtrnn::Sequence::with_step_weights`]).
+    /// Default and absent: 1, no step weights, as before it existed.
+    #[serde(default = "unit", skip_serializing_if = "is_unit")]
+    pub contact_weight: f64,
+    /// How many steps before and after a gripper change
+    /// [`MtrnnStage::contact_weight`] covers. Default 3 (left out of
+    /// `config.json` then).
+    #[serde(
+        default = "default_contact_window",
+        skip_serializing_if = "is_default_contact_window"
+    )]
+    pub contact_window: usize,
+}
+
+/// The default [`MtrnnStage::contact_window`].
+fn default_contact_window() -> usize {
+    3
+}
+
+/// Whether `n` is the default contact window.
+fn is_default_contact_window(n: &usize) -> bool {
+    *n == default_contact_window()
 }
 
 impl MtrnnStage {
@@ -273,6 +298,8 @@ impl ExperimentConfig {
                 lr_schedule: mtrnn::LrSchedule::Constant,
                 motor_loss_weight: 1.0,
                 batch_size: Some(6),
+                contact_weight: 1.0,
+                contact_window: default_contact_window(),
             },
             trials: TrialConfig {
                 test_trials: 24,
@@ -615,6 +642,8 @@ impl ExperimentConfig {
             1e3,
             false,
         )?;
+        check_real("mtrnn.contact_weight", m.contact_weight, 0.0, 1e3, true)?;
+        check_count("mtrnn.contact_window", m.contact_window, 0, 1000)?;
         if let mtrnn::LrSchedule::CosineTail { start, min_factor } = m.lr_schedule {
             check_real("mtrnn.lr_schedule.start", start, 0.0, 1.0, true)?;
             check_real("mtrnn.lr_schedule.min_factor", min_factor, 0.0, 1.0, true)?;

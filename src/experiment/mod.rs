@@ -579,7 +579,10 @@ impl Experiment {
             return Ok((models, read_json(&rd.path(outcome_file))?));
         }
         rd.begin("mtrnn")?;
-        let seqs = models::training_sequences(train, normaliser, &c.mtrnn.suffixes)?;
+        let contact = (c.mtrnn.contact_weight != 1.0)
+            .then_some((c.mtrnn.contact_weight, c.mtrnn.contact_window));
+        let seqs =
+            models::training_sequences_weighted(train, normaliser, &c.mtrnn.suffixes, contact)?;
         let started = Instant::now();
         let stages: Vec<MtrnnStage> = (0..members)
             .map(|k| MtrnnStage {

@@ -183,9 +183,32 @@ pub fn training_sequences(
     normaliser: &Normaliser,
     from: &[usize],
 ) -> Result<Vec<Sequence<f32>>> {
-    let full = sequences(dataset, normaliser)?;
-    let mut out = full.clone();
+    training_sequences_weighted(dataset, normaliser, from, None)
+}
+
+/// [`training_sequences`] with, when `contact` is `Some((weight, window))`,
+/// every step within `window` steps of a change in a recorded gripper value
+/// weighing `weight` in the loss (the others 1), in the whole sequences and
+/// their suffixes alike.
+///
+/// # Errors
+/// As [`training_sequences`], or when the dataset has no gripper channels.
+pub fn training_sequences_weighted(
+    dataset: &Dataset,
+    normaliser: &Normaliser,
+    from: &[usize],
+    contact: Option<(f64, usize)>,
+) -> Result<Vec<Sequence<f32>>> {
+    let mut full = sequences(dataset, normaliser)?;
     let w = dataset.width();
+    if let Some((weight, window)) = contact {
+        let grippers = dataset.layout().range(ChannelLayout::GRIPPERS)?;
+        for seq in &mut full {
+            let weights = contact_weights(seq, grippers.clone(), weight as f32, window);
+            *seq = seq.clone().with_step_weights(weights)?;
+        }
+    }
+    let mut out = full.clone();
     for &k in from {
         for (n, seq) in full.iter().enumerate() {
             let starts = dataset.sequence_meta(n)?.schedule.subtask_starts();
@@ -195,10 +218,38 @@ pub fn training_sequences(
                     starts.len()
                 );
             };
-            out.push(Sequence::new(seq.as_slice()[s0 * w..].to_vec(), w)?);
+            let mut suffix = Sequence::new(seq.as_slice()[s0 * w..].to_vec(), w)?;
+            if let Some(sw) = seq.step_weights() {
+                suffix = suffix.with_step_weights(sw[s0..].to_vec())?;
+            }
+            out.push(suffix);
         }
     }
     Ok(out)
+}
+
+/// Step weights of `seq`: `weight` within `window` steps of a step whose
+/// channels `grippers` differ from the step before, 1 elsewhere.
+fn contact_weights(
+    seq: &Sequence<f32>,
+    grippers: std::ops::Range<usize>,
+    weight: f32,
+    window: usize,
+) -> Vec<f32> {
+    let n = seq.len();
+    let mut w = vec![1.0f32; n];
+    for t in 1..n {
+        let (a, b) = (
+            &seq.row(t - 1)[grippers.clone()],
+            &seq.row(t)[grippers.clone()],
+        );
+        if a.iter().zip(b).any(|(x, y)| x != y) {
+            for v in &mut w[t.saturating_sub(window)..(t + window + 1).min(n)] {
+                *v = weight;
+            }
+        }
+    }
+    w
 }
 
 /// The MTRNN's configuration for a dataset layout: IO = the layout's width
@@ -382,7 +433,31 @@ pub fn take_turns<J: Send>(
 
 #[cfg(test)]
 mod tests {
-    use super::take_turns;
+    use super::{contact_weights, take_turns};
+
+    #[test]
+    fn contact_weights_cover_the_window_around_each_gripper_change() {
+        // Channel 1 is the gripper: it ramps at steps 5 and 6, and opens at 12.
+        let g = [
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0,
+        ];
+        let rows: Vec<[f32; 2]> = g.iter().map(|&v| [0.3, v]).collect();
+        let seq = mtrnn::Sequence::from_rows(&rows).unwrap();
+        let w = contact_weights(&seq, 1..2, 4.0, 2);
+        let want: Vec<f32> = (0..15)
+            .map(|t| {
+                if (3..=8).contains(&t) || (10..=14).contains(&t) {
+                    4.0
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        assert_eq!(w, want);
+        assert!(contact_weights(&seq, 0..1, 4.0, 2)
+            .iter()
+            .all(|&v| v == 1.0));
+    }
 
     #[test]
     fn take_turns_runs_every_job_to_its_end_in_order() {
