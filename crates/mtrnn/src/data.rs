@@ -162,6 +162,25 @@ impl<T: Float> Sequence<T> {
             step_weights: self.step_weights.as_ref().map(|w| w[..len].to_vec()),
         }
     }
+
+    /// The steps from `start` on as a new sequence, with their step weights
+    /// (`start` is clamped to at most `self.len() - 1`).
+    ///
+    /// ```
+    /// use mtrnn::Sequence;
+    /// let s = Sequence::from_rows(&[[0.2f32], [0.5], [0.8]])?.with_step_weights(vec![1.0, 2.0, 3.0])?;
+    /// let tail = s.suffix(1);
+    /// assert_eq!((tail.len(), tail.row(0), tail.step_weight(1)), (2, &[0.5f32][..], 3.0));
+    /// # Ok::<(), mtrnn::MtrnnError>(())
+    /// ```
+    pub fn suffix(&self, start: usize) -> Self {
+        let start = start.min(self.len() - 1);
+        Self {
+            data: self.data[start * self.width..].to_vec(),
+            width: self.width,
+            step_weights: self.step_weights.as_ref().map(|w| w[start..].to_vec()),
+        }
+    }
 }
 
 /// One piece of a [`MixSchedule`]: from step `from_step` on, channel group
