@@ -268,7 +268,8 @@ fn record_each(
         .min(jobs.len())
         .max(1);
     let stop = AtomicBool::new(false);
-    let run = |w: usize, send: &dyn Fn(usize, Result<SequenceRecord>) -> bool| {
+    let run = |w: usize, tx: &std::sync::mpsc::Sender<(usize, Result<SequenceRecord>)>| {
+        let send = |i, r| tx.send((i, r)).is_ok();
         let mut world = world.clone();
         let mut mask = match mask {
             Some(c) => match controller::sim::arm_mask(&world, c) {
@@ -297,7 +298,7 @@ fn record_each(
             .map(|w| {
                 let tx = tx.clone();
                 let run = &run;
-                scope.spawn(move || run(w, &|i, r| tx.send((i, r)).is_ok()))
+                scope.spawn(move || run(w, &tx))
             })
             .collect();
         drop(tx);
@@ -540,25 +541,16 @@ pub fn generate(
     }
     let mut world = World::new(config.world.clone(), first)
         .with_context(|| format!("training position '{}'", first.label))?;
-    let mut on_sequence = on_sequence;
-    let mut assembly = Assembly::new(
-        tasks,
-        &config.world,
-        "foldsim (motion_switching::experiment)",
-    );
-    let judged = record_sets_into(
+    let (sets, judged) = record_datasets(
         &mut world,
         tasks,
-        &config.train_positions,
-        &config.test_positions,
+        (&config.train_positions, &config.test_positions),
         config.seed,
-        FrameRecording::with_mask(config.arm_mask),
-        |r| {
-            on_sequence(r.role, &r.record);
-            assembly.push(r)
-        },
+        config,
+        "foldsim (motion_switching::experiment)",
+        on_sequence,
     )?;
-    let mut sets = assembly.finish()?.into_iter();
+    let mut sets = sets.into_iter();
     let (Some((Role::Train, train)), Some((Role::Test, test))) = (sets.next(), sets.next()) else {
         bail!("the recording gave no training or no test set");
     };
@@ -622,36 +614,40 @@ pub fn cae_demonstrations(
     let positions = scattered_positions(count, &config.train_positions, seed)?;
     let mut world = World::new(config.world.clone(), &positions[0])
         .with_context(|| format!("extra position '{}'", positions[0].label))?;
-    let gen = "foldsim (motion_switching::experiment, CAE-only frames)";
-    let (ds, judged) = record_train_set(
+    let (sets, judged) = record_datasets(
         &mut world,
         tasks,
-        &positions,
+        (&positions, &[]),
         seed,
         config,
-        gen,
+        "foldsim (motion_switching::experiment, CAE-only frames)",
         on_sequence,
     )?;
+    let (_, ds) = sets
+        .into_iter()
+        .next()
+        .context("the recording gave no set")?;
     Ok((ds, judged))
 }
 
-/// The training patterns at `positions` (frames as `config` records them)
-/// as one dataset, assembled as they are recorded.
-fn record_train_set(
+/// The patterns of each role at its positions (`(train, test)`; frames as
+/// `config` records them) as one dataset per role with sequences, in
+/// recording order, each assembled as it is recorded.
+fn record_datasets(
     world: &mut World,
     tasks: &TaskSet,
-    positions: &[ShirtPosition],
+    (train, test): (&[ShirtPosition], &[ShirtPosition]),
     seed: u64,
     config: &DataConfig,
     generator: &str,
     mut on_sequence: impl FnMut(Role, &SequenceRecord),
-) -> Result<(Dataset, Judged)> {
+) -> Result<(Vec<(Role, Dataset)>, Judged)> {
     let mut assembly = Assembly::new(tasks, &config.world, generator);
     let judged = record_sets_into(
         world,
         tasks,
-        positions,
-        &[],
+        train,
+        test,
         seed,
         FrameRecording::with_mask(config.arm_mask),
         |r| {
@@ -659,12 +655,7 @@ fn record_train_set(
             assembly.push(r)
         },
     )?;
-    let (_, ds) = assembly
-        .finish()?
-        .into_iter()
-        .next()
-        .context("the recording gave no set")?;
-    Ok((ds, judged))
+    Ok((assembly.finish()?, judged))
 }
 
 /// Every `k`-th frame of the held-out demonstrations validates the CAE

@@ -632,25 +632,22 @@ impl Experiment {
                 models::mtrnn_trainer(stage, train.layout(), Some(rd.path(log)), progress, threads)
             })
             .collect::<Result<Vec<_>>>()?;
-        let reports = if members == 1 {
-            vec![trainers[0].fit(&seqs, None)?]
-        } else {
-            let mut runs = trainers
-                .iter_mut()
-                .map(|t| t.begin_fit(&seqs, None))
-                .collect::<mtrnn::Result<Vec<_>>>()?;
-            models::take_turns(&mut runs, workers, |run| {
-                for _ in 0..MEMBER_TURN_EPOCHS {
-                    if !run.epoch()? {
-                        return Ok(false);
-                    }
+        let mut runs = trainers
+            .iter_mut()
+            .map(|t| t.begin_fit(&seqs, None))
+            .collect::<mtrnn::Result<Vec<_>>>()?;
+        models::take_turns(&mut runs, workers, |run| {
+            for _ in 0..MEMBER_TURN_EPOCHS {
+                if !run.epoch()? {
+                    return Ok(false);
                 }
-                Ok(!run.done())
-            })?;
-            runs.into_iter()
-                .map(|r| r.finish())
-                .collect::<mtrnn::Result<Vec<_>>>()?
-        };
+            }
+            Ok(!run.done())
+        })?;
+        let reports = runs
+            .into_iter()
+            .map(|r| r.finish())
+            .collect::<mtrnn::Result<Vec<_>>>()?;
         let mut trained = Vec::with_capacity(members);
         let mut outcomes = Vec::with_capacity(members);
         for (k, (t, report)) in trainers.into_iter().zip(&reports).enumerate() {

@@ -29,7 +29,7 @@ pub struct CaeOutcome {
 
 /// Trains the CAE on the training frames (and those of `extra`, the
 /// CAE-only demonstrations, if any), validating (early stopping, best
-/// epoch kept) on the frames `val`, from held-out demonstrations of the
+/// epoch kept) on the frames `vi`, from held-out demonstrations of the
 /// training patterns at the training positions
 /// ([`super::data::cae_validation_demonstrations`]): nothing is chosen on
 /// the test pattern or the test positions.
@@ -41,12 +41,11 @@ pub fn train_cae(
     stage: &CaeStage,
     train: &Dataset,
     extra: Option<&Dataset>,
-    val: &sequencer::Frames,
+    vi: &sequencer::Frames,
     log_csv: Option<std::path::PathBuf>,
     progress: bool,
 ) -> Result<(Cae, CaeOutcome)> {
     let ti = train.images().context("the training set has no frames")?;
-    let vi = val;
     let (h, w) = (ti.height(), ti.width());
     if (vi.height(), vi.width()) != (h, w) {
         anyhow::bail!(
@@ -200,13 +199,15 @@ pub fn training_sequences_weighted(
     contact: Option<(f64, usize)>,
 ) -> Result<Vec<Sequence<f32>>> {
     let mut full = sequences(dataset, normaliser)?;
-    let w = dataset.width();
     if let Some((weight, window)) = contact {
         let grippers = dataset.layout().range(ChannelLayout::GRIPPERS)?;
-        for seq in &mut full {
-            let weights = contact_weights(seq, grippers.clone(), weight as f32, window);
-            *seq = seq.clone().with_step_weights(weights)?;
-        }
+        full = full
+            .into_iter()
+            .map(|seq| {
+                let weights = contact_weights(&seq, grippers.clone(), weight as f32, window);
+                seq.with_step_weights(weights)
+            })
+            .collect::<mtrnn::Result<_>>()?;
     }
     let mut out = full.clone();
     for &k in from {
@@ -218,11 +219,7 @@ pub fn training_sequences_weighted(
                     starts.len()
                 );
             };
-            let mut suffix = Sequence::new(seq.as_slice()[s0 * w..].to_vec(), w)?;
-            if let Some(sw) = seq.step_weights() {
-                suffix = suffix.with_step_weights(sw[s0..].to_vec())?;
-            }
-            out.push(suffix);
+            out.push(seq.suffix(s0));
         }
     }
     Ok(out)
@@ -390,30 +387,24 @@ pub fn take_turns<J: Send>(
     turn: impl Fn(&mut J) -> Result<bool> + Sync,
 ) -> Result<()> {
     use std::collections::VecDeque;
-    use std::sync::atomic::{AtomicBool, Ordering};
-    use std::sync::Mutex;
+    use std::sync::{Mutex, MutexGuard};
+    fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+        m.lock().unwrap_or_else(|e| e.into_inner())
+    }
     let queue: Mutex<VecDeque<&mut J>> = Mutex::new(jobs.iter_mut().collect());
-    let failed = AtomicBool::new(false);
     let first_error: Mutex<Option<anyhow::Error>> = Mutex::new(None);
     let work = || loop {
-        if failed.load(Ordering::Relaxed) {
+        if lock(&first_error).is_some() {
             return;
         }
-        let Some(job) = queue.lock().unwrap_or_else(|e| e.into_inner()).pop_front() else {
+        let Some(job) = lock(&queue).pop_front() else {
             return;
         };
         match turn(&mut *job) {
-            Ok(true) => queue
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .push_back(job),
+            Ok(true) => lock(&queue).push_back(job),
             Ok(false) => {}
             Err(e) => {
-                failed.store(true, Ordering::Relaxed);
-                first_error
-                    .lock()
-                    .unwrap_or_else(|e| e.into_inner())
-                    .get_or_insert(e);
+                lock(&first_error).get_or_insert(e);
                 return;
             }
         }
