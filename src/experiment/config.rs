@@ -141,6 +141,11 @@ pub struct MtrnnStage {
     /// older run directories keep their keys).
     #[serde(default, skip_serializing_if = "mtrnn::LrSchedule::is_constant")]
     pub lr_schedule: mtrnn::LrSchedule,
+    /// Each member ends with the average of its parameters over the last
+    /// epochs, from this fraction of them on ([`mtrnn::WeightAverage`]).
+    /// Absent: the last epoch's parameters, as before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weight_average: Option<f64>,
     /// Loss weight of the joint and gripper channels against the image
     /// features' 1 (the instructions, given from outside, weigh 0).
     /// Absent: 1, as before it existed.
@@ -296,6 +301,7 @@ impl ExperimentConfig {
                 ensemble: 5,
                 suffixes: vec![3],
                 lr_schedule: mtrnn::LrSchedule::Constant,
+                weight_average: None,
                 motor_loss_weight: 1.0,
                 batch_size: Some(6),
                 contact_weight: 1.0,
@@ -644,6 +650,11 @@ impl ExperimentConfig {
         )?;
         check_real("mtrnn.contact_weight", m.contact_weight, 0.0, 1e3, true)?;
         check_count("mtrnn.contact_window", m.contact_window, 0, 1000)?;
+        if let Some(start) = m.weight_average {
+            if !(start.is_finite() && (0.0..1.0).contains(&start)) {
+                anyhow::bail!("mtrnn.weight_average = {start} is outside [0, 1)");
+            }
+        }
         if let mtrnn::LrSchedule::CosineTail { start, min_factor } = m.lr_schedule {
             check_real("mtrnn.lr_schedule.start", start, 0.0, 1.0, true)?;
             check_real("mtrnn.lr_schedule.min_factor", min_factor, 0.0, 1.0, true)?;

@@ -336,6 +336,9 @@ pub fn mtrnn_trainer(
         batch_size: stage.batch_size,
         optimizer: Optimizer::adam(stage.lr),
         lr_schedule: stage.lr_schedule,
+        average: stage
+            .weight_average
+            .map(|start| mtrnn::WeightAverage { start }),
         clip_grad_norm: Some(stage.clip_grad_norm),
         input_noise_std: stage.input_noise_std,
         noise_groups: motor

@@ -115,5 +115,5 @@ pub use pca::{pca_group, GroupPca, Pca};
 pub use recognise::{recognise, Recognition, RecognitionConfig};
 pub use train::{
     EarlyStopping, EpochStats, Fit, Gradients, LrSchedule, Optimizer, TrainConfig, TrainReport,
-    Trainer,
+    Trainer, WeightAverage,
 };

@@ -156,6 +156,42 @@ impl LrSchedule {
     }
 }
 
+/// An average of the parameters over the last epochs of a run, put in the
+/// model when the run ends (stochastic weight averaging, Izmailov et al.
+/// 2018, with a constant or any other rate): the mean of the parameters
+/// at the end of every epoch after the fraction `start` of
+/// [`TrainConfig::epochs`]. On mini-batches the last iterate moves about
+/// its minimum from batch to batch; the mean lies nearer its centre.
+///
+/// ```
+/// use mtrnn::WeightAverage;
+/// let a = WeightAverage { start: 0.8 };
+/// // Epochs 2001 to 2500 of 2500 (counted from 1) are averaged.
+/// assert_eq!(a.first_epoch(2500), 2001);
+/// assert_eq!(WeightAverage { start: 0.0 }.first_epoch(10), 1);
+/// ```
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct WeightAverage {
+    /// Where the average begins, as a fraction of the epochs, in [0, 1).
+    pub start: f64,
+}
+
+impl WeightAverage {
+    /// The first completed epoch (counted from 1) whose parameters enter
+    /// the average, of `epochs`.
+    pub fn first_epoch(&self, epochs: usize) -> usize {
+        (self.start * epochs as f64).floor() as usize + 1
+    }
+
+    fn validate(&self) -> std::result::Result<(), String> {
+        if self.start.is_finite() && (0.0..1.0).contains(&self.start) {
+            Ok(())
+        } else {
+            Err(format!("average start {} must be in [0, 1)", self.start))
+        }
+    }
+}
+
 /// Training settings. `Default` gives Adam (lr 1e-3), full-batch BPTT,
 /// teacher forcing, no noise, 1000 epochs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -187,6 +223,10 @@ pub struct TrainConfig {
     pub early_stopping: Option<EarlyStopping>,
     /// At the end, put back the parameters of the best monitored epoch.
     pub restore_best: bool,
+    /// At the end, put the parameters' average over the last epochs in the
+    /// model ([`WeightAverage`]); not together with `restore_best`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub average: Option<WeightAverage>,
     /// Seed for shuffling and noise.
     pub seed: u64,
     /// Parallel parts per mini-batch (results depend on this, not on the
@@ -226,6 +266,7 @@ impl Default for TrainConfig {
             mix: MixSchedule::teacher_forcing(),
             early_stopping: None,
             restore_best: false,
+            average: None,
             seed: 0,
             chunks: 2,
             threads: 0,
@@ -296,6 +337,9 @@ struct TrainerState {
     best_epoch: usize,
     bad_epochs: usize,
     stopped: bool,
+    /// Epochs in the weight average so far.
+    #[serde(default)]
+    averaged: usize,
 }
 
 /// Trains an [`Mtrnn`] by backpropagation through time.
@@ -323,6 +367,8 @@ pub struct Trainer<T: Float = f32> {
     opt: OptState<T>,
     state: TrainerState,
     best_params: Option<[Vec<T>; 3]>,
+    /// The running weight average ([`TrainConfig::average`]).
+    avg_params: Option<[Vec<T>; 3]>,
     workspaces: Vec<Workspace<T>>,
     grads: Vec<ChunkGrads<T>>,
 }
@@ -360,8 +406,10 @@ impl<T: Float> Trainer<T> {
                 best_epoch: 0,
                 bad_epochs: 0,
                 stopped: false,
+                averaged: 0,
             },
             best_params: None,
+            avg_params: None,
             workspaces: Vec::new(),
             grads: Vec::new(),
         };
@@ -394,6 +442,12 @@ impl<T: Float> Trainer<T> {
             return bad(format!("learning rate {lr} must be positive"));
         }
         c.lr_schedule.validate().map_err(MtrnnError::Invalid)?;
+        if let Some(a) = &c.average {
+            a.validate().map_err(MtrnnError::Invalid)?;
+            if c.restore_best {
+                return bad("average and restore_best exclude each other".into());
+            }
+        }
         self.resolve().map(|_| ())
     }
 
@@ -872,8 +926,9 @@ impl<T: Float> Trainer<T> {
 
     /// Trains until `epochs` is reached or early stopping ends the run.
     /// `val`, when given, is the monitored set for early stopping and
-    /// `restore_best`. [`Trainer::begin_fit`] does the same one epoch at a
-    /// time.
+    /// `restore_best`; with [`TrainConfig::average`] the model ends with the
+    /// average of its last epochs. [`Trainer::begin_fit`] does the same one
+    /// epoch at a time.
     pub fn fit(
         &mut self,
         train: &[Sequence<T>],
@@ -968,6 +1023,7 @@ impl<T: Float> Trainer<T> {
                 self.state.stopped = true;
             }
         }
+        self.accumulate_average();
         if let Some(l) = log {
             l.write(stats, elapsed)?;
         }
@@ -986,6 +1042,49 @@ impl<T: Float> Trainer<T> {
             }
         }
         Ok(())
+    }
+
+    /// Adds the parameters of the epoch just completed to the weight
+    /// average, from [`WeightAverage::first_epoch`] on: a running mean,
+    /// `avg += (p - avg) / count`.
+    fn accumulate_average(&mut self) {
+        let Some(a) = self.cfg.average else {
+            return;
+        };
+        if self.state.epoch < a.first_epoch(self.cfg.epochs) {
+            return;
+        }
+        let current = [&self.model.w, &self.model.bias, &self.model.u0];
+        match (&mut self.avg_params, self.state.averaged) {
+            (Some(avg), n) if n > 0 => {
+                let w = T::from_f64(1.0 / (n + 1) as f64);
+                for (avg, p) in avg.iter_mut().zip(current) {
+                    for (a, &p) in avg.iter_mut().zip(p) {
+                        *a += (p - *a) * w;
+                    }
+                }
+            }
+            (slot, _) => *slot = Some(current.map(|p| p.clone())),
+        }
+        self.state.averaged += 1;
+    }
+
+    /// The model with the parameters' average so far in place of its own
+    /// ([`TrainConfig::average`]); `None` before the average's first epoch.
+    /// [`Fit::finish`] puts the same parameters in the trained model.
+    pub fn weight_average(&self) -> Option<Mtrnn<T>> {
+        let [w, b, u] = self.avg_params.clone()?;
+        let mut m = self.model.clone();
+        m.w = w;
+        m.bias = b;
+        m.u0 = u;
+        m.rebuild();
+        Some(m)
+    }
+
+    /// How many epochs' parameters the weight average holds.
+    pub fn averaged_epochs(&self) -> usize {
+        self.state.averaged
     }
 
     /// Saves model, optimizer state, counters and settings, atomically, so
@@ -1014,6 +1113,15 @@ impl<T: Float> Trainer<T> {
                     format!("best.{}", names[k]),
                     shapes[k].clone(),
                     &best[k],
+                ));
+            }
+        }
+        if let Some(avg) = &self.avg_params {
+            for k in 0..3 {
+                tensors.push(OutTensor::float(
+                    format!("avg.{}", names[k]),
+                    shapes[k].clone(),
+                    &avg[k],
                 ));
             }
         }
@@ -1067,12 +1175,28 @@ impl<T: Float> Trainer<T> {
         } else {
             None
         };
+        let avg_params = if file.has("avg.weights") {
+            Some([
+                file.float::<T>("avg.weights", &shapes[0])?,
+                file.float::<T>("avg.bias", &shapes[1])?,
+                file.float::<T>("avg.init_u", &shapes[2])?,
+            ])
+        } else {
+            None
+        };
+        if avg_params.is_some() != (state.averaged > 0) {
+            return Err(file.err(format!(
+                "the weight average's tensors and its count ({}) disagree",
+                state.averaged
+            )));
+        }
         let t = Self {
             model,
             cfg: cfg.unwrap_or(stored),
             opt,
             state,
             best_params,
+            avg_params,
             workspaces: Vec::new(),
             grads: Vec::new(),
         };
@@ -1207,13 +1331,18 @@ impl<T: Float> Fit<'_, T> {
         if let Some(p) = t.cfg.checkpoint.clone() {
             t.save_checkpoint(&p)?;
         }
-        if t.cfg.restore_best {
-            if let Some([w, b, u]) = t.best_params.clone() {
-                t.model.w = w;
-                t.model.bias = b;
-                t.model.u0 = u;
-                t.model.rebuild();
-            }
+        let put = if t.cfg.restore_best {
+            t.best_params.clone()
+        } else if t.cfg.average.is_some() {
+            t.avg_params.clone()
+        } else {
+            None
+        };
+        if let Some([w, b, u]) = put {
+            t.model.w = w;
+            t.model.bias = b;
+            t.model.u0 = u;
+            t.model.rebuild();
         }
         Ok(TrainReport {
             epochs_completed: t.state.epoch,

@@ -6,7 +6,7 @@ mod common;
 use common::*;
 use mtrnn::{
     pca_group, recognise, EarlyStopping, InitMode, InitialState, LrSchedule, MixSchedule, Mtrnn,
-    MtrnnConfig, Optimizer, RecognitionConfig, Sequence, TrainConfig, Trainer,
+    MtrnnConfig, Optimizer, RecognitionConfig, Sequence, TrainConfig, Trainer, WeightAverage,
 };
 
 fn noisy_minibatch_config(seed: u64) -> TrainConfig {
@@ -142,6 +142,94 @@ fn a_resumed_run_continues_exactly() {
     let report = resumed.fit(&data, None).unwrap();
     assert_eq!(report.history.len(), 11);
     assert_eq!(params(resumed.model()), params(straight.model()));
+}
+
+#[test]
+fn a_weight_average_is_the_mean_of_the_last_epochs_and_resumes_exactly() {
+    let data = data5();
+    let model = Mtrnn::<f32>::new(small_config(5), 3).unwrap();
+    // The iterates of the plain run, epoch by epoch (an epoch's arithmetic
+    // does not depend on the average).
+    let mut plain = Trainer::new(model.clone(), noisy_minibatch_config(4)).unwrap();
+    let mut iterates = Vec::new();
+    for _ in 0..20 {
+        plain.train_epoch(&data).unwrap();
+        let m = plain.model();
+        let p: Vec<f64> = m
+            .weights()
+            .iter()
+            .chain(m.bias())
+            .chain(m.initial_states())
+            .map(|&x| x as f64)
+            .collect();
+        iterates.push(p);
+    }
+    let cfg = TrainConfig {
+        average: Some(WeightAverage { start: 0.5 }),
+        ..noisy_minibatch_config(4)
+    };
+    let mut avg = Trainer::new(model.clone(), cfg.clone()).unwrap();
+    let report = avg.fit(&data, None).unwrap();
+    assert_eq!(report.epochs_completed, 20);
+    assert_eq!(avg.averaged_epochs(), 10, "epochs 11 to 20 of 20");
+    let got: Vec<f64> = avg
+        .model()
+        .weights()
+        .iter()
+        .chain(avg.model().bias())
+        .chain(avg.model().initial_states())
+        .map(|&x| x as f64)
+        .collect();
+    assert_eq!(
+        params(&avg.weight_average().unwrap()),
+        params(avg.model()),
+        "the model ends with the average"
+    );
+    let last = iterates.last().unwrap();
+    let mut moved = 0.0f64;
+    for (i, g) in got.iter().enumerate() {
+        let mean = iterates[10..].iter().map(|p| p[i]).sum::<f64>() / 10.0;
+        assert!(
+            (g - mean).abs() <= 1e-5 * (1.0 + mean.abs()),
+            "parameter {i}: {g} vs {mean}"
+        );
+        moved = moved.max((g - last[i]).abs());
+    }
+    assert!(
+        moved > 1e-4,
+        "the average differs from the last iterate ({moved})"
+    );
+
+    // Stopped after 15 epochs, checkpointed and resumed: the same bits.
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("ck.safetensors");
+    let mut first = Trainer::new(model, cfg.clone()).unwrap();
+    {
+        let mut run = first.begin_fit(&data, None).unwrap();
+        for _ in 0..15 {
+            assert!(run.epoch().unwrap());
+        }
+    }
+    assert_eq!(first.averaged_epochs(), 5);
+    first.save_checkpoint(&ck).unwrap();
+    let mut resumed = Trainer::<f32>::resume(&ck, None).unwrap();
+    assert_eq!(resumed.averaged_epochs(), 5);
+    resumed.fit(&data, None).unwrap();
+    assert_eq!(params(resumed.model()), params(avg.model()));
+
+    // Bad settings are errors.
+    let bad = |average: WeightAverage, restore_best: bool| {
+        let cfg = TrainConfig {
+            average: Some(average),
+            restore_best,
+            ..noisy_minibatch_config(4)
+        };
+        Trainer::new(Mtrnn::<f32>::new(small_config(5), 3).unwrap(), cfg).is_err()
+    };
+    assert!(bad(WeightAverage { start: 1.0 }, false));
+    assert!(bad(WeightAverage { start: f64::NAN }, false));
+    assert!(bad(WeightAverage { start: 0.5 }, true));
+    assert!(!bad(WeightAverage { start: 0.0 }, false));
 }
 
 #[test]
