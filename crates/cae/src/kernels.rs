@@ -16,6 +16,7 @@ use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
 use std::sync::OnceLock;
 
 pub(crate) use gemm::Parallelism;
+use rayon::prelude::*;
 
 use crate::ops::Activation;
 
@@ -1002,6 +1003,145 @@ pub(crate) fn activate(act: Activation, x: &mut [f32]) {
     }
 }
 
+// ------------------------------------- new outputs without a zero-fill --
+//
+// The ops' outputs are activations of up to 26 MB (a batch of 32 at
+// 64 x 56 x 56), larger than the caches. Allocated with `vec![0.0; n]` (or
+// a parallel zero-fill) and then overwritten, each costs a full extra write
+// pass through memory. The builders below write every element of a new
+// vector exactly once instead, in chunks on rayon's threads.
+//
+// Their one `unsafe` is `Vec::set_len` after the writes, and its contract
+// is local: the vector's first `n` spare elements are split into chunks at
+// the same `chunk` as the `n`-element source(s), so the chunks pair up one
+// to one with equal lengths, and each builder's loop writes every element
+// of each chunk (`MaybeUninit::write`) before `set_len(n)`. No `&mut [f32]`
+// to uninitialised memory is ever made, and nothing is read before it is
+// written.
+
+/// `out[i] = f_k(src[i])` with `f_k = per_chunk(k)` for `k = i / chunk`: a
+/// new vector, written chunk by chunk on rayon's threads, each element
+/// once.
+pub(crate) fn par_map_chunks<G, F>(src: &[f32], chunk: usize, per_chunk: G) -> Vec<f32>
+where
+    G: Fn(usize) -> F + Sync,
+    F: Fn(f32) -> f32,
+{
+    let n = src.len();
+    let mut out: Vec<f32> = Vec::with_capacity(n);
+    if n > 0 {
+        let chunk = chunk.max(1);
+        out.spare_capacity_mut()[..n]
+            .par_chunks_mut(chunk)
+            .zip(src.par_chunks(chunk))
+            .enumerate()
+            .for_each(|(k, (o, s))| {
+                let f = per_chunk(k);
+                for (o, &v) in o.iter_mut().zip(s) {
+                    o.write(f(v));
+                }
+            });
+        // SAFETY: see the section comment: the loop wrote all `n` elements.
+        unsafe { out.set_len(n) };
+    }
+    out
+}
+
+/// `out[i] = f_k(a[i], b[i])` with `f_k = per_chunk(k)` for `k = i / chunk`,
+/// as [`par_map_chunks`]. `a` and `b` have the same length.
+pub(crate) fn par_map2_chunks<G, F>(a: &[f32], b: &[f32], chunk: usize, per_chunk: G) -> Vec<f32>
+where
+    G: Fn(usize) -> F + Sync,
+    F: Fn(f32, f32) -> f32,
+{
+    assert_eq!(
+        a.len(),
+        b.len(),
+        "par_map2_chunks: sources of unequal length"
+    );
+    let n = a.len();
+    let mut out: Vec<f32> = Vec::with_capacity(n);
+    if n > 0 {
+        let chunk = chunk.max(1);
+        out.spare_capacity_mut()[..n]
+            .par_chunks_mut(chunk)
+            .zip(a.par_chunks(chunk).zip(b.par_chunks(chunk)))
+            .enumerate()
+            .for_each(|(k, (o, (a, b)))| {
+                let f = per_chunk(k);
+                for ((o, &x), &y) in o.iter_mut().zip(a).zip(b) {
+                    o.write(f(x, y));
+                }
+            });
+        // SAFETY: see the section comment: the loop wrote all `n` elements.
+        unsafe { out.set_len(n) };
+    }
+    out
+}
+
+/// `n` floats, every element of chunk `k` (of `chunk` elements, the last
+/// possibly shorter) equal to `value(k)`: a new vector written once.
+pub(crate) fn par_fill_chunks<G>(n: usize, chunk: usize, value: G) -> Vec<f32>
+where
+    G: Fn(usize) -> f32 + Sync,
+{
+    let mut out: Vec<f32> = Vec::with_capacity(n);
+    if n > 0 {
+        out.spare_capacity_mut()[..n]
+            .par_chunks_mut(chunk.max(1))
+            .enumerate()
+            .for_each(|(k, o)| {
+                let v = value(k);
+                for o in o.iter_mut() {
+                    o.write(v);
+                }
+            });
+        // SAFETY: see the section comment: the loop wrote all `n` elements.
+        unsafe { out.set_len(n) };
+    }
+    out
+}
+
+/// `act(x * scale + shift)` per element of `[n, c, hw]` data, with
+/// `(scale, shift) = affine[ch]` for the element's channel `ch`: the same
+/// arithmetic as writing `x * scale + shift` and then [`activate`], in one
+/// pass into a new vector.
+pub(crate) fn affine_act(x: &[f32], hw: usize, affine: &[(f32, f32)], act: Activation) -> Vec<f32> {
+    let c = affine.len().max(1);
+    let at = |k: usize| affine[k % c];
+    match act {
+        Activation::Identity => par_map_chunks(x, hw, |k| {
+            let (s, t) = at(k);
+            move |v| v * s + t
+        }),
+        Activation::Relu => par_map_chunks(x, hw, |k| {
+            let (s, t) = at(k);
+            move |v| (v * s + t).max(0.0)
+        }),
+        Activation::Sigmoid => par_map_chunks(x, hw, |k| {
+            let (s, t) = at(k);
+            move |v| sigmoid(v * s + t)
+        }),
+    }
+}
+
+/// [`activation_grad`] into a new vector, in parallel: `grad * act'(pre)`
+/// from the activation's output `res`.
+pub(crate) fn activation_grad_new(
+    act: Activation,
+    res: &[f32],
+    grad: &[f32],
+    chunk: usize,
+) -> Vec<f32> {
+    match act {
+        Activation::Identity => par_map2_chunks(res, grad, chunk, |_| |_, g| g),
+        Activation::Relu => {
+            par_map2_chunks(res, grad, chunk, |_| |r, g| if r > 0.0 { g } else { 0.0 })
+        }
+        Activation::Sigmoid => par_map2_chunks(res, grad, chunk, |_| |r, g| g * r * (1.0 - r)),
+    }
+}
+
 /// `out = grad * act'(pre)`, with the derivative written in terms of the
 /// activation's output `res`.
 pub(crate) fn activation_grad(act: Activation, res: &[f32], grad: &[f32], out: &mut [f32]) {
@@ -1149,5 +1289,60 @@ mod tests {
         for (g, w) in got.iter().zip(&want) {
             assert!((g - 2.0 * w).abs() < 1e-4);
         }
+    }
+
+    /// Values spread over signs and magnitudes, with exact zeros.
+    fn wave(n: usize, seed: f32) -> Vec<f32> {
+        (0..n)
+            .map(|i| {
+                let v = ((i as f32 * 0.37 + seed).sin() * 7.0).round() / 3.0;
+                if i % 11 == 0 {
+                    0.0
+                } else {
+                    v
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_fused_builders_give_the_two_pass_results_bit_for_bit() {
+        let acts = [Activation::Identity, Activation::Relu, Activation::Sigmoid];
+        for &(n, c, hw) in &[(3, 5, 7), (1, 1, 1), (2, 3, 1000), (0, 4, 9), (4, 2, 0)] {
+            let x = wave(n * c * hw, 0.3);
+            let affine: Vec<(f32, f32)> = (0..c)
+                .map(|ch| (0.5 + ch as f32 * 0.25, ch as f32 * 0.1 - 0.2))
+                .collect();
+            for act in acts {
+                // The reference: write the affine map, then activate.
+                let mut want = vec![0f32; x.len()];
+                for (k, (o, xi)) in want
+                    .chunks_mut(hw.max(1))
+                    .zip(x.chunks(hw.max(1)))
+                    .enumerate()
+                {
+                    let (s, t) = affine[k % c];
+                    for (o, &v) in o.iter_mut().zip(xi) {
+                        *o = v * s + t;
+                    }
+                    activate(act, o);
+                }
+                let got = affine_act(&x, hw, &affine, act);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&want), "{act:?} on [{n}, {c}, {hw}]");
+
+                let res = want.clone();
+                let grad = wave(res.len(), 1.7);
+                let mut want_g = vec![0f32; res.len()];
+                activation_grad(act, &res, &grad, &mut want_g);
+                let got_g = activation_grad_new(act, &res, &grad, hw);
+                assert_eq!(bits(&got_g), bits(&want_g), "{act:?}' on [{n}, {c}, {hw}]");
+            }
+        }
+        let filled = par_fill_chunks(10, 4, |k| k as f32 + 0.5);
+        assert_eq!(filled, [0.5, 0.5, 0.5, 0.5, 1.5, 1.5, 1.5, 1.5, 2.5, 2.5]);
+        assert!(par_fill_chunks(0, 4, |_| 1.0).is_empty());
+        let doubled = par_map_chunks(&[1.0, 2.0, 3.0], 2, |k| move |v| v * 2.0 + k as f32);
+        assert_eq!(doubled, [2.0, 4.0, 7.0]);
     }
 }

@@ -43,7 +43,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::kernels::{
-    activate, activation_grad, gemm_par, matmul, plan, with_scratch, ConvCore, Phase, Strides,
+    activate, activation_grad, activation_grad_new, affine_act, gemm_par, matmul, par_fill_chunks,
+    plan, with_scratch, ConvCore, Phase, Strides,
 };
 
 /// An activation fused into an op's output (and its derivative into the
@@ -488,7 +489,9 @@ impl CustomOp3 for ConvTranspose2dOp {
         let (kc, n, ol) = (g.rows(), g.wide(), g.image_len());
         let il = cin * g.positions();
         let hw = g.h * g.w;
-        let mut out = zeros(b * ol);
+        // Every output plane starts at its channel's bias (written once,
+        // with no zero-fill before), then takes the scattered products.
+        let mut out = par_fill_chunks(b * ol, hw, |k| bias[k % cout]);
         let (chunks, par) = plan(b, kc * cin * n);
         let act = self.act;
         let core = ConvCore::new(g, cin, wt);
@@ -496,9 +499,6 @@ impl CustomOp3 for ConvTranspose2dOp {
         let image = |xi: &[f32], oi: &mut [f32]| {
             with_scratch([lx, lc, cin * n, 0], |xp, col, xw, _| {
                 g.widen(cin, xi, xw);
-                for (co, plane) in oi.chunks_exact_mut(hw).enumerate() {
-                    plane.fill(bias[co]);
-                }
                 core.backward_data(xw, xp, col, oi, par);
                 activate(act, oi);
             })
@@ -1029,22 +1029,13 @@ impl CustomOp3 for BatchNormOp {
         let gamma = cpu_slice(s2, l2, "cae-batch-norm weight")?;
         let beta = cpu_slice(s3, l3, "cae-batch-norm bias")?;
         let (mean, inv) = self.stats(Some(x), n, c, hw)?;
-        let mut out = zeros(x.len());
-        let act = self.act;
-        if hw > 0 {
-            out.par_chunks_mut(hw)
-                .zip(x.par_chunks(hw))
-                .enumerate()
-                .for_each(|(k, (o, xi))| {
-                    let ch = k % c;
-                    let scale = inv[ch] * gamma[ch];
-                    let shift = beta[ch] - mean[ch] * scale;
-                    for (o, &v) in o.iter_mut().zip(xi) {
-                        *o = v * scale + shift;
-                    }
-                    activate(act, o);
-                });
-        }
+        let affine: Vec<(f32, f32)> = (0..c)
+            .map(|ch| {
+                let scale = inv[ch] * gamma[ch];
+                (scale, beta[ch] - mean[ch] * scale)
+            })
+            .collect();
+        let out = affine_act(x, hw, &affine, self.act);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -1064,12 +1055,7 @@ impl CustomOp3 for BatchNormOp {
         read!(grad, gd, gg, "cae-batch-norm backward gradient");
         let act = self.act;
         // g' = grad * act'(res); per channel: sum g' and sum g' * xhat.
-        let mut gp = zeros(xd.len());
-        if hw > 0 {
-            gp.par_chunks_mut(hw)
-                .zip(rd.par_chunks(hw).zip(gd.par_chunks(hw)))
-                .for_each(|(o, (r, g))| activation_grad(act, r, g, o));
-        }
+        let gp = activation_grad_new(act, rd, gd, hw);
         let sums = channel_sums(n, c, hw, &gp, xd, |ch, g, v| {
             (g as f64, g as f64 * ((v - mean[ch]) * inv[ch]) as f64)
         });
