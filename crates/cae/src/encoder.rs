@@ -863,6 +863,18 @@ const GEMM_FRAMES: usize = 64;
 /// weights read once per chunk, not once per frame); fc2 and the sigmoid
 /// per frame. `frames` must fit the model (checked by the caller).
 pub(crate) fn features(cae: &Cae, frames: &Frames<'_>) -> Result<Vec<f32>> {
+    features_of(cae, frames, None)
+}
+
+/// [`features`] of the frames at `indices` (all, in order, when `None`),
+/// `GEMM_FRAMES` indices at a time. Each frame's features are those of
+/// [`features`]: its conv stack runs alone, and fc1's products are
+/// per row.
+pub(crate) fn features_of(
+    cae: &Cae,
+    frames: &Frames<'_>,
+    indices: Option<&[usize]>,
+) -> Result<Vec<f32>> {
     let plan = Arc::new(prepare(cae, isa(), Sharing::Off)?);
     let (d, fl, n_in, m) = (
         plan.features,
@@ -876,27 +888,46 @@ pub(crate) fn features(cae: &Cae, frames: &Frames<'_>) -> Result<Vec<f32>> {
             frames.frame_len()
         )));
     }
-    let mut out = vec![0f32; frames.len() * d];
+    // Up to GEMM_FRAMES frames at a time (within one buffer of the view
+    // when all are asked for).
+    let batches: Vec<Vec<&[u8]>> = match indices {
+        None => frames
+            .runs()
+            .iter()
+            .flat_map(|r| r.chunks(GEMM_FRAMES * fl))
+            .map(|px| px.chunks_exact(fl).collect())
+            .collect(),
+        Some(ix) => ix
+            .chunks(GEMM_FRAMES)
+            .map(|c| {
+                c.iter()
+                    .map(|&i| {
+                        frames.frame(i).ok_or(Error::FrameIndex {
+                            index: i,
+                            len: frames.len(),
+                        })
+                    })
+                    .collect::<Result<Vec<_>>>()
+            })
+            .collect::<Result<_>>()?,
+    };
+    let count: usize = batches.iter().map(Vec::len).sum();
+    let mut out = vec![0f32; count * d];
     let mut x = vec![0f32; GEMM_FRAMES * n_in];
     let mut yt = vec![0f32; m * GEMM_FRAMES];
     let mut hidden = vec![0f32; m];
     let mut z = vec![0f32; plan.fc2.n_out_pad];
-    // Up to GEMM_FRAMES frames at a time, within one buffer of the view.
-    let runs = frames.runs();
     let mut outs = out.as_mut_slice();
-    let chunks = runs
-        .iter()
-        .flat_map(|r| r.chunks(GEMM_FRAMES * fl))
-        .map(|px| {
-            let (o, rest) = std::mem::take(&mut outs).split_at_mut(px.len() / fl * d);
-            outs = rest;
-            (o, px)
-        });
-    for (out, pixels) in chunks {
-        let b = pixels.len() / fl;
+    let chunks = batches.iter().map(|batch| {
+        let (o, rest) = std::mem::take(&mut outs).split_at_mut(batch.len() * d);
+        outs = rest;
+        (o, batch)
+    });
+    for (out, batch) in chunks {
+        let b = batch.len();
         x[..b * n_in]
             .par_chunks_mut(n_in)
-            .zip(pixels.par_chunks_exact(fl))
+            .zip(batch.par_iter())
             .with_min_len(FRAMES_PER_JOB)
             .for_each_init(
                 || FrameEncoder::from_plan(Arc::clone(&plan), false),

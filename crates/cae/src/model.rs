@@ -662,7 +662,13 @@ impl Cae {
 
     /// Mean squared reconstruction error per value (pixels in `[0, 1]`) over
     /// the frames at `indices` (all frames when `None`), in evaluation mode
-    /// with clean inputs.
+    /// with clean inputs, `batch` frames at a time.
+    ///
+    /// With the fast kernels and at least [`FRAME_ENCODER_MIN`] frames the
+    /// features come from the [`crate::FrameEncoder`] kernels, as in
+    /// [`Cae::features`] (they agree with the batched encoder to about
+    /// 1e-6), and only the decoder runs in batches: the CAE trainer's
+    /// per-epoch validation costs about a quarter less.
     pub fn reconstruction_mse(
         &self,
         frames: &Frames<'_>,
@@ -682,6 +688,18 @@ impl Cae {
             return Err(Error::Empty("no frames to evaluate".into()));
         }
         let mut total = 0f64;
+        if self.kernels == Kernels::Fast && idx.len() >= FRAME_ENCODER_MIN {
+            let d = self.config.features;
+            let z = encoder::features_of(self, frames, Some(idx))?;
+            for (chunk, zc) in idx.chunks(batch.max(1)).zip(z.chunks(batch.max(1) * d)) {
+                let zt = Tensor::from_slice(zc, (chunk.len(), d), &candle_core::Device::Cpu)?;
+                let y = self.decode(&zt)?;
+                let x = frames.to_tensor(chunk)?;
+                let l = ops::mse(&y, &x)?.to_scalar::<f32>()? as f64;
+                total += l * chunk.len() as f64;
+            }
+            return Ok(total / idx.len() as f64);
+        }
         for chunk in idx.chunks(batch.max(1)) {
             let x = frames.to_tensor(chunk)?;
             let (_, y) = self.forward_t(&x, false)?;

@@ -526,3 +526,42 @@ fn frames_in_several_buffers_are_the_frames_of_one() {
         Err(Error::FrameBuffer { .. })
     ));
 }
+
+#[test]
+fn the_validation_loss_through_the_frame_encoder_matches_the_batched_one() {
+    // From `FRAME_ENCODER_MIN` frames on, the fast kernels take the
+    // features from the frame encoder and decode in batches: the loss is
+    // the batched path's (the stock model's here) to float precision, over
+    // indices in any order across the buffers of a view.
+    let (h, w) = (16, 24);
+    let fl = h * w * 3;
+    let n = 45;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+    let px: Vec<u8> = (0..n * fl).map(|_| rng.random()).collect();
+    let parts = [&px[..13 * fl], &px[13 * fl..]];
+    let frames = Frames::from_parts(&parts, h, w, 3).unwrap();
+    let fast = Cae::new(small(true), 7).unwrap();
+    let mut stock = Cae::new(small(true), 7).unwrap();
+    stock.set_kernels(Kernels::Stock);
+    let idx: Vec<usize> = (0..n).rev().filter(|i| i % 9 != 4).collect();
+    assert!(idx.len() >= cae::model::FRAME_ENCODER_MIN);
+    for batch in [4, 16, 64] {
+        let a = fast.reconstruction_mse(&frames, Some(&idx), batch).unwrap();
+        let b = stock
+            .reconstruction_mse(&frames, Some(&idx), batch)
+            .unwrap();
+        assert!((a - b).abs() < 1e-5 * b, "batch {batch}: {a} vs {b}");
+    }
+    let all = fast.reconstruction_mse(&frames, None, 16).unwrap();
+    let every: Vec<usize> = (0..n).collect();
+    assert_eq!(
+        all,
+        fast.reconstruction_mse(&frames, Some(&every), 16).unwrap()
+    );
+    let mut bad = idx.clone();
+    bad[7] = n;
+    assert!(matches!(
+        fast.reconstruction_mse(&frames, Some(&bad), 16),
+        Err(Error::FrameIndex { index, len }) if index == n && len == n
+    ));
+}
