@@ -778,6 +778,35 @@ mod tests {
     }
 
     #[test]
+    fn a_weight_average_is_kept_out_of_the_default_settings_and_checked() {
+        let c = ExperimentConfig::default();
+        let json = serde_json::to_string(&c).unwrap();
+        assert!(!json.contains("weight_average"), "absent by default");
+        let mut avg = c.clone();
+        avg.mtrnn.weight_average = Some(0.8);
+        avg.validate().unwrap();
+        let back: ExperimentConfig =
+            serde_json::from_str(&serde_json::to_string(&avg).unwrap()).unwrap();
+        assert_eq!(back.mtrnn.weight_average, Some(0.8));
+        let stage = crate::experiment::models::mtrnn_trainer(
+            &avg.mtrnn,
+            &sequencer::ChannelLayout::default(),
+            None,
+            false,
+            1,
+        );
+        assert_eq!(
+            stage.unwrap().config().average,
+            Some(mtrnn::WeightAverage { start: 0.8 })
+        );
+        for bad in [1.0, -0.1, f64::NAN] {
+            avg.mtrnn.weight_average = Some(bad);
+            let e = avg.validate().unwrap_err().to_string();
+            assert!(e.contains("mtrnn.weight_average"), "{e}");
+        }
+    }
+
+    #[test]
     fn on_mini_batches_a_budget_switch_keeps_the_optimizer_steps() {
         let double = ExperimentConfig::default();
         assert_eq!(double.mtrnn.epochs, 2500);
