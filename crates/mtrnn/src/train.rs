@@ -1107,22 +1107,15 @@ impl<T: Float> Trainer<T> {
                 &self.opt.v[k],
             ));
         }
-        if let Some(best) = &self.best_params {
-            for k in 0..3 {
-                tensors.push(OutTensor::float(
-                    format!("best.{}", names[k]),
-                    shapes[k].clone(),
-                    &best[k],
-                ));
-            }
-        }
-        if let Some(avg) = &self.avg_params {
-            for k in 0..3 {
-                tensors.push(OutTensor::float(
-                    format!("avg.{}", names[k]),
-                    shapes[k].clone(),
-                    &avg[k],
-                ));
+        for (prefix, set) in [("best", &self.best_params), ("avg", &self.avg_params)] {
+            if let Some(set) = set {
+                for k in 0..3 {
+                    tensors.push(OutTensor::float(
+                        format!("{prefix}.{}", names[k]),
+                        shapes[k].clone(),
+                        &set[k],
+                    ));
+                }
             }
         }
         let mut meta = self.model.model_metadata("mtrnn-checkpoint/1");
@@ -1166,24 +1159,16 @@ impl<T: Float> Trainer<T> {
             opt.m[k] = file.float::<T>(&format!("opt.m.{}", names[k]), &shapes[k])?;
             opt.v[k] = file.float::<T>(&format!("opt.v.{}", names[k]), &shapes[k])?;
         }
-        let best_params = if file.has("best.weights") {
-            Some([
-                file.float::<T>("best.weights", &shapes[0])?,
-                file.float::<T>("best.bias", &shapes[1])?,
-                file.float::<T>("best.init_u", &shapes[2])?,
-            ])
-        } else {
-            None
+        // A stored parameter set (`best.*`, `avg.*`), if the file has one.
+        let stored_set = |prefix: &str| -> Result<Option<[Vec<T>; 3]>> {
+            if !file.has(&format!("{prefix}.weights")) {
+                return Ok(None);
+            }
+            let get = |k: usize| file.float::<T>(&format!("{prefix}.{}", names[k]), &shapes[k]);
+            Ok(Some([get(0)?, get(1)?, get(2)?]))
         };
-        let avg_params = if file.has("avg.weights") {
-            Some([
-                file.float::<T>("avg.weights", &shapes[0])?,
-                file.float::<T>("avg.bias", &shapes[1])?,
-                file.float::<T>("avg.init_u", &shapes[2])?,
-            ])
-        } else {
-            None
-        };
+        let best_params = stored_set("best")?;
+        let avg_params = stored_set("avg")?;
         if avg_params.is_some() != (state.averaged > 0) {
             return Err(file.err(format!(
                 "the weight average's tensors and its count ({}) disagree",
