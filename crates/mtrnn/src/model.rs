@@ -186,6 +186,15 @@ impl<T: Float> Mtrnn<T> {
         Ok(m)
     }
 
+    /// Puts a whole parameter set `[weights, bias, init_u]` (model layout,
+    /// as the trainer keeps its best and averaged sets) in place.
+    pub(crate) fn set_parameters(&mut self, [w, bias, u0]: [Vec<T>; 3]) {
+        self.w = w;
+        self.bias = bias;
+        self.u0 = u0;
+        self.rebuild();
+    }
+
     /// Refreshes the kernel copies after a parameter change.
     pub(crate) fn rebuild(&mut self) {
         let (n, np) = (self.n, self.dense.np);

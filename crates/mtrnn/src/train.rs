@@ -1055,16 +1055,17 @@ impl<T: Float> Trainer<T> {
             return;
         }
         let current = [&self.model.w, &self.model.bias, &self.model.u0];
-        match (&mut self.avg_params, self.state.averaged) {
-            (Some(avg), n) if n > 0 => {
-                let w = T::from_f64(1.0 / (n + 1) as f64);
+        // `avg_params` is `Some` exactly when `averaged > 0`.
+        match &mut self.avg_params {
+            Some(avg) => {
+                let w = T::from_f64(1.0 / (self.state.averaged + 1) as f64);
                 for (avg, p) in avg.iter_mut().zip(current) {
                     for (a, &p) in avg.iter_mut().zip(p) {
                         *a += (p - *a) * w;
                     }
                 }
             }
-            (slot, _) => *slot = Some(current.map(|p| p.clone())),
+            None => self.avg_params = Some(current.map(|p| p.clone())),
         }
         self.state.averaged += 1;
     }
@@ -1073,12 +1074,8 @@ impl<T: Float> Trainer<T> {
     /// ([`TrainConfig::average`]); `None` before the average's first epoch.
     /// [`Fit::finish`] puts the same parameters in the trained model.
     pub fn weight_average(&self) -> Option<Mtrnn<T>> {
-        let [w, b, u] = self.avg_params.clone()?;
         let mut m = self.model.clone();
-        m.w = w;
-        m.bias = b;
-        m.u0 = u;
-        m.rebuild();
+        m.set_parameters(self.avg_params.clone()?);
         Some(m)
     }
 
@@ -1323,11 +1320,8 @@ impl<T: Float> Fit<'_, T> {
         } else {
             None
         };
-        if let Some([w, b, u]) = put {
-            t.model.w = w;
-            t.model.bias = b;
-            t.model.u0 = u;
-            t.model.rebuild();
+        if let Some(set) = put {
+            t.model.set_parameters(set);
         }
         Ok(TrainReport {
             epochs_completed: t.state.epoch,
