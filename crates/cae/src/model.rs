@@ -687,22 +687,28 @@ impl Cae {
         if idx.is_empty() {
             return Err(Error::Empty("no frames to evaluate".into()));
         }
+        let (batch, d) = (batch.max(1), self.config.features);
+        // The frame encoder's features, when it runs (else the batched
+        // encoder's, chunk by chunk below).
+        let z = if self.kernels == Kernels::Fast && idx.len() >= FRAME_ENCODER_MIN {
+            Some(encoder::features_of(self, frames, Some(idx))?)
+        } else {
+            None
+        };
         let mut total = 0f64;
-        if self.kernels == Kernels::Fast && idx.len() >= FRAME_ENCODER_MIN {
-            let d = self.config.features;
-            let z = encoder::features_of(self, frames, Some(idx))?;
-            for (chunk, zc) in idx.chunks(batch.max(1)).zip(z.chunks(batch.max(1) * d)) {
-                let zt = Tensor::from_slice(zc, (chunk.len(), d), &candle_core::Device::Cpu)?;
-                let y = self.decode(&zt)?;
-                let x = frames.to_tensor(chunk)?;
-                let l = ops::mse(&y, &x)?.to_scalar::<f32>()? as f64;
-                total += l * chunk.len() as f64;
-            }
-            return Ok(total / idx.len() as f64);
-        }
-        for chunk in idx.chunks(batch.max(1)) {
+        for (c, chunk) in idx.chunks(batch).enumerate() {
             let x = frames.to_tensor(chunk)?;
-            let (_, y) = self.forward_t(&x, false)?;
+            let y = match &z {
+                Some(z) => {
+                    let zc = &z[c * batch * d..(c * batch + chunk.len()) * d];
+                    self.decode(&Tensor::from_slice(
+                        zc,
+                        (chunk.len(), d),
+                        &candle_core::Device::Cpu,
+                    )?)?
+                }
+                None => self.forward_t(&x, false)?.1,
+            };
             let l = ops::mse(&y, &x)?.to_scalar::<f32>()? as f64;
             total += l * chunk.len() as f64;
         }
