@@ -217,6 +217,12 @@ pub struct TrainConfig {
     pub noise_groups: Vec<String>,
     /// Loss weight per channel group (groups not listed weigh 1).
     pub loss_weights: Vec<(String, f64)>,
+    /// Loss weight per IO channel, one per channel, multiplying the group
+    /// weights of [`TrainConfig::loss_weights`] (for example weights that
+    /// make the loss follow what a channel's error costs downstream, such
+    /// as a joint's reach on the tool point). `None`: every channel 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub channel_loss_weights: Option<Vec<f64>>,
     /// How predictions are mixed into the inputs during training.
     pub mix: MixSchedule,
     /// Early stopping, if any.
@@ -263,6 +269,7 @@ impl Default for TrainConfig {
             input_noise_std: 0.0,
             noise_groups: Vec::new(),
             loss_weights: Vec::new(),
+            channel_loss_weights: None,
             mix: MixSchedule::teacher_forcing(),
             early_stopping: None,
             restore_best: false,
@@ -455,10 +462,11 @@ impl<T: Float> Trainer<T> {
         let cfg = &self.model.config;
         let mix = self.cfg.mix.resolve::<T>(cfg)?;
         let n_io = cfg.io_size();
-        let loss_w = if self.cfg.loss_weights.is_empty() {
+        let per_channel = self.cfg.channel_loss_weights.as_deref();
+        let loss_w = if self.cfg.loss_weights.is_empty() && per_channel.is_none() {
             None
         } else {
-            let mut w = vec![T::ONE; n_io];
+            let mut w = vec![1.0f64; n_io];
             for (g, v) in &self.cfg.loss_weights {
                 if !(v.is_finite() && *v >= 0.0) {
                     return Err(MtrnnError::Invalid(format!(
@@ -466,10 +474,26 @@ impl<T: Float> Trainer<T> {
                     )));
                 }
                 for c in cfg.channel_range(g)? {
-                    w[c] = T::from_f64(*v);
+                    w[c] = *v;
                 }
             }
-            Some(w)
+            if let Some(pc) = per_channel {
+                if pc.len() != n_io {
+                    return Err(MtrnnError::Invalid(format!(
+                        "{} channel loss weights for {n_io} IO channels",
+                        pc.len()
+                    )));
+                }
+                for (c, (w, v)) in w.iter_mut().zip(pc).enumerate() {
+                    if !(v.is_finite() && *v >= 0.0) {
+                        return Err(MtrnnError::Invalid(format!(
+                            "channel loss weight {v} of channel {c} is invalid"
+                        )));
+                    }
+                    *w *= v;
+                }
+            }
+            Some(w.into_iter().map(T::from_f64).collect())
         };
         let mut noise_mask = vec![self.cfg.noise_groups.is_empty(); n_io];
         for g in &self.cfg.noise_groups {

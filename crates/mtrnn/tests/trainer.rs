@@ -379,6 +379,61 @@ fn a_zero_loss_weight_removes_a_channel_group_from_the_loss() {
 }
 
 #[test]
+fn channel_loss_weights_multiply_the_group_weights_channel_by_channel() {
+    let data = wave_data::<f64>(3, &[20, 15], 4);
+    let model = Mtrnn::<f64>::new(small_config(2), 9).unwrap();
+    let grads = |cfg: TrainConfig| {
+        Trainer::new(model.clone(), cfg)
+            .unwrap()
+            .gradients(&data)
+            .unwrap()
+    };
+    // The instruction channel at 0 by group, the motor channels at 2 and
+    // 0.5 by channel: the same as the group weights alone where the
+    // channels agree, and a different loss where they do not.
+    let by_group = grads(TrainConfig {
+        loss_weights: vec![("motor".into(), 2.0), ("instr".into(), 0.0)],
+        ..Default::default()
+    });
+    let by_channel = grads(TrainConfig {
+        loss_weights: vec![("instr".into(), 0.0)],
+        channel_loss_weights: Some(vec![2.0, 2.0, 0.7]),
+        ..Default::default()
+    });
+    assert_eq!(by_group.loss, by_channel.loss);
+    assert_eq!(by_group.weights, by_channel.weights);
+    let uneven = grads(TrainConfig {
+        loss_weights: vec![("instr".into(), 0.0)],
+        channel_loss_weights: Some(vec![2.0, 0.5, 1.0]),
+        ..Default::default()
+    });
+    assert_ne!(by_group.loss, uneven.loss);
+    // All ones is the unweighted loss.
+    let ones = grads(TrainConfig {
+        channel_loss_weights: Some(vec![1.0; 3]),
+        ..Default::default()
+    });
+    assert_eq!(ones.loss, grads(TrainConfig::default()).loss);
+    // A wrong count or a bad weight is refused, naming the problem.
+    for (w, says) in [
+        (vec![1.0, 1.0], "2 channel loss weights for 3 IO channels"),
+        (vec![1.0, f64::NAN, 1.0], "channel 1"),
+        (vec![1.0, 1.0, -1.0], "channel 2"),
+    ] {
+        let e = Trainer::new(
+            model.clone(),
+            TrainConfig {
+                channel_loss_weights: Some(w),
+                ..Default::default()
+            },
+        )
+        .err()
+        .unwrap();
+        assert!(e.to_string().contains(says), "{e}");
+    }
+}
+
+#[test]
 fn the_csv_log_has_a_line_per_epoch() {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("loss.csv");
