@@ -176,6 +176,17 @@ pub struct MtrnnStage {
         skip_serializing_if = "is_default_contact_window"
     )]
     pub contact_window: usize,
+    /// How far the joint channels' loss weights follow their reach on the
+    /// tool point: each joint channel weighs `(1 - k) + k * r`, where `r`
+    /// is the channel's mean squared tool-point displacement per unit of
+    /// its normalised value over the training demonstrations (the
+    /// `nextage` model's forward kinematics), scaled to a mean of 1 over
+    /// the joint channels ([`crate::experiment::models::kinematic_loss_weights`]).
+    /// 0 (the default, left out of `config.json`): every joint channel
+    /// weighs the same, as before it existed; 1: the weights follow the
+    /// reach alone.
+    #[serde(default, skip_serializing_if = "is_zero_f64")]
+    pub kinematic_weight: f64,
 }
 
 /// The default [`MtrnnStage::contact_window`].
@@ -205,6 +216,11 @@ fn unit() -> f64 {
 /// Whether `v` is 1.0 (then `config.json` leaves it out).
 fn is_unit(v: &f64) -> bool {
     *v == 1.0
+}
+
+/// Whether `v` is 0 (left out of `config.json`).
+fn is_zero_f64(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// 1 (the serde default of [`MtrnnStage::ensemble`]).
@@ -306,6 +322,7 @@ impl ExperimentConfig {
                 batch_size: Some(6),
                 contact_weight: 1.0,
                 contact_window: default_contact_window(),
+                kinematic_weight: 0.0,
             },
             trials: TrialConfig {
                 test_trials: 24,
@@ -650,6 +667,7 @@ impl ExperimentConfig {
         )?;
         check_real("mtrnn.contact_weight", m.contact_weight, 0.0, 1e3, true)?;
         check_count("mtrnn.contact_window", m.contact_window, 0, 1000)?;
+        check_real("mtrnn.kinematic_weight", m.kinematic_weight, 0.0, 1.0, true)?;
         if let Some(start) = m.weight_average {
             if !(start.is_finite() && (0.0..1.0).contains(&start)) {
                 anyhow::bail!("mtrnn.weight_average = {start} is outside [0, 1)");
@@ -778,6 +796,24 @@ mod tests {
     }
 
     #[test]
+    fn a_kinematic_weight_is_kept_out_of_the_default_settings_and_checked() {
+        let c = ExperimentConfig::default();
+        let json = serde_json::to_string(&c).unwrap();
+        assert!(!json.contains("kinematic_weight"), "absent by default");
+        let mut k = c.clone();
+        k.mtrnn.kinematic_weight = 0.75;
+        k.validate().unwrap();
+        let back: ExperimentConfig =
+            serde_json::from_str(&serde_json::to_string(&k).unwrap()).unwrap();
+        assert_eq!(back.mtrnn.kinematic_weight, 0.75);
+        for bad in [1.5, -0.1, f64::NAN] {
+            k.mtrnn.kinematic_weight = bad;
+            let e = k.validate().unwrap_err().to_string();
+            assert!(e.contains("mtrnn.kinematic_weight"), "{e}");
+        }
+    }
+
+    #[test]
     fn a_weight_average_is_kept_out_of_the_default_settings_and_checked() {
         let c = ExperimentConfig::default();
         let json = serde_json::to_string(&c).unwrap();
@@ -791,6 +827,7 @@ mod tests {
         let stage = crate::experiment::models::mtrnn_trainer(
             &avg.mtrnn,
             &sequencer::ChannelLayout::default(),
+            None,
             None,
             false,
             1,

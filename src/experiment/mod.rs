@@ -583,6 +583,12 @@ impl Experiment {
             .then_some((c.mtrnn.contact_weight, c.mtrnn.contact_window));
         let seqs =
             models::training_sequences_weighted(train, normaliser, &c.mtrnn.suffixes, contact)?;
+        let channel_weights = models::kinematic_loss_weights(
+            train,
+            normaliser,
+            &nextage::Nextage::bundled()?,
+            c.mtrnn.kinematic_weight,
+        )?;
         let started = Instant::now();
         let stages: Vec<MtrnnStage> = (0..members)
             .map(|k| MtrnnStage {
@@ -629,7 +635,14 @@ impl Experiment {
             .iter()
             .zip(&logs)
             .map(|(stage, log)| {
-                models::mtrnn_trainer(stage, train.layout(), Some(rd.path(log)), progress, threads)
+                models::mtrnn_trainer(
+                    stage,
+                    train.layout(),
+                    channel_weights.clone(),
+                    Some(rd.path(log)),
+                    progress,
+                    threads,
+                )
             })
             .collect::<Result<Vec<_>>>()?;
         let mut runs = trainers

@@ -269,6 +269,75 @@ pub fn mtrnn_config(stage: &MtrnnStage, layout: &ChannelLayout) -> MtrnnConfig {
     )
 }
 
+/// The IO channels' loss weights of [`MtrnnStage::kinematic_weight`] `k`:
+/// each joint channel weighs `(1 - k) + k * r`, where `r` is its mean
+/// squared tool-point displacement (m², both arms' tool points from
+/// `robot`'s forward kinematics, the chest at 0) per unit of its normalised
+/// value, over every step of `train`, scaled to a mean of 1 over the joint
+/// channels; every other channel weighs 1 (its group weight applies as
+/// before). `None` when `k` is 0. A joint whose whole range moves the hand
+/// by centimetres weighs more than one whose range is a wrist roll of a
+/// few degrees, though the normaliser gives both the same span. Sums run
+/// in one fixed order, so the weights are the same on every machine.
+///
+/// # Errors
+/// When `train` lacks the joint group, its joints are not 12 (the two arms
+/// in dataset order), or the forward kinematics fail on a recorded pose.
+pub fn kinematic_loss_weights(
+    train: &Dataset,
+    normaliser: &Normaliser,
+    robot: &nextage::Nextage,
+    k: f64,
+) -> Result<Option<Vec<f64>>> {
+    use nextage::{Arm, ARM_DOF};
+    if k == 0.0 {
+        return Ok(None);
+    }
+    let joints = train.layout().range(ChannelLayout::JOINTS)?;
+    anyhow::ensure!(
+        joints.len() == 2 * ARM_DOF,
+        "kinematic loss weights need {} joint channels, not {}",
+        2 * ARM_DOF,
+        joints.len()
+    );
+    let [t0, t1] = normaliser.target();
+    let span = |c: usize| f64::from(normaliser.max()[c] - normaliser.min()[c]) / f64::from(t1 - t0);
+    let (width, h) = (train.width(), 1e-6);
+    let mut reach = vec![0.0f64; joints.len()];
+    let mut rows = 0usize;
+    for s in 0..train.len() {
+        for row in train.sequence(s)?.chunks_exact(width) {
+            for arm in Arm::BOTH {
+                let off = arm.index() * ARM_DOF;
+                let mut q = [0.0f64; ARM_DOF];
+                for (q, &v) in q.iter_mut().zip(&row[joints.start + off..]) {
+                    *q = f64::from(v);
+                }
+                for j in 0..ARM_DOF {
+                    let (mut up, mut down) = (q, q);
+                    up[j] += h;
+                    down[j] -= h;
+                    let d = (robot.tool_pose(arm, &up, 0.0)?.translation.vector
+                        - robot.tool_pose(arm, &down, 0.0)?.translation.vector)
+                        / (2.0 * h);
+                    reach[off + j] += d.norm_squared() * span(joints.start + off + j).powi(2);
+                }
+            }
+            rows += 1;
+        }
+    }
+    let mean = reach.iter().sum::<f64>() / reach.len() as f64;
+    anyhow::ensure!(
+        rows > 0 && mean.is_finite() && mean > 0.0,
+        "kinematic loss weights: the training joints do not move the tool points"
+    );
+    let mut w = vec![1.0f64; train.width()];
+    for (c, r) in joints.zip(&reach) {
+        w[c] = (1.0 - k) + k * r / mean;
+    }
+    Ok(Some(w))
+}
+
 /// What the MTRNN stage did.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct MtrnnOutcome {
@@ -316,14 +385,16 @@ impl MtrnnOutcome {
 /// the network keep time instead of resting in the instruction phase's point
 /// attractor.
 ///
-/// `threads` is the trainer's worker count (0: one per core); the result
-/// does not depend on it.
+/// `channel_loss_weights` multiply the group weights channel by channel
+/// ([`kinematic_loss_weights`]; `None`: all 1). `threads` is the trainer's
+/// worker count (0: one per core); the result does not depend on it.
 ///
 /// # Errors
 /// When the configuration is invalid.
 pub fn mtrnn_trainer(
     stage: &MtrnnStage,
     layout: &ChannelLayout,
+    channel_loss_weights: Option<Vec<f64>>,
     log_csv: Option<std::path::PathBuf>,
     progress: bool,
     threads: usize,
@@ -351,6 +422,7 @@ pub fn mtrnn_trainer(
             .map(|g| (g.to_string(), stage.motor_loss_weight))
             .chain([(ChannelLayout::INSTRUCTION.into(), 0.0)])
             .collect(),
+        channel_loss_weights,
         mix: MixSchedule::constant(
             stage.train_mix_motor,
             &[(ChannelLayout::IMAGE, stage.train_mix_image)],
@@ -427,7 +499,64 @@ pub fn take_turns<J: Send>(
 
 #[cfg(test)]
 mod tests {
-    use super::{contact_weights, take_turns};
+    use super::{contact_weights, fit_normaliser, kinematic_loss_weights, take_turns};
+
+    /// One sequence of 2 + 30 steps in the default layout: the joints swing
+    /// about the initial pose, each by the same amplitude.
+    fn swinging_joints() -> sequencer::Dataset {
+        use sequencer::{
+            ChannelLayout, Dataset, DatasetMeta, Instruction, InstructionWindow, Pattern, Role,
+            SequenceMeta, Subtask, TaskSet, Vocabulary,
+        };
+        let tasks = TaskSet::new(
+            Vocabulary::right_left_up(),
+            InstructionWindow::full(2),
+            vec![Subtask::new("A", Instruction::RIGHT).with_steps(2, 30)],
+            vec![Pattern::new("p", Role::Train, [("A", Instruction::RIGHT)])],
+        )
+        .unwrap();
+        let s = tasks.schedule("p").unwrap();
+        let layout = ChannelLayout::default();
+        let (steps, width) = (s.len(), layout.width());
+        let home = nextage::NamedPose::Initial.joints().arms();
+        let mut values = vec![0.5f32; steps * width];
+        for (t, row) in values.chunks_exact_mut(width).enumerate() {
+            for (j, v) in row[..12].iter_mut().enumerate() {
+                *v = (home[j] + 0.2 * (0.3 * t as f64 + j as f64).sin()) as f32;
+            }
+        }
+        let meta = DatasetMeta {
+            layout,
+            sequences: vec![SequenceMeta::new(s)],
+            attributes: Default::default(),
+        };
+        Dataset::new(meta, values, None).unwrap()
+    }
+
+    #[test]
+    fn kinematic_loss_weights_follow_each_joints_reach_on_the_tool_point() {
+        let train = swinging_joints();
+        let norm = fit_normaliser(&train).unwrap();
+        let robot = nextage::Nextage::bundled().unwrap();
+        let weights = |k| kinematic_loss_weights(&train, &norm, &robot, k).unwrap();
+        assert_eq!(weights(0.0), None, "0: no channel weights");
+        let full = weights(1.0).unwrap();
+        assert_eq!(full.len(), 27);
+        let mean = full[..12].iter().sum::<f64>() / 12.0;
+        assert!((mean - 1.0).abs() < 1e-12, "mean {mean}");
+        assert!(full[12..].iter().all(|&w| w == 1.0), "{full:?}");
+        // Each arm: the shoulder pitch (JOINT1) swings the hand at arm's
+        // length, the wrist roll (JOINT5) turns it about the tool axis.
+        for arm in [0, 6] {
+            assert!(full[arm + 1] > 10.0 * full[arm + 5], "{full:?}");
+            assert!(full[arm + 5] < 0.1, "{full:?}");
+        }
+        let half = weights(0.5).unwrap();
+        for (h, f) in half.iter().zip(&full) {
+            assert!((h - (0.5 + 0.5 * f)).abs() < 1e-12);
+        }
+        assert_eq!(weights(0.5).unwrap(), half, "the same weights every time");
+    }
 
     #[test]
     fn contact_weights_cover_the_window_around_each_gripper_change() {
