@@ -83,10 +83,18 @@ fn ready(config: RosConfig) -> Bridge {
 
 struct Peer {
     child: Child,
-    stdout: BufReader<std::process::ChildStdout>,
+    /// The peer's lines after `ready`, read by a thread of their own so
+    /// that a wait can end on a deadline.
+    lines: std::sync::mpsc::Receiver<String>,
+    /// Commands the peer has reported, in all and per topic.
+    commands: usize,
+    topics: std::collections::BTreeMap<String, usize>,
     out: PathBuf,
     _dir: tempfile::TempDir,
 }
+
+/// How long a test waits for a line of the peer's before it fails.
+const PEER_LINE_TIMEOUT: Duration = Duration::from_secs(30);
 
 impl Peer {
     fn start(args: &[&str]) -> Peer {
@@ -108,9 +116,20 @@ impl Peer {
         let mut line = String::new();
         stdout.read_line(&mut line).unwrap();
         assert_eq!(line.trim(), "ready", "the peer did not start");
+        let (tx, lines) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in stdout.lines() {
+                let Ok(line) = line else { return };
+                if tx.send(line.trim().to_string()).is_err() {
+                    return;
+                }
+            }
+        });
         Peer {
             child,
-            stdout,
+            lines,
+            commands: 0,
+            topics: Default::default(),
             out,
             _dir: dir,
         }
@@ -120,7 +139,10 @@ impl Peer {
     /// bridge: a command published before then is lost, and the tests
     /// count commands.
     fn connected(&mut self) {
-        self.wait_for("the peer never connected", |l| l == "connected");
+        assert!(
+            self.wait_for(PEER_LINE_TIMEOUT, |l| l == "connected"),
+            "the peer never connected"
+        );
     }
 
     /// Waits until the peer has received at least `n` commands (it reports
@@ -128,24 +150,47 @@ impl Peer {
     /// peer is stopped may otherwise still be in flight, on a loaded
     /// machine.
     fn received(&mut self, n: usize) {
-        self.wait_for(&format!("the peer ended before {n} commands"), |l| {
-            l.strip_prefix("commands ")
-                .and_then(|k| k.parse::<usize>().ok())
-                .is_some_and(|k| k >= n)
-        });
+        while self.commands < n {
+            let got = self.wait_for(PEER_LINE_TIMEOUT, |_| false);
+            assert!(got, "the peer had {} of {n} commands", self.commands);
+        }
     }
 
-    /// Reads the peer's lines until one `done` accepts; panics with `what`
-    /// when the peer ends first.
-    fn wait_for(&mut self, what: &str, done: impl Fn(&str) -> bool) {
-        let mut line = String::new();
+    /// Reads the peer's lines (counting its command reports) until one
+    /// `done` accepts, or a command report comes (then true as well, so
+    /// that a caller can look at the counts), or `limit` passes without a
+    /// line (false); panics when the peer ends first.
+    fn wait_for(&mut self, limit: Duration, done: impl Fn(&str) -> bool) -> bool {
+        let deadline = Instant::now() + limit;
         loop {
-            line.clear();
-            assert!(self.stdout.read_line(&mut line).unwrap() > 0, "{what}");
-            if done(line.trim()) {
-                return;
+            let left = deadline.saturating_duration_since(Instant::now());
+            let line = match self.lines.recv_timeout(left) {
+                Ok(l) => l,
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => return false,
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                    panic!("the peer ended (after {} commands)", self.commands)
+                }
+            };
+            if let Some(rest) = line.strip_prefix("commands ") {
+                let mut words = rest.split(' ');
+                let n = words.next().and_then(|k| k.parse::<usize>().ok());
+                // The peer's callbacks print outside its lock, so two
+                // reports can come in either order: the count is the most.
+                let n = n.expect("a count in the peer's command report");
+                self.commands = self.commands.max(n);
+                let topic = words.next().unwrap_or_default().to_string();
+                *self.topics.entry(topic).or_default() += 1;
+                return true;
+            }
+            if done(&line) {
+                return true;
             }
         }
+    }
+
+    /// Commands the peer has reported on `topic`.
+    fn on(&self, topic: &str) -> usize {
+        self.topics.get(topic).copied().unwrap_or(0)
     }
 
     /// Stops the peer and returns what it received.
@@ -164,6 +209,42 @@ impl Drop for Peer {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
+}
+
+/// The two arm topics of [`config`].
+const ARM_TOPICS: [&str; 2] = ["/rarm_controller/command", "/larm_controller/command"];
+
+/// Commands `c` until the peer has received it on both arm topics, waits
+/// until the peer has been quiet for half a second (so that no report of
+/// it is still on its way), and returns how many commands the peer has
+/// then. roslibrust (0.26) starts sending to a subscriber a moment after
+/// the subscriber sees the connection (it writes its header, then joins
+/// the new connection to the topic's queue), and drops what is published
+/// in between, unseen by the bridge; on a loaded machine the first command
+/// can fall in that gap. A real robot is commanded every control period
+/// and shrugs it off; a test that counts commands cannot, so it sends the
+/// first one again until it is seen.
+fn deliver(peer: &mut Peer, robot: &mut impl Robot, c: &Command) -> usize {
+    let before = ARM_TOPICS.map(|t| peer.on(t));
+    let seen = |peer: &Peer| ARM_TOPICS.iter().zip(&before).all(|(t, &b)| peer.on(t) > b);
+    for attempt in 0..30 {
+        if attempt > 0 {
+            eprintln!("deliver: not on both arm topics within 1 s; sending again");
+        }
+        robot.command(c).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(1);
+        while !seen(peer) {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() || !peer.wait_for(left, |_| false) {
+                break;
+            }
+        }
+        if seen(peer) {
+            while peer.wait_for(Duration::from_millis(500), |_| false) {}
+            return peer.commands;
+        }
+    }
+    panic!("the peer never received a command on both arm topics");
 }
 
 /// The real robot's settings (newest state, stale limits) on the peer's
@@ -234,12 +315,11 @@ fn reads_by_name_takes_frames_and_commands_arms_and_grippers() {
     let mut target = peer_pose();
     target[0] = 0.25;
     target[11] = -0.75;
-    robot
-        .command(&Command {
-            joints: target.clone(),
-            grippers: vec![1.0, 0.2],
-        })
-        .unwrap();
+    let command = Command {
+        joints: target.clone(),
+        grippers: vec![1.0, 0.2],
+    };
+    deliver(&mut peer, &mut robot, &command);
     let rt = read_until(&mut robot, &target);
     eprintln!(
         "round trip (command -> state) {:.2} ms",
@@ -279,7 +359,8 @@ fn stale_joint_states_are_a_fault_and_the_robot_holds() {
         joints: s.joints.clone(),
         grippers: vec![0.0, 0.0],
     };
-    robot.command(&hold).unwrap();
+    let sent = deliver(&mut peer, &mut robot, &hold);
+    let rarm_sent = peer.on(ARM_TOPICS[0]);
     std::thread::sleep(Duration::from_millis(1700));
     let e = robot.read().unwrap_err().to_string();
     assert!(e.starts_with("stale_joint_states"), "{e}");
@@ -290,7 +371,7 @@ fn stale_joint_states_are_a_fault_and_the_robot_holds() {
     assert_eq!(faults.len(), 1);
     assert!(faults[0].held, "the last safe command was published again");
     // Both arms: the command and its hold, delivered while the bridge lives.
-    peer.received(4);
+    peer.received(sent + 2);
     drop(bridge);
     let got = peer.finish();
     let rarm: Vec<_> = got["commands"]
@@ -299,8 +380,12 @@ fn stale_joint_states_are_a_fault_and_the_robot_holds() {
         .iter()
         .filter(|c| c["topic"] == "/rarm_controller/command")
         .collect();
-    assert_eq!(rarm.len(), 2, "the command and its hold, nothing after");
-    assert_eq!(rarm[0]["points"], rarm[1]["points"]);
+    assert_eq!(
+        rarm.len(),
+        rarm_sent + 1,
+        "the command, its hold, nothing after"
+    );
+    assert!(rarm.iter().all(|c| c["points"] == rarm[0]["points"]));
 }
 
 #[test]
@@ -374,17 +459,21 @@ fn a_nan_command_is_refused_and_the_last_safe_one_held() {
         joints: peer_pose(),
         grippers: vec![0.0, 0.0],
     };
-    robot.command(&good).unwrap();
+    let sent = deliver(&mut peer, &mut robot, &good);
     let mut bad = good.clone();
     bad.joints[4] = f64::NAN;
     let e = robot.command(&bad).unwrap_err().to_string();
     assert!(e.contains("non_finite_command: joint 4 is NaN"), "{e}");
     assert!(bridge.faults()[0].held);
-    peer.received(4);
+    peer.received(sent + 2);
     drop(bridge);
     let got = peer.finish();
     let cmds = got["commands"].as_array().unwrap();
-    assert_eq!(cmds.len(), 4, "two groups, the good command and its hold");
+    assert_eq!(
+        cmds.len(),
+        sent + 2,
+        "the good command and, on both groups, its hold"
+    );
     for c in cmds {
         for q in c["points"][0]["positions"].as_array().unwrap() {
             assert!(q.as_f64().is_some_and(f64::is_finite), "{c}");
