@@ -205,6 +205,190 @@ fn finite3(v: &[f64; 3]) -> bool {
     v.iter().all(|x| x.is_finite())
 }
 
+/// The links of a URDF in file order, and their indices by name.
+fn read_links(urdf: &[urdf_rs::Link]) -> Result<(Vec<Link>, HashMap<String, usize>)> {
+    if urdf.is_empty() {
+        return Err(Error::NoLinks);
+    }
+    let mut links = Vec::with_capacity(urdf.len());
+    let mut link_map = HashMap::with_capacity(urdf.len());
+    for l in urdf {
+        if link_map.insert(l.name.clone(), links.len()).is_some() {
+            return Err(Error::DuplicateLink(l.name.clone()));
+        }
+        links.push(Link {
+            name: l.name.clone(),
+            parent_joint: None,
+            child_joints: Vec::new(),
+        });
+    }
+    Ok((links, link_map))
+}
+
+/// One URDF joint, checked (its kind, its links, finite geometry, a unit
+/// axis, its limits), not yet placed in the tree (`dof_index` unset).
+fn read_joint(j: &urdf_rs::Joint, link_map: &HashMap<String, usize>) -> Result<Joint> {
+    let name = j.name.clone();
+    let kind = match j.joint_type {
+        urdf_rs::JointType::Revolute => JointKind::Revolute,
+        urdf_rs::JointType::Continuous => JointKind::Continuous,
+        urdf_rs::JointType::Prismatic => JointKind::Prismatic,
+        urdf_rs::JointType::Fixed => JointKind::Fixed,
+        ref other => {
+            return Err(Error::UnsupportedJointType {
+                joint: name,
+                kind: format!("{other:?}").to_lowercase(),
+            })
+        }
+    };
+    let find = |link: &str, role| {
+        link_map
+            .get(link)
+            .copied()
+            .ok_or_else(|| Error::MissingLink {
+                joint: name.clone(),
+                link: link.to_owned(),
+                role,
+            })
+    };
+    let parent = find(&j.parent.link, LinkRole::Parent)?;
+    let child = find(&j.child.link, LinkRole::Child)?;
+    let origin = joint_origin(j)?;
+    let axis = joint_axis(j, kind)?;
+    let limits = joint_limits(j, kind)?;
+    Ok(Joint {
+        name,
+        kind,
+        parent,
+        child,
+        origin,
+        axis,
+        limits,
+        dof_index: None,
+    })
+}
+
+/// A joint's `<origin>` as an isometry; non-finite values are errors.
+fn joint_origin(j: &urdf_rs::Joint) -> Result<Isometry3<f64>> {
+    let non_finite = |field| Error::NonFiniteGeometry {
+        joint: j.name.clone(),
+        field,
+    };
+    if !finite3(&j.origin.xyz.0) {
+        return Err(non_finite("origin xyz"));
+    }
+    if !finite3(&j.origin.rpy.0) {
+        return Err(non_finite("origin rpy"));
+    }
+    let [x, y, z] = j.origin.xyz.0;
+    let [roll, pitch, yaw] = j.origin.rpy.0;
+    Ok(Isometry3::from_parts(
+        Translation3::new(x, y, z),
+        UnitQuaternion::from_euler_angles(roll, pitch, yaw),
+    ))
+}
+
+/// A movable joint's unit `<axis>` (x for a fixed joint, which has none
+/// that matters); non-finite or zero axes are errors.
+fn joint_axis(j: &urdf_rs::Joint, kind: JointKind) -> Result<Unit<Vector3<f64>>> {
+    if !kind.is_movable() {
+        return Ok(Vector3::x_axis());
+    }
+    if !finite3(&j.axis.xyz.0) {
+        return Err(Error::NonFiniteGeometry {
+            joint: j.name.clone(),
+            field: "axis",
+        });
+    }
+    Unit::try_new(Vector3::from(j.axis.xyz.0), 1e-9).ok_or_else(|| Error::ZeroAxis {
+        joint: j.name.clone(),
+    })
+}
+
+/// A revolute or prismatic joint's `<limit>` (urdf-rs fills a missing one
+/// with zeros: all zero, or an infinite bound, is [`Error::MissingLimits`]);
+/// unbounded for continuous and fixed joints. A velocity or effort of 0 or
+/// less means no limit.
+fn joint_limits(j: &urdf_rs::Joint, kind: JointKind) -> Result<JointLimits> {
+    if !matches!(kind, JointKind::Revolute | JointKind::Prismatic) {
+        return Ok(JointLimits::UNBOUNDED);
+    }
+    let l = &j.limit;
+    let all_zero = l.lower == 0.0 && l.upper == 0.0 && l.effort == 0.0 && l.velocity == 0.0;
+    if all_zero || l.lower.is_infinite() || l.upper.is_infinite() {
+        return Err(Error::MissingLimits {
+            joint: j.name.clone(),
+            kind: kind.as_str(),
+        });
+    }
+    if l.lower.is_nan() || l.upper.is_nan() || l.lower > l.upper {
+        return Err(Error::InvalidLimits {
+            joint: j.name.clone(),
+            lower: l.lower,
+            upper: l.upper,
+        });
+    }
+    let positive_or_inf = |v: f64| if v > 0.0 { v } else { f64::INFINITY };
+    Ok(JointLimits {
+        lower: l.lower,
+        upper: l.upper,
+        velocity: positive_or_inf(l.velocity),
+        effort: positive_or_inf(l.effort),
+    })
+}
+
+/// [`Error::Cycle`] when the joints, at most one parent per link, do not
+/// form a forest: a walk up from every link must end at a root.
+fn check_acyclic(links: &[Link], joints: &[Joint]) -> Result<()> {
+    // 0 = unvisited, 1 = on the current walk, 2 = leads to a root.
+    let mut state = vec![0u8; links.len()];
+    for start in 0..links.len() {
+        let mut path = Vec::new();
+        let mut cur = start;
+        loop {
+            match state[cur] {
+                2 => break,
+                1 => {
+                    // `cur` is on the current walk: the cycle is the part
+                    // of the walk from `cur` on.
+                    let pos = path.iter().position(|&l| l == cur).unwrap_or(0);
+                    let cycle = path[pos..]
+                        .iter()
+                        .filter_map(|&l: &usize| links[l].parent_joint)
+                        .map(|j| joints[j].name.clone())
+                        .collect();
+                    return Err(Error::Cycle { joints: cycle });
+                }
+                _ => {}
+            }
+            state[cur] = 1;
+            path.push(cur);
+            match links[cur].parent_joint {
+                Some(j) => cur = joints[j].parent,
+                None => break,
+            }
+        }
+        for l in path {
+            state[l] = 2;
+        }
+    }
+    Ok(())
+}
+
+/// The joints breadth first from `roots`, so that a parent's pose is always
+/// known before its children's.
+fn breadth_first_joints(links: &[Link], joints: &[Joint], roots: &[usize]) -> Vec<usize> {
+    let mut order = Vec::with_capacity(joints.len());
+    let mut queue: std::collections::VecDeque<usize> = roots.iter().copied().collect();
+    while let Some(l) = queue.pop_front() {
+        for &j in &links[l].child_joints {
+            order.push(j);
+            queue.push_back(joints[j].child);
+        }
+    }
+    order
+}
+
 impl RobotModel {
     /// Reads and checks a URDF file. See [`RobotModel::from_urdf_str`].
     pub fn from_urdf_file(path: impl AsRef<Path>) -> Result<Self> {
@@ -237,198 +421,38 @@ impl RobotModel {
 
     /// Builds the model from an already parsed urdf-rs robot.
     pub fn from_urdf_robot(robot: &urdf_rs::Robot) -> Result<Self> {
-        if robot.links.is_empty() {
-            return Err(Error::NoLinks);
-        }
-        let mut links = Vec::with_capacity(robot.links.len());
-        let mut link_map = HashMap::with_capacity(robot.links.len());
-        for l in &robot.links {
-            if link_map.insert(l.name.clone(), links.len()).is_some() {
-                return Err(Error::DuplicateLink(l.name.clone()));
-            }
-            links.push(Link {
-                name: l.name.clone(),
-                parent_joint: None,
-                child_joints: Vec::new(),
-            });
-        }
-
-        let mut joints = Vec::with_capacity(robot.joints.len());
+        let (mut links, link_map) = read_links(&robot.links)?;
+        let mut joints: Vec<Joint> = Vec::with_capacity(robot.joints.len());
         let mut joint_map = HashMap::with_capacity(robot.joints.len());
         let mut dofs = Vec::new();
         for j in &robot.joints {
-            let name = j.name.clone();
-            if joint_map.contains_key(&name) {
-                return Err(Error::DuplicateJoint(name));
+            if joint_map.contains_key(&j.name) {
+                return Err(Error::DuplicateJoint(j.name.clone()));
             }
-            let kind = match j.joint_type {
-                urdf_rs::JointType::Revolute => JointKind::Revolute,
-                urdf_rs::JointType::Continuous => JointKind::Continuous,
-                urdf_rs::JointType::Prismatic => JointKind::Prismatic,
-                urdf_rs::JointType::Fixed => JointKind::Fixed,
-                ref other => {
-                    return Err(Error::UnsupportedJointType {
-                        joint: name,
-                        kind: format!("{other:?}").to_lowercase(),
-                    })
-                }
-            };
-            let find = |link: &str, role| {
-                link_map
-                    .get(link)
-                    .copied()
-                    .ok_or_else(|| Error::MissingLink {
-                        joint: name.clone(),
-                        link: link.to_owned(),
-                        role,
-                    })
-            };
-            let parent = find(&j.parent.link, LinkRole::Parent)?;
-            let child = find(&j.child.link, LinkRole::Child)?;
-
-            if !finite3(&j.origin.xyz.0) {
-                return Err(Error::NonFiniteGeometry {
-                    joint: name,
-                    field: "origin xyz",
-                });
-            }
-            if !finite3(&j.origin.rpy.0) {
-                return Err(Error::NonFiniteGeometry {
-                    joint: name,
-                    field: "origin rpy",
-                });
-            }
-            let [x, y, z] = j.origin.xyz.0;
-            let [roll, pitch, yaw] = j.origin.rpy.0;
-            let origin = Isometry3::from_parts(
-                Translation3::new(x, y, z),
-                UnitQuaternion::from_euler_angles(roll, pitch, yaw),
-            );
-
-            let axis = if kind.is_movable() {
-                if !finite3(&j.axis.xyz.0) {
-                    return Err(Error::NonFiniteGeometry {
-                        joint: name,
-                        field: "axis",
-                    });
-                }
-                let v = Vector3::from(j.axis.xyz.0);
-                Unit::try_new(v, 1e-9).ok_or_else(|| Error::ZeroAxis {
-                    joint: name.clone(),
-                })?
-            } else {
-                Vector3::x_axis()
-            };
-
-            let limits = match kind {
-                JointKind::Revolute | JointKind::Prismatic => {
-                    let l = &j.limit;
-                    let kind_str = kind.as_str();
-                    let all_zero =
-                        l.lower == 0.0 && l.upper == 0.0 && l.effort == 0.0 && l.velocity == 0.0;
-                    if all_zero || l.lower.is_infinite() || l.upper.is_infinite() {
-                        return Err(Error::MissingLimits {
-                            joint: name,
-                            kind: kind_str,
-                        });
-                    }
-                    if l.lower.is_nan() || l.upper.is_nan() || l.lower > l.upper {
-                        return Err(Error::InvalidLimits {
-                            joint: name,
-                            lower: l.lower,
-                            upper: l.upper,
-                        });
-                    }
-                    let positive_or_inf = |v: f64| if v > 0.0 { v } else { f64::INFINITY };
-                    JointLimits {
-                        lower: l.lower,
-                        upper: l.upper,
-                        velocity: positive_or_inf(l.velocity),
-                        effort: positive_or_inf(l.effort),
-                    }
-                }
-                JointKind::Continuous | JointKind::Fixed => JointLimits::UNBOUNDED,
-            };
-
+            let mut joint = read_joint(j, &link_map)?;
             let idx = joints.len();
-            let dof_index = if kind.is_movable() {
+            if joint.kind.is_movable() {
+                joint.dof_index = Some(dofs.len());
                 dofs.push(idx);
-                Some(dofs.len() - 1)
-            } else {
-                None
-            };
-            if let Some(first) = links[child].parent_joint {
-                let first: &Joint = &joints[first];
+            }
+            let child = &mut links[joint.child];
+            if let Some(first) = child.parent_joint {
                 return Err(Error::MultipleParents {
-                    link: links[child].name.clone(),
-                    first: first.name.clone(),
-                    second: name,
+                    link: child.name.clone(),
+                    first: joints[first].name.clone(),
+                    second: joint.name,
                 });
             }
-            links[child].parent_joint = Some(idx);
-            links[parent].child_joints.push(idx);
-            joint_map.insert(name.clone(), idx);
-            joints.push(Joint {
-                name,
-                kind,
-                parent,
-                child,
-                origin,
-                axis,
-                limits,
-                dof_index,
-            });
+            child.parent_joint = Some(idx);
+            links[joint.parent].child_joints.push(idx);
+            joint_map.insert(joint.name.clone(), idx);
+            joints.push(joint);
         }
-
-        // Cycle check: walk up from every link; with at most one parent per
-        // link, any walk that does not end at a root runs into a cycle.
-        // state: 0 = unvisited, 1 = on the current walk, 2 = leads to a root.
-        let mut state = vec![0u8; links.len()];
-        for start in 0..links.len() {
-            let mut path = Vec::new();
-            let mut cur = start;
-            loop {
-                match state[cur] {
-                    2 => break,
-                    1 => {
-                        // `cur` is on the current walk: the cycle is the part
-                        // of the walk from `cur` on.
-                        let pos = path.iter().position(|&l| l == cur).unwrap_or(0);
-                        let cycle = path[pos..]
-                            .iter()
-                            .filter_map(|&l: &usize| links[l].parent_joint)
-                            .map(|j| joints[j].name.clone())
-                            .collect();
-                        return Err(Error::Cycle { joints: cycle });
-                    }
-                    _ => {}
-                }
-                state[cur] = 1;
-                path.push(cur);
-                match links[cur].parent_joint {
-                    Some(j) => cur = joints[j].parent,
-                    None => break,
-                }
-            }
-            for l in path {
-                state[l] = 2;
-            }
-        }
-
+        check_acyclic(&links, &joints)?;
         let roots: Vec<usize> = (0..links.len())
             .filter(|&l| links[l].parent_joint.is_none())
             .collect();
-        // Breadth-first joint order from the roots, so a parent's pose is
-        // always known before its children's.
-        let mut fk_order = Vec::with_capacity(joints.len());
-        let mut queue: std::collections::VecDeque<usize> = roots.iter().copied().collect();
-        while let Some(l) = queue.pop_front() {
-            for &j in &links[l].child_joints {
-                fk_order.push(j);
-                queue.push_back(joints[j].child);
-            }
-        }
-
+        let fk_order = breadth_first_joints(&links, &joints, &roots);
         Ok(RobotModel {
             name: robot.name.clone(),
             links,
