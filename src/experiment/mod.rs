@@ -579,6 +579,39 @@ impl Experiment {
             return Ok((models, read_json(&rd.path(outcome_file))?));
         }
         rd.begin("mtrnn")?;
+        let (trained, outcome) = self.train_members(rd, train, normaliser, &weights, &logs)?;
+        rd.write(
+            outcome_file,
+            serde_json::to_string_pretty(&outcome)?.as_bytes(),
+        )?;
+        rd.finish("mtrnn", &c.mtrnn, &["cae"], &files)?;
+        times.mtrnn_s = outcome.seconds;
+        println!(
+            "mtrnn: {} epochs in {:.1} s, final loss {}",
+            outcome.epochs,
+            outcome.seconds,
+            outcome
+                .final_loss
+                .map_or_else(|| "- (no epoch ran)".to_string(), |l| format!("{l:.2e}"))
+        );
+        Ok((trained, outcome))
+    }
+
+    /// Trains the MTRNN stage's members (on the training sequences and
+    /// their suffixes, with the settings' step and channel weights), each
+    /// logging to its `logs` entry, saves member `k` as `weights[k]`, and
+    /// returns them with the stage's outcome (its time from the start of
+    /// training to the last save).
+    fn train_members(
+        &self,
+        rd: &RunDir,
+        train: &Dataset,
+        normaliser: &Normaliser,
+        weights: &[String],
+        logs: &[String],
+    ) -> Result<(Vec<Mtrnn<f32>>, models::MtrnnOutcome)> {
+        let c = &self.config;
+        let members = c.mtrnn.ensemble;
         let contact = (c.mtrnn.contact_weight != 1.0)
             .then_some((c.mtrnn.contact_weight, c.mtrnn.contact_window));
         let seqs =
@@ -617,7 +650,7 @@ impl Experiment {
             }
         );
         // Fresh logs (an earlier run's rows never mix with this one's).
-        for log in &logs {
+        for log in logs {
             rd.write(log, b"")?;
         }
         // One member: the trainer's own threads and progress bar. Several:
@@ -633,7 +666,7 @@ impl Experiment {
         };
         let mut trainers = stages
             .iter()
-            .zip(&logs)
+            .zip(logs)
             .map(|(stage, log)| {
                 models::mtrnn_trainer(
                     stage,
@@ -645,22 +678,7 @@ impl Experiment {
                 )
             })
             .collect::<Result<Vec<_>>>()?;
-        let mut runs = trainers
-            .iter_mut()
-            .map(|t| t.begin_fit(&seqs, None))
-            .collect::<mtrnn::Result<Vec<_>>>()?;
-        models::take_turns(&mut runs, workers, |run| {
-            for _ in 0..MEMBER_TURN_EPOCHS {
-                if !run.epoch()? {
-                    return Ok(false);
-                }
-            }
-            Ok(!run.done())
-        })?;
-        let reports = runs
-            .into_iter()
-            .map(|r| r.finish())
-            .collect::<mtrnn::Result<Vec<_>>>()?;
+        let reports = models::fit_in_turns(&mut trainers, &seqs, workers, MEMBER_TURN_EPOCHS)?;
         let mut trained = Vec::with_capacity(members);
         let mut outcomes = Vec::with_capacity(members);
         for (k, (t, report)) in trainers.into_iter().zip(&reports).enumerate() {
@@ -671,20 +689,6 @@ impl Experiment {
             outcomes.push(models::mtrnn_outcome(report));
         }
         let outcome = models::MtrnnOutcome::of_members(&outcomes, started.elapsed().as_secs_f64());
-        rd.write(
-            outcome_file,
-            serde_json::to_string_pretty(&outcome)?.as_bytes(),
-        )?;
-        rd.finish("mtrnn", &c.mtrnn, &["cae"], &files)?;
-        times.mtrnn_s = outcome.seconds;
-        println!(
-            "mtrnn: {} epochs in {:.1} s, final loss {}",
-            outcome.epochs,
-            outcome.seconds,
-            outcome
-                .final_loss
-                .map_or_else(|| "- (no epoch ran)".to_string(), |l| format!("{l:.2e}"))
-        );
         Ok((trained, outcome))
     }
 

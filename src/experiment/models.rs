@@ -447,6 +447,37 @@ pub fn mtrnn_outcome(report: &mtrnn::TrainReport) -> MtrnnOutcome {
     }
 }
 
+/// Fits `trainers` on `seqs` side by side: each a [`Trainer::begin_fit`],
+/// the fits taking turns of `turn_epochs` epochs on `workers` threads
+/// ([`take_turns`]); their reports in the trainers' order. The weights are
+/// those of one [`Trainer::fit`] each, whatever the workers.
+///
+/// # Errors
+/// The first trainer's error.
+pub fn fit_in_turns(
+    trainers: &mut [Trainer<f32>],
+    seqs: &[Sequence<f32>],
+    workers: usize,
+    turn_epochs: usize,
+) -> Result<Vec<mtrnn::TrainReport>> {
+    let mut runs = trainers
+        .iter_mut()
+        .map(|t| t.begin_fit(seqs, None))
+        .collect::<mtrnn::Result<Vec<_>>>()?;
+    take_turns(&mut runs, workers, |run| {
+        for _ in 0..turn_epochs {
+            if !run.epoch()? {
+                return Ok(false);
+            }
+        }
+        Ok(!run.done())
+    })?;
+    Ok(runs
+        .into_iter()
+        .map(|r| r.finish())
+        .collect::<mtrnn::Result<Vec<_>>>()?)
+}
+
 /// Drives `jobs` to their ends on `workers` threads: a worker takes the job
 /// that has waited longest, gives it one `turn` and puts it back unless the
 /// turn returned `Ok(false)` (done). A job's turns never overlap and come
