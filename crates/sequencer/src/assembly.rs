@@ -1,11 +1,12 @@
 //! Joining per-subtask recordings into whole sequences by pattern.
 
 use std::collections::BTreeMap;
+use std::ops::Range;
 
 use crate::dataset::{Dataset, DatasetMeta, Frames, SequenceMeta};
 use crate::error::{Error, Result};
 use crate::layout::ChannelLayout;
-use crate::schedule::Schedule;
+use crate::schedule::{Schedule, Segment};
 
 /// What was recorded during one subtask: channel groups by name (row-major
 /// `[steps, width]`) and optional RGB camera frames.
@@ -178,11 +179,6 @@ impl Assembler {
     /// * [`Error::NonFinite`] naming the step and channel of a NaN.
     pub fn assemble(&self, schedule: &Schedule, recordings: &[Recording]) -> Result<Sequence> {
         let pattern = schedule.pattern();
-        let rec_err = |index: usize, reason: String| Error::Recording {
-            pattern: pattern.to_string(),
-            index,
-            reason,
-        };
         let segs = schedule.segments();
         if recordings.len() != segs.len() {
             return Err(Error::shape(
@@ -200,130 +196,26 @@ impl Assembler {
         }
         let d = self.layout.width();
         let t_total = schedule.len();
-        let instr_range = match &self.instruction_group {
-            Some(g) => {
-                let r = self.layout.range(g)?;
-                if r.len() != schedule.vocabulary().len() {
-                    return Err(Error::ChannelCount {
-                        context: format!(
-                            "instruction group '{g}' for vocabulary {:?}",
-                            schedule.vocabulary().names()
-                        ),
-                        expected: r.len(),
-                        got: schedule.vocabulary().len(),
-                    });
-                }
-                Some(r)
-            }
-            None => None,
-        };
-        let data_groups: Vec<_> = self
-            .layout
-            .groups()
-            .iter()
-            .filter(|g| Some(&g.name) != self.instruction_group.as_ref())
-            .map(|g| (g, self.layout.range(&g.name).expect("own group")))
-            .collect();
-
-        // Frames: all recordings or none, one size.
-        let with_frames = recordings.iter().filter(|r| r.frames.is_some()).count();
-        if with_frames != 0 && with_frames != recordings.len() {
-            let i = recordings
-                .iter()
-                .position(|r| r.frames.is_none())
-                .unwrap_or(0);
-            return Err(rec_err(
-                i,
-                "has no frames while other recordings of the pattern do".into(),
-            ));
-        }
-        let frame_size = recordings
-            .first()
-            .and_then(|r| r.frames.as_ref())
-            .map(|f| (f.height(), f.width()));
-
+        let instr_range = self.instruction_range(schedule)?;
+        let frame_size = frame_size(pattern, recordings)?;
         let mut values = vec![0.0f32; t_total * d];
         let mut pixels = frame_size.map(|(h, w)| Vec::with_capacity(t_total * h * w * 3));
         for (i, (seg, rec)) in segs.iter().zip(recordings).enumerate() {
-            if rec.subtask != seg.subtask {
-                return Err(rec_err(
-                    i,
-                    format!(
-                        "is of subtask '{}' but the pattern has '{}' there",
-                        rec.subtask, seg.subtask
-                    ),
-                ));
-            }
-            let hold = if rec.steps == seg.behaviour_steps {
-                seg.instruction_steps
-            } else if rec.steps == seg.steps() {
-                0
-            } else {
-                return Err(rec_err(
-                    i,
-                    format!(
-                        "subtask '{}' has {} steps; expected {} (behaviour phase) or {} (whole subtask)",
-                        rec.subtask,
-                        rec.steps,
-                        seg.behaviour_steps,
-                        seg.steps()
-                    ),
-                ));
-            };
-            if let Some(g) = &self.instruction_group {
-                if rec.groups.contains_key(g) {
-                    return Err(rec_err(
-                        i,
-                        format!("supplies group '{g}', which the schedule generates"),
-                    ));
-                }
-            }
+            let hold = self.hold(pattern, i, seg, rec)?;
             let start = schedule.subtask_starts()[i];
-            for (g, range) in &data_groups {
-                let (w, src) = rec.group(&g.name).ok_or_else(|| {
-                    rec_err(
-                        i,
-                        format!(
-                            "subtask '{}' lacks group '{}' (width {}) that the layout needs; it has {:?}",
-                            rec.subtask,
-                            g.name,
-                            g.width,
-                            rec.group_names()
-                        ),
-                    )
-                })?;
-                if w != g.width {
-                    return Err(Error::ChannelCount {
-                        context: format!(
-                            "recording {i} (subtask '{}') of pattern '{pattern}', group '{}'",
-                            rec.subtask, g.name
-                        ),
-                        expected: g.width,
-                        got: w,
-                    });
-                }
-                for row in 0..seg.steps() {
-                    let src_row = row.saturating_sub(hold);
-                    let t = start + row;
-                    let s = &src[src_row * w..(src_row + 1) * w];
-                    for (k, &v) in s.iter().enumerate() {
-                        if !v.is_finite() {
-                            return Err(Error::NonFinite {
-                                sequence: None,
-                                step: t,
-                                channel: range.start + k,
-                                label: self.layout.label(range.start + k).unwrap_or_default(),
-                                value: v,
-                            });
-                        }
-                    }
-                    values[t * d + range.start..t * d + range.end].copy_from_slice(s);
-                }
-            }
+            let place = Placement {
+                pattern,
+                index: i,
+                steps: seg.steps(),
+                hold,
+                start,
+            };
+            self.copy_groups(&place, rec, &mut values)?;
             if let (Some(px), Some((h, w))) = (pixels.as_mut(), frame_size) {
-                let f = rec.frames.as_ref().expect("checked above");
+                let f = rec.frames.as_ref().expect("checked by frame_size");
                 if (f.height(), f.width()) != (h, w) {
-                    return Err(rec_err(
+                    return Err(recording_error(
+                        pattern,
                         i,
                         format!(
                             "frames are {}x{} but the first recording's are {h}x{w}",
@@ -350,6 +242,182 @@ impl Assembler {
         };
         Ok(Sequence { values, frames })
     }
+
+    /// The instruction group's channels, checked against the schedule's
+    /// vocabulary; `None` without an instruction group.
+    fn instruction_range(&self, schedule: &Schedule) -> Result<Option<Range<usize>>> {
+        let Some(g) = &self.instruction_group else {
+            return Ok(None);
+        };
+        let r = self.layout.range(g)?;
+        if r.len() != schedule.vocabulary().len() {
+            return Err(Error::ChannelCount {
+                context: format!(
+                    "instruction group '{g}' for vocabulary {:?}",
+                    schedule.vocabulary().names()
+                ),
+                expected: r.len(),
+                got: schedule.vocabulary().len(),
+            });
+        }
+        Ok(Some(r))
+    }
+
+    /// How many steps of the instruction phase recording `i` (for `seg`)
+    /// leaves to be held at its first row: the whole phase for a behaviour
+    /// phase, none for a whole subtask. Checks that it is of `seg`'s
+    /// subtask, of one of those lengths, and without the instruction group.
+    fn hold(&self, pattern: &str, i: usize, seg: &Segment, rec: &Recording) -> Result<usize> {
+        if rec.subtask != seg.subtask {
+            return Err(recording_error(
+                pattern,
+                i,
+                format!(
+                    "is of subtask '{}' but the pattern has '{}' there",
+                    rec.subtask, seg.subtask
+                ),
+            ));
+        }
+        let hold = if rec.steps == seg.behaviour_steps {
+            seg.instruction_steps
+        } else if rec.steps == seg.steps() {
+            0
+        } else {
+            return Err(recording_error(
+                pattern,
+                i,
+                format!(
+                    "subtask '{}' has {} steps; expected {} (behaviour phase) or {} (whole subtask)",
+                    rec.subtask,
+                    rec.steps,
+                    seg.behaviour_steps,
+                    seg.steps()
+                ),
+            ));
+        };
+        if let Some(g) = &self.instruction_group {
+            if rec.groups.contains_key(g) {
+                return Err(recording_error(
+                    pattern,
+                    i,
+                    format!("supplies group '{g}', which the schedule generates"),
+                ));
+            }
+        }
+        Ok(hold)
+    }
+
+    /// Copies a recording's data groups into `values` (the sequence's
+    /// rows) where `place` puts them; checks each group's presence, width
+    /// and finiteness.
+    fn copy_groups(
+        &self,
+        place: &Placement<'_>,
+        rec: &Recording,
+        values: &mut [f32],
+    ) -> Result<()> {
+        let Placement {
+            pattern,
+            index: i,
+            steps,
+            hold,
+            start,
+        } = *place;
+        let d = self.layout.width();
+        let data_groups = self
+            .layout
+            .groups()
+            .iter()
+            .filter(|g| Some(&g.name) != self.instruction_group.as_ref());
+        for g in data_groups {
+            let range = self.layout.range(&g.name)?;
+            let (w, src) = rec.group(&g.name).ok_or_else(|| {
+                recording_error(
+                    pattern,
+                    i,
+                    format!(
+                        "subtask '{}' lacks group '{}' (width {}) that the layout needs; it has {:?}",
+                        rec.subtask,
+                        g.name,
+                        g.width,
+                        rec.group_names()
+                    ),
+                )
+            })?;
+            if w != g.width {
+                return Err(Error::ChannelCount {
+                    context: format!(
+                        "recording {i} (subtask '{}') of pattern '{pattern}', group '{}'",
+                        rec.subtask, g.name
+                    ),
+                    expected: g.width,
+                    got: w,
+                });
+            }
+            for row in 0..steps {
+                let src_row = row.saturating_sub(hold);
+                let t = start + row;
+                let s = &src[src_row * w..(src_row + 1) * w];
+                if let Some(k) = s.iter().position(|v| !v.is_finite()) {
+                    return Err(Error::NonFinite {
+                        sequence: None,
+                        step: t,
+                        channel: range.start + k,
+                        label: self.layout.label(range.start + k).unwrap_or_default(),
+                        value: s[k],
+                    });
+                }
+                values[t * d + range.start..t * d + range.end].copy_from_slice(s);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Where one recording goes in an assembled sequence.
+#[derive(Clone, Copy)]
+struct Placement<'a> {
+    /// The schedule's pattern, for errors.
+    pattern: &'a str,
+    /// The recording's index in the pattern.
+    index: usize,
+    /// The subtask's steps in the sequence.
+    steps: usize,
+    /// Steps the recording's first row is held for (the instruction phase
+    /// of a behaviour-phase recording).
+    hold: usize,
+    /// The subtask's first step in the sequence.
+    start: usize,
+}
+
+/// [`Error::Recording`] for recording `index` of `pattern`.
+fn recording_error(pattern: &str, index: usize, reason: String) -> Error {
+    Error::Recording {
+        pattern: pattern.to_string(),
+        index,
+        reason,
+    }
+}
+
+/// The frames' size when every recording has frames, `None` when none
+/// has; an error naming the first without when only some have.
+fn frame_size(pattern: &str, recordings: &[Recording]) -> Result<Option<(usize, usize)>> {
+    let with_frames = recordings.iter().filter(|r| r.frames.is_some()).count();
+    if with_frames != 0 && with_frames != recordings.len() {
+        let i = recordings
+            .iter()
+            .position(|r| r.frames.is_none())
+            .unwrap_or(0);
+        return Err(recording_error(
+            pattern,
+            i,
+            "has no frames while other recordings of the pattern do".into(),
+        ));
+    }
+    Ok(recordings
+        .first()
+        .and_then(|r| r.frames.as_ref())
+        .map(|f| (f.height(), f.width())))
 }
 
 /// Collects assembled sequences into a [`Dataset`].
