@@ -187,6 +187,14 @@ pub struct MtrnnStage {
     /// reach alone.
     #[serde(default, skip_serializing_if = "is_zero_f64")]
     pub kinematic_weight: f64,
+    /// Also connect the IO neurons to themselves (IO->IO), beside the
+    /// paper's mask (IO<->Cf, Cf<->Cf, Cf<->Cs, Cs<->Cs;
+    /// [`mtrnn::MtrnnConfig::yamashita_tani`]). Without it an input
+    /// reaches the IO outputs only through Cf, two steps later and through
+    /// Cf's leak. False (the default, left out of `config.json`): the
+    /// paper's mask.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub io_to_io: bool,
 }
 
 /// The default [`MtrnnStage::contact_window`].
@@ -323,6 +331,7 @@ impl ExperimentConfig {
                 contact_weight: 1.0,
                 contact_window: default_contact_window(),
                 kinematic_weight: 0.0,
+                io_to_io: false,
             },
             trials: TrialConfig {
                 test_trials: 24,
@@ -811,6 +820,25 @@ mod tests {
             let e = k.validate().unwrap_err().to_string();
             assert!(e.contains("mtrnn.kinematic_weight"), "{e}");
         }
+    }
+
+    #[test]
+    fn io_to_io_is_kept_out_of_the_default_settings_and_adds_one_connection() {
+        let c = ExperimentConfig::default();
+        assert!(!serde_json::to_string(&c).unwrap().contains("io_to_io"));
+        let layout = sequencer::ChannelLayout::default();
+        let paper = crate::experiment::models::mtrnn_config(&c.mtrnn, &layout);
+        let mut with = c.clone();
+        with.mtrnn.io_to_io = true;
+        let back: ExperimentConfig =
+            serde_json::from_str(&serde_json::to_string(&with).unwrap()).unwrap();
+        assert!(back.mtrnn.io_to_io);
+        let io = crate::experiment::models::mtrnn_config(&with.mtrnn, &layout);
+        assert_eq!(io.connections.len(), paper.connections.len() + 1);
+        assert!(io.connections.contains(&mtrnn::Connection::new("IO", "IO")));
+        assert!(!paper
+            .connections
+            .contains(&mtrnn::Connection::new("IO", "IO")));
     }
 
     #[test]

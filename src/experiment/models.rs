@@ -252,7 +252,7 @@ fn contact_weights(
 /// The MTRNN's configuration for a dataset layout: IO = the layout's width
 /// with its groups as channel groups, `Cf` and `Cs` from the stage.
 pub fn mtrnn_config(stage: &MtrnnStage, layout: &ChannelLayout) -> MtrnnConfig {
-    MtrnnConfig::three_level(
+    let mut config = MtrnnConfig::three_level(
         layout.width(),
         stage.cf,
         stage.cs,
@@ -266,7 +266,11 @@ pub fn mtrnn_config(stage: &MtrnnStage, layout: &ChannelLayout) -> MtrnnConfig {
             .iter()
             .map(|g| ChannelGroup::new(g.name.clone(), g.width))
             .collect(),
-    )
+    );
+    if stage.io_to_io {
+        config.connections.push(mtrnn::Connection::new("IO", "IO"));
+    }
+    config
 }
 
 /// The IO channels' loss weights of [`MtrnnStage::kinematic_weight`] `k`:
