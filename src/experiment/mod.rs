@@ -616,12 +616,12 @@ impl Experiment {
             .then_some((c.mtrnn.contact_weight, c.mtrnn.contact_window));
         let seqs =
             models::training_sequences_weighted(train, normaliser, &c.mtrnn.suffixes, contact)?;
-        let channel_weights = models::kinematic_loss_weights(
-            train,
-            normaliser,
-            &nextage::Nextage::bundled()?,
-            c.mtrnn.kinematic_weight,
-        )?;
+        let k = c.mtrnn.kinematic_weight;
+        let channel_weights = if k == 0.0 {
+            None
+        } else {
+            models::kinematic_loss_weights(train, normaliser, &nextage::Nextage::bundled()?, k)?
+        };
         let started = Instant::now();
         let stages: Vec<MtrnnStage> = (0..members)
             .map(|k| MtrnnStage {

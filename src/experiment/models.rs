@@ -275,8 +275,8 @@ pub fn mtrnn_config(stage: &MtrnnStage, layout: &ChannelLayout) -> MtrnnConfig {
 
 /// The IO channels' loss weights of [`MtrnnStage::kinematic_weight`] `k`:
 /// each joint channel weighs `(1 - k) + k * r`, where `r` is its mean
-/// squared tool-point displacement (m², both arms' tool points from
-/// `robot`'s forward kinematics, the chest at 0) per unit of its normalised
+/// squared tool-point displacement (m², both arms' tool points, from
+/// [`nextage::Nextage::arm_jacobian`] with the chest at 0) per unit of its normalised
 /// value, over every step of `train`, scaled to a mean of 1 over the joint
 /// channels; every other channel weighs 1 (its group weight applies as
 /// before). `None` when `k` is 0. A joint whose whole range moves the hand
@@ -306,7 +306,7 @@ pub fn kinematic_loss_weights(
     );
     let [t0, t1] = normaliser.target();
     let span = |c: usize| f64::from(normaliser.max()[c] - normaliser.min()[c]) / f64::from(t1 - t0);
-    let (width, h) = (train.width(), 1e-6);
+    let width = train.width();
     let mut reach = vec![0.0f64; joints.len()];
     let mut rows = 0usize;
     for s in 0..train.len() {
@@ -317,14 +317,12 @@ pub fn kinematic_loss_weights(
                 for (q, &v) in q.iter_mut().zip(&row[joints.start + off..]) {
                     *q = f64::from(v);
                 }
-                for j in 0..ARM_DOF {
-                    let (mut up, mut down) = (q, q);
-                    up[j] += h;
-                    down[j] -= h;
-                    let d = (robot.tool_pose(arm, &up, 0.0)?.translation.vector
-                        - robot.tool_pose(arm, &down, 0.0)?.translation.vector)
-                        / (2.0 * h);
-                    reach[off + j] += d.norm_squared() * span(joints.start + off + j).powi(2);
+                // The tool frame's geometric Jacobian: rows 0-2 are the
+                // tool point's velocity per unit of each joint.
+                let jac = robot.arm_jacobian(arm, &q, 0.0)?;
+                for (j, col) in jac.column_iter().enumerate() {
+                    let moved = col.fixed_rows::<3>(0).norm_squared();
+                    reach[off + j] += moved * span(joints.start + off + j).powi(2);
                 }
             }
             rows += 1;

@@ -57,8 +57,9 @@ def on_command(topic):
                     position[n] = q
             count = len(received["commands"])
         # Tells the test how many commands have arrived, and on which topic
-        # the last one, so that it stops the peer only once none is in flight (outside the lock: a test that
-        # does not read these lines never holds up the peer's record).
+        # the last one, so that it stops the peer only once none is in
+        # flight (outside the lock: a test that does not read these lines
+        # never holds up the peer's record).
         print("commands %d %s" % (count, topic), flush=True)
     return cb
 
