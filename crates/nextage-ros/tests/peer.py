@@ -56,11 +56,12 @@ def on_command(topic):
                 for n, q in zip(msg.joint_names, msg.points[-1].positions):
                     position[n] = q
             count = len(received["commands"])
-        # Tells the test how many commands have arrived, and on which topic
-        # the last one, so that it stops the peer only once none is in
-        # flight (outside the lock: a test that does not read these lines
+        # Tells the test how many commands have arrived, the last one's
+        # topic and first joint value, so that it can wait for a given
+        # command (outside the lock: a test that does not read these lines
         # never holds up the peer's record).
-        print("commands %d %s" % (count, topic), flush=True)
+        q0 = repr(msg.points[-1].positions[0]) if msg.points and msg.points[-1].positions else "none"
+        print("commands %d %s %s" % (count, topic, q0), flush=True)
     return cb
 
 

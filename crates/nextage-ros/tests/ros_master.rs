@@ -86,9 +86,8 @@ struct Peer {
     /// The peer's lines after `ready`, read by a thread of their own so
     /// that a wait can end on a deadline.
     lines: std::sync::mpsc::Receiver<String>,
-    /// Commands the peer has reported, in all and per topic.
-    commands: usize,
-    topics: std::collections::BTreeMap<String, usize>,
+    /// The commands the peer has reported: topic and first joint value.
+    reports: Vec<(String, Option<f64>)>,
     out: PathBuf,
     _dir: tempfile::TempDir,
 }
@@ -128,8 +127,7 @@ impl Peer {
         Peer {
             child,
             lines,
-            commands: 0,
-            topics: Default::default(),
+            reports: Vec::new(),
             out,
             _dir: dir,
         }
@@ -145,14 +143,18 @@ impl Peer {
         );
     }
 
-    /// Waits until the peer has received at least `n` commands (it reports
-    /// each on its standard output): a message published just before the
+    /// Waits until the peer has reported `n` copies of a command whose
+    /// first joint is `q0` on `topic`: a message published just before the
     /// peer is stopped may otherwise still be in flight, on a loaded
     /// machine.
-    fn received(&mut self, n: usize) {
-        while self.commands < n {
+    fn received(&mut self, topic: &str, q0: f64, n: usize) {
+        while self.copies(topic, q0) < n {
             let got = self.wait_for(PEER_LINE_TIMEOUT, |_| false);
-            assert!(got, "the peer had {} of {n} commands", self.commands);
+            assert!(
+                got,
+                "the peer had {} of {n} commands {q0} on {topic}",
+                self.copies(topic, q0)
+            );
         }
     }
 
@@ -168,18 +170,14 @@ impl Peer {
                 Ok(l) => l,
                 Err(std::sync::mpsc::RecvTimeoutError::Timeout) => return false,
                 Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
-                    panic!("the peer ended (after {} commands)", self.commands)
+                    panic!("the peer ended (after {} commands)", self.reports.len())
                 }
             };
             if let Some(rest) = line.strip_prefix("commands ") {
-                let mut words = rest.split(' ');
-                let n = words.next().and_then(|k| k.parse::<usize>().ok());
-                // The peer's callbacks print outside its lock, so two
-                // reports can come in either order: the count is the most.
-                let n = n.expect("a count in the peer's command report");
-                self.commands = self.commands.max(n);
+                let mut words = rest.split(' ').skip(1);
                 let topic = words.next().unwrap_or_default().to_string();
-                *self.topics.entry(topic).or_default() += 1;
+                let q0 = words.next().and_then(|q| q.parse::<f64>().ok());
+                self.reports.push((topic, q0));
                 return true;
             }
             if done(&line) {
@@ -188,9 +186,13 @@ impl Peer {
         }
     }
 
-    /// Commands the peer has reported on `topic`.
-    fn on(&self, topic: &str) -> usize {
-        self.topics.get(topic).copied().unwrap_or(0)
+    /// Commands the peer has reported on `topic` whose first joint is `q0`.
+    fn copies(&self, topic: &str, q0: f64) -> usize {
+        let same = |q: &Option<f64>| q.is_some_and(|q| (q - q0).abs() < 1e-9);
+        self.reports
+            .iter()
+            .filter(|(t, q)| t == topic && same(q))
+            .count()
     }
 
     /// Stops the peer and returns what it received.
@@ -214,19 +216,27 @@ impl Drop for Peer {
 /// The two arm topics of [`config`].
 const ARM_TOPICS: [&str; 2] = ["/rarm_controller/command", "/larm_controller/command"];
 
-/// Commands `c` until the peer has received it on both arm topics, waits
-/// until the peer has been quiet for half a second (so that no report of
-/// it is still on its way), and returns how many commands the peer has
-/// then. roslibrust (0.26) starts sending to a subscriber a moment after
-/// the subscriber sees the connection (it writes its header, then joins
-/// the new connection to the topic's queue), and drops what is published
-/// in between, unseen by the bridge; on a loaded machine the first command
-/// can fall in that gap. A real robot is commanded every control period
-/// and shrugs it off; a test that counts commands cannot, so it sends the
-/// first one again until it is seen.
-fn deliver(peer: &mut Peer, robot: &mut impl Robot, c: &Command) -> usize {
-    let before = ARM_TOPICS.map(|t| peer.on(t));
-    let seen = |peer: &Peer| ARM_TOPICS.iter().zip(&before).all(|(t, &b)| peer.on(t) > b);
+/// The first joint of each arm group in a command, in [`ARM_TOPICS`]'
+/// order: what the peer reports of it.
+fn first_joints(c: &Command) -> [f64; 2] {
+    [c.joints[0], c.joints[6]]
+}
+
+/// Commands `c` until the peer has reported it on both arm topics.
+/// roslibrust (0.26) starts sending to a subscriber a moment after the
+/// subscriber sees the connection (it writes its header, then joins the
+/// new connection to the topic's queue), and what is published in between
+/// is dropped, or, as seen in CI, arrives a second late; a real robot is
+/// commanded every control period and shrugs it off. So a test sends
+/// this first command until it is through, and then tells its own
+/// commands from it by their joints, not by counting.
+fn deliver(peer: &mut Peer, robot: &mut impl Robot, c: &Command) {
+    let seen = |peer: &Peer| {
+        ARM_TOPICS
+            .iter()
+            .zip(first_joints(c))
+            .all(|(t, q)| peer.copies(t, q) > 0)
+    };
     for attempt in 0..30 {
         if attempt > 0 {
             eprintln!("deliver: not on both arm topics within 1 s; sending again");
@@ -240,11 +250,19 @@ fn deliver(peer: &mut Peer, robot: &mut impl Robot, c: &Command) -> usize {
             }
         }
         if seen(peer) {
-            while peer.wait_for(Duration::from_millis(500), |_| false) {}
-            return peer.commands;
+            return;
         }
     }
     panic!("the peer never received a command on both arm topics");
+}
+
+/// `c` with both arms' first joints moved by `by`: a command the peer's
+/// reports tell apart from `c`.
+fn moved(c: &Command, by: f64) -> Command {
+    let mut m = c.clone();
+    m.joints[0] += by;
+    m.joints[6] += by;
+    m
 }
 
 /// The real robot's settings (newest state, stale limits) on the peer's
@@ -359,8 +377,10 @@ fn stale_joint_states_are_a_fault_and_the_robot_holds() {
         joints: s.joints.clone(),
         grippers: vec![0.0, 0.0],
     };
-    let sent = deliver(&mut peer, &mut robot, &hold);
-    let rarm_sent = peer.on(ARM_TOPICS[0]);
+    // Through once the connection is up; then the command to hold.
+    deliver(&mut peer, &mut robot, &hold);
+    let hold = moved(&hold, 0.01);
+    robot.command(&hold).unwrap();
     std::thread::sleep(Duration::from_millis(1700));
     let e = robot.read().unwrap_err().to_string();
     assert!(e.starts_with("stale_joint_states"), "{e}");
@@ -371,7 +391,9 @@ fn stale_joint_states_are_a_fault_and_the_robot_holds() {
     assert_eq!(faults.len(), 1);
     assert!(faults[0].held, "the last safe command was published again");
     // Both arms: the command and its hold, delivered while the bridge lives.
-    peer.received(sent + 2);
+    for (t, q) in ARM_TOPICS.iter().zip(first_joints(&hold)) {
+        peer.received(t, q, 2);
+    }
     drop(bridge);
     let got = peer.finish();
     let rarm: Vec<_> = got["commands"]
@@ -380,12 +402,13 @@ fn stale_joint_states_are_a_fault_and_the_robot_holds() {
         .iter()
         .filter(|c| c["topic"] == "/rarm_controller/command")
         .collect();
-    assert_eq!(
-        rarm.len(),
-        rarm_sent + 1,
-        "the command, its hold, nothing after"
-    );
-    assert!(rarm.iter().all(|c| c["points"] == rarm[0]["points"]));
+    let last = rarm.last().expect("right-arm commands");
+    let held: Vec<_> = rarm
+        .iter()
+        .filter(|c| c["points"] == last["points"])
+        .collect();
+    assert_eq!(held.len(), 2, "the command, its hold, nothing after");
+    assert_eq!(last["points"][0]["positions"][0], hold.joints[0]);
 }
 
 #[test]
@@ -459,21 +482,27 @@ fn a_nan_command_is_refused_and_the_last_safe_one_held() {
         joints: peer_pose(),
         grippers: vec![0.0, 0.0],
     };
-    let sent = deliver(&mut peer, &mut robot, &good);
+    // Through once the connection is up; then the good command.
+    deliver(&mut peer, &mut robot, &good);
+    let good = moved(&good, 0.01);
+    robot.command(&good).unwrap();
     let mut bad = good.clone();
     bad.joints[4] = f64::NAN;
     let e = robot.command(&bad).unwrap_err().to_string();
     assert!(e.contains("non_finite_command: joint 4 is NaN"), "{e}");
     assert!(bridge.faults()[0].held);
-    peer.received(sent + 2);
+    for (t, q) in ARM_TOPICS.iter().zip(first_joints(&good)) {
+        peer.received(t, q, 2);
+    }
     drop(bridge);
     let got = peer.finish();
     let cmds = got["commands"].as_array().unwrap();
-    assert_eq!(
-        cmds.len(),
-        sent + 2,
-        "the good command and, on both groups, its hold"
-    );
+    let first = |c: &serde_json::Value| c["points"][0]["positions"][0].as_f64();
+    let goods = cmds
+        .iter()
+        .filter(|c| first(c) == Some(good.joints[0]) || first(c) == Some(good.joints[6]))
+        .count();
+    assert_eq!(goods, 4, "two groups, the good command and its hold");
     for c in cmds {
         for q in c["points"][0]["positions"].as_array().unwrap() {
             assert!(q.as_f64().is_some_and(f64::is_finite), "{c}");
