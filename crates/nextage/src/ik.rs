@@ -361,7 +361,6 @@ impl Chain {
         // Jacobian is badly conditioned.
         let min_mu = base_mu * 1e-6;
         const MAX_BOUNCES: usize = 2;
-        const BOUNCE: f64 = 0.2;
         let mut bounces = 0;
         let mut nu = 2.0;
         // The best iterate before a bounce: (q, err2, position, orientation).
@@ -373,30 +372,7 @@ impl Chain {
 
         while !converged(&cur) && iterations < opts.max_iterations {
             iterations += 1;
-            blocked.iter_mut().for_each(|b| *b = false);
-            // Up to three passes: joints whose step would push them further
-            // into a limit they already sit on are taken out and the step is
-            // solved again without them.
-            for _ in 0..3 {
-                if !dls_step(&cur, mu, &blocked, &mut dq) {
-                    break;
-                }
-                if !opts.clamp_to_limits {
-                    break;
-                }
-                let mut changed = false;
-                for (k, l) in self.limits().iter().enumerate() {
-                    let at_lower = q[k] <= l.lower && dq[k] < 0.0;
-                    let at_upper = q[k] >= l.upper && dq[k] > 0.0;
-                    if !blocked[k] && (at_lower || at_upper) {
-                        blocked[k] = true;
-                        changed = true;
-                    }
-                }
-                if !changed {
-                    break;
-                }
-            }
+            self.limited_step(&cur, mu, &q, opts.clamp_to_limits, &mut blocked, &mut dq);
             let largest = dq.iter().fold(0.0f64, |m, v| m.max(v.abs()));
             let scale = if largest > opts.max_step {
                 opts.max_step / largest
@@ -412,21 +388,7 @@ impl Chain {
             evaluate(self, target, &opts.weights, &q_trial, &mut trial);
             let actual = cur.err2 - trial.err2;
             if trial.err2.is_finite() && actual > 0.0 {
-                // Gain ratio: actual over predicted decrease of the squared
-                // error for the step really taken (after scaling and
-                // clamping); Nielsen's damping update.
-                let mut predicted_err = cur.err;
-                for (k, col) in cur.cols.column_iter().enumerate() {
-                    predicted_err -= col * (q_trial[k] - q[k]);
-                }
-                let predicted = cur.err2 - predicted_err.norm_squared();
-                let rho = if predicted > 0.0 {
-                    actual / predicted
-                } else {
-                    1.0
-                };
-                let f = 1.0 - (2.0 * rho - 1.0).powi(3);
-                mu = (mu * f.max(1.0 / 3.0)).max(min_mu);
+                mu = accepted_damping(&cur, &q, &q_trial, actual, mu).max(min_mu);
                 nu = 2.0;
                 std::mem::swap(&mut cur, &mut trial);
                 std::mem::swap(&mut q, &mut q_trial);
@@ -446,18 +408,7 @@ impl Chain {
                     if best.as_ref().is_none_or(|b| cur.err2 < b.1) {
                         best = Some((q.clone(), cur.err2, cur.pos_err, cur.rot_err));
                     }
-                    let mut moved = false;
-                    for (v, l) in q.iter_mut().zip(self.limits()) {
-                        let bounce = (0.25 * (l.upper - l.lower)).min(BOUNCE);
-                        if *v <= l.lower {
-                            *v = l.lower + bounce;
-                            moved = true;
-                        } else if *v >= l.upper {
-                            *v = l.upper - bounce;
-                            moved = true;
-                        }
-                    }
-                    if !moved {
+                    if !self.bounce_off_limits(&mut q) {
                         break;
                     }
                     bounces += 1;
@@ -489,4 +440,74 @@ impl Chain {
             residual: cur.err2.sqrt(),
         })
     }
+
+    /// The damped step from `cur` into `dq`. With `clamp`, up to three
+    /// passes: joints whose step would push them further into a limit they
+    /// already sit on are flagged in `blocked`, and the step is solved again
+    /// without them.
+    fn limited_step(
+        &self,
+        cur: &Eval,
+        mu: f64,
+        q: &[f64],
+        clamp: bool,
+        blocked: &mut [bool],
+        dq: &mut [f64],
+    ) {
+        blocked.iter_mut().for_each(|b| *b = false);
+        for _ in 0..3 {
+            if !dls_step(cur, mu, blocked, dq) || !clamp {
+                break;
+            }
+            let mut changed = false;
+            for (k, l) in self.limits().iter().enumerate() {
+                let at_lower = q[k] <= l.lower && dq[k] < 0.0;
+                let at_upper = q[k] >= l.upper && dq[k] > 0.0;
+                if !blocked[k] && (at_lower || at_upper) {
+                    blocked[k] = true;
+                    changed = true;
+                }
+            }
+            if !changed {
+                break;
+            }
+        }
+    }
+
+    /// Moves every joint that sits on a limit back into its range, by 0.2
+    /// rad or a quarter of the range if that is less. Whether any moved.
+    fn bounce_off_limits(&self, q: &mut [f64]) -> bool {
+        const BOUNCE: f64 = 0.2;
+        let mut moved = false;
+        for (v, l) in q.iter_mut().zip(self.limits()) {
+            let bounce = (0.25 * (l.upper - l.lower)).min(BOUNCE);
+            if *v <= l.lower {
+                *v = l.lower + bounce;
+                moved = true;
+            } else if *v >= l.upper {
+                *v = l.upper - bounce;
+                moved = true;
+            }
+        }
+        moved
+    }
+}
+
+/// Nielsen's damping update after an accepted step from `q` to `q_trial`
+/// that lowered the squared error by `actual`: the gain ratio is `actual`
+/// over the decrease the linear model of `cur` predicted for the step
+/// really taken (after scaling and clamping).
+fn accepted_damping(cur: &Eval, q: &[f64], q_trial: &[f64], actual: f64, mu: f64) -> f64 {
+    let mut predicted_err = cur.err;
+    for (k, col) in cur.cols.column_iter().enumerate() {
+        predicted_err -= col * (q_trial[k] - q[k]);
+    }
+    let predicted = cur.err2 - predicted_err.norm_squared();
+    let rho = if predicted > 0.0 {
+        actual / predicted
+    } else {
+        1.0
+    };
+    let f = 1.0 - (2.0 * rho - 1.0).powi(3);
+    mu * f.max(1.0 / 3.0)
 }
