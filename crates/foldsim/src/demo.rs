@@ -411,6 +411,60 @@ pub struct Demonstrator {
     home: [f64; DUAL_ARM_DOF],
 }
 
+/// One moving arm's jittered plan of a subtask.
+struct ArmPlan {
+    arm: Arm,
+    g: [f64; 2],
+    r: [f64; 2],
+    /// Approach, fold and lift heights (m).
+    heights: [f64; 3],
+    pre_offset: [f64; 2],
+}
+
+/// Joints and grippers of a demonstration being planned.
+struct ArmTrack {
+    joints: Vec<[f64; DUAL_ARM_DOF]>,
+    grippers: Vec<[f64; 2]>,
+}
+
+/// The Cartesian waypoints of one arm's fold.
+struct ArmPath {
+    pre: [f64; 3],
+    grasp: [f64; 3],
+    arc_end: [f64; 3],
+    release: [f64; 3],
+    lifted: [f64; 3],
+    fold_height: f64,
+}
+
+impl ArmPath {
+    /// The tool target at step `t`, given the phase boundaries `b`.
+    fn at(&self, t: usize, b: &[usize]) -> [f64; 3] {
+        let phase = (1..8).rev().find(|&k| t >= b[k]).unwrap_or(1);
+        let tau = |k: usize| {
+            if b[k + 1] > b[k] {
+                (t - b[k]) as f64 / (b[k + 1] - b[k]) as f64
+            } else {
+                1.0
+            }
+        };
+        match phase {
+            1 => lerp3(self.pre, self.grasp, min_jerk(tau(1))),
+            2 => self.grasp,
+            3 => {
+                let s = min_jerk(tau(3));
+                let mut p = lerp3(self.grasp, self.arc_end, s);
+                p[2] += self.fold_height * (std::f64::consts::PI * s).sin();
+                p
+            }
+            4 => lerp3(self.arc_end, self.release, min_jerk(tau(4))),
+            5 => self.release,
+            6 => lerp3(self.release, self.lifted, min_jerk(tau(6))),
+            _ => self.lifted,
+        }
+    }
+}
+
 impl Demonstrator {
     /// A demonstrator for the cell described by `config`.
     ///
@@ -668,29 +722,62 @@ impl Demonstrator {
         let cell = &self.config.cell;
         let mut rng = seed.map(ChaCha8Rng::seed_from_u64);
         let phases = self.jitter_phases(&mut rng);
-        let b = phases.boundaries();
         let n = d.behaviour_steps;
-        let mut joints = vec![self.home; n];
-        let mut grippers = vec![[0.0; 2]; n];
-        let thickness = cell.cloth_thickness;
-        let release_z =
-            cell.table_top_z + d.grasp_clearance + thickness * (2 * cloth.levels() + 1) as f64;
-        let mut grasps = Vec::with_capacity(nominal.grasps.len());
+        let mut track = ArmTrack {
+            joints: vec![self.home; n],
+            grippers: vec![[0.0; 2]; n],
+        };
+        let release_z = cell.table_top_z
+            + d.grasp_clearance
+            + cell.cloth_thickness * (2 * cloth.levels() + 1) as f64;
+        let (grasps, plans) = self.jitter_grasps(&nominal, &mut rng);
+        for ap in &plans {
+            self.plan_arm(
+                ap,
+                subtask,
+                cloth,
+                &phases.boundaries(),
+                release_z,
+                &mut track,
+            )?;
+        }
+        let mut tool_points = Vec::with_capacity(n);
+        for q in &track.joints {
+            let tp = self.robot.tool_points(q)?;
+            tool_points.push([[tp[0].x, tp[0].y, tp[0].z], [tp[1].x, tp[1].y, tp[1].z]]);
+        }
+        Ok(Demonstration {
+            subtask,
+            seed,
+            nominal,
+            grasps,
+            phases,
+            joints: track.joints,
+            grippers: track.grippers,
+            tool_points,
+        })
+    }
+
+    /// The jittered grasp and release points and heights of each grasp of
+    /// `nominal`, drawn from `rng` (none: the nominal ones) in a fixed
+    /// order: per grasp the grasp point, the release point, the approach
+    /// and fold heights, the lift height (and one unused draw), the
+    /// pre-grasp offset.
+    fn jitter_grasps(
+        &self,
+        nominal: &FoldPlan,
+        rng: &mut Option<ChaCha8Rng>,
+    ) -> (Vec<PlannedGrasp>, Vec<ArmPlan>) {
+        let d = self.config.demo;
+        let jit = d.jitter;
         let mut rand2 = |amp: f64| -> [f64; 2] {
             match rng.as_mut() {
                 Some(r) if amp > 0.0 => [r.random_range(-amp..=amp), r.random_range(-amp..=amp)],
                 _ => [0.0; 2],
             }
         };
-        let jit = d.jitter;
-        struct ArmPlan {
-            arm: Arm,
-            g: [f64; 2],
-            r: [f64; 2],
-            heights: [f64; 3],
-            pre_offset: [f64; 2],
-        }
-        let mut plans = Vec::new();
+        let mut grasps = Vec::with_capacity(nominal.grasps.len());
+        let mut plans = Vec::with_capacity(nominal.grasps.len());
         for pg in &nominal.grasps {
             let jg = rand2(jit.position);
             let jr = rand2(jit.position);
@@ -716,116 +803,116 @@ impl Demonstrator {
                 pre_offset,
             });
         }
-        for ap in &plans {
-            let arm = ap.arm;
-            let off = arm.index() * ARM_DOF;
-            let surface = cloth
-                .surface_height(ap.g, 0.01, thickness)
-                .unwrap_or(thickness);
-            let grasp_z = cell.table_top_z + surface + d.grasp_clearance;
-            let [h_approach, h_fold, h_lift] = ap.heights;
-            let pre = [
+        (grasps, plans)
+    }
+
+    /// Writes one moving arm's part of the demonstration into `track`: its
+    /// joints at every step (home -> pre-grasp in joint space, the Cartesian
+    /// part by IK, lift -> home in joint space) and its gripper.
+    fn plan_arm(
+        &self,
+        ap: &ArmPlan,
+        subtask: Subtask,
+        cloth: &Cloth,
+        b: &[usize],
+        release_z: f64,
+        track: &mut ArmTrack,
+    ) -> Result<()> {
+        let d = self.config.demo;
+        let cell = &self.config.cell;
+        let arm = ap.arm;
+        let off = arm.index() * ARM_DOF;
+        let surface = cloth
+            .surface_height(ap.g, 0.01, cell.cloth_thickness)
+            .unwrap_or(cell.cloth_thickness);
+        let grasp_z = cell.table_top_z + surface + d.grasp_clearance;
+        let [h_approach, h_fold, h_lift] = ap.heights;
+        let path = ArmPath {
+            pre: [
                 ap.g[0] + ap.pre_offset[0],
                 ap.g[1] + ap.pre_offset[1],
                 grasp_z + h_approach,
-            ];
-            let grasp = [ap.g[0], ap.g[1], grasp_z];
-            let arc_end = [ap.r[0], ap.r[1], release_z + d.lower_height];
-            let release = [ap.r[0], ap.r[1], release_z];
-            let lifted = [ap.r[0], ap.r[1], release_z + h_lift];
-            let mut home_arm = [0.0; ARM_DOF];
-            home_arm.copy_from_slice(&self.home[off..off + ARM_DOF]);
-            let reach_err = |what: String, p: [f64; 3], reason: String| {
-                self.out_of_reach(cloth, subtask, arm, what, p, reason)
+            ],
+            grasp: [ap.g[0], ap.g[1], grasp_z],
+            arc_end: [ap.r[0], ap.r[1], release_z + d.lower_height],
+            release: [ap.r[0], ap.r[1], release_z],
+            lifted: [ap.r[0], ap.r[1], release_z + h_lift],
+            fold_height: h_fold,
+        };
+        let mut home_arm = [0.0; ARM_DOF];
+        home_arm.copy_from_slice(&self.home[off..off + ARM_DOF]);
+        let reach_err = |what: String, p: [f64; 3], reason: String| {
+            self.out_of_reach(cloth, subtask, arm, what, p, reason)
+        };
+        let q_pre = self
+            .solve(arm, path.pre, &home_arm)
+            .map_err(|e| reach_err("pre-grasp".into(), path.pre, e))?;
+        let q_lift = self.cartesian_part(arm, &path, b, q_pre, &mut track.joints, &reach_err)?;
+        let joints = &mut track.joints;
+        let n = joints.len();
+        for (t, row) in joints.iter_mut().enumerate().take(b[1] + 1) {
+            let s = min_jerk(t as f64 / b[1].max(1) as f64);
+            for k in 0..ARM_DOF {
+                row[off + k] = home_arm[k] + (q_pre[k] - home_arm[k]) * s;
+            }
+        }
+        for (t, row) in joints.iter_mut().enumerate().skip(b[7]) {
+            let s = min_jerk((t - b[7]) as f64 / (n - 1 - b[7]).max(1) as f64);
+            for k in 0..ARM_DOF {
+                row[off + k] = q_lift[k] + (home_arm[k] - q_lift[k]) * s;
+            }
+        }
+        // Exactly home at the end, whatever the rounding.
+        joints[n - 1][off..off + ARM_DOF].copy_from_slice(&home_arm);
+        let ramp = d.gripper_ramp as f64;
+        for (t, g) in track.grippers.iter_mut().enumerate() {
+            let v = if t < b[2] {
+                0.0
+            } else if t < b[5] {
+                ((t - b[2]) as f64 / ramp).min(1.0)
+            } else {
+                1.0 - ((t - b[5]) as f64 / ramp).min(1.0)
             };
-            let q_pre = self
-                .solve(arm, pre, &home_arm)
-                .map_err(|e| reach_err("pre-grasp".into(), pre, e))?;
-            // Cartesian part, steps b[1] ..= b[7].
-            let mut seed_q = q_pre;
-            for (t, row) in joints.iter_mut().enumerate().take(b[7] + 1).skip(b[1]) {
-                let phase = (1..8).rev().find(|&k| t >= b[k]).unwrap_or(1);
-                let tau = |k: usize| {
-                    if b[k + 1] > b[k] {
-                        (t - b[k]) as f64 / (b[k + 1] - b[k]) as f64
-                    } else {
-                        1.0
-                    }
-                };
-                let target = match phase {
-                    1 => lerp3(pre, grasp, min_jerk(tau(1))),
-                    2 => grasp,
-                    3 => {
-                        let s = min_jerk(tau(3));
-                        let mut p = lerp3(grasp, arc_end, s);
-                        p[2] += h_fold * (std::f64::consts::PI * s).sin();
-                        p
-                    }
-                    4 => lerp3(arc_end, release, min_jerk(tau(4))),
-                    5 => release,
-                    6 => lerp3(release, lifted, min_jerk(tau(6))),
-                    _ => lifted,
-                };
-                let q = self
-                    .solve(arm, target, &seed_q)
-                    .map_err(|e| reach_err(format!("step {t}"), target, e))?;
-                let jump = q
-                    .iter()
-                    .zip(&seed_q)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0.0, f64::max);
-                if t > b[1] && jump > 0.3 {
-                    return Err(reach_err(
-                        format!("step {t}"),
-                        target,
-                        format!("the IK solution jumps by {jump:.2} rad from the previous step"),
-                    ));
-                }
-                row[off..off + ARM_DOF].copy_from_slice(&q);
-                seed_q = q;
-            }
-            let q_lift = seed_q;
-            for (t, row) in joints.iter_mut().enumerate().take(b[1] + 1) {
-                let s = min_jerk(t as f64 / b[1].max(1) as f64);
-                for k in 0..ARM_DOF {
-                    row[off + k] = home_arm[k] + (q_pre[k] - home_arm[k]) * s;
-                }
-            }
-            for (t, row) in joints.iter_mut().enumerate().skip(b[7]) {
-                let s = min_jerk((t - b[7]) as f64 / (n - 1 - b[7]).max(1) as f64);
-                for k in 0..ARM_DOF {
-                    row[off + k] = q_lift[k] + (home_arm[k] - q_lift[k]) * s;
-                }
-            }
-            // Exactly home at the end, whatever the rounding.
-            joints[n - 1][off..off + ARM_DOF].copy_from_slice(&home_arm);
-            let ramp = d.gripper_ramp as f64;
-            for (t, g) in grippers.iter_mut().enumerate() {
-                let v = if t < b[2] {
-                    0.0
-                } else if t < b[5] {
-                    ((t - b[2]) as f64 / ramp).min(1.0)
-                } else {
-                    1.0 - ((t - b[5]) as f64 / ramp).min(1.0)
-                };
-                g[arm.index()] = v;
-            }
+            g[arm.index()] = v;
         }
-        let mut tool_points = Vec::with_capacity(n);
-        for q in &joints {
-            let tp = self.robot.tool_points(q)?;
-            tool_points.push([[tp[0].x, tp[0].y, tp[0].z], [tp[1].x, tp[1].y, tp[1].z]]);
+        Ok(())
+    }
+
+    /// The Cartesian part of an arm's path, steps `b[1] ..= b[7]`: descend,
+    /// close, fold arc, lower, release, lift, each step solved by IK from the
+    /// previous one (from `q_pre` first). Returns the lifted pose.
+    fn cartesian_part(
+        &self,
+        arm: Arm,
+        path: &ArmPath,
+        b: &[usize],
+        q_pre: ArmAngles,
+        joints: &mut [[f64; DUAL_ARM_DOF]],
+        reach_err: &dyn Fn(String, [f64; 3], String) -> Error,
+    ) -> Result<ArmAngles> {
+        let off = arm.index() * ARM_DOF;
+        let mut seed_q = q_pre;
+        for (t, row) in joints.iter_mut().enumerate().take(b[7] + 1).skip(b[1]) {
+            let target = path.at(t, b);
+            let q = self
+                .solve(arm, target, &seed_q)
+                .map_err(|e| reach_err(format!("step {t}"), target, e))?;
+            let jump = q
+                .iter()
+                .zip(&seed_q)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            if t > b[1] && jump > 0.3 {
+                return Err(reach_err(
+                    format!("step {t}"),
+                    target,
+                    format!("the IK solution jumps by {jump:.2} rad from the previous step"),
+                ));
+            }
+            row[off..off + ARM_DOF].copy_from_slice(&q);
+            seed_q = q;
         }
-        Ok(Demonstration {
-            subtask,
-            seed,
-            nominal,
-            grasps,
-            phases,
-            joints,
-            grippers,
-            tool_points,
-        })
+        Ok(seed_q)
     }
 
     /// Checks that the demonstrator can work with the shirt at `position`:
