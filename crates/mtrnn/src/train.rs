@@ -650,30 +650,16 @@ impl<T: Float> Trainer<T> {
             .collect();
         let work = |part: &[usize], u0: &[Vec<T>], ws: &mut Workspace<T>, g: &mut ChunkGrads<T>| {
             let seqs: Vec<&Sequence<T>> = part.iter().map(|&i| &data[i]).collect();
-            let noise: Option<Vec<Vec<T>>> = match epoch {
-                Some(e) if noise_std > 0.0 => Some(
-                    part.iter()
-                        .map(|&i| {
-                            let mut rng =
-                                ChaCha8Rng::seed_from_u64(derive_seed(seed, e as u64, i as u64));
-                            let normal = Normal::new(0.0, noise_std).expect("valid std");
-                            let n_io = model.n_io;
-                            let mask = &res.noise_mask[..n_io];
-                            // Step by step, channel by channel (one draw
-                            // each, masked channels included).
-                            let mut nz = Vec::with_capacity(data[i].len() * n_io);
-                            for _ in 0..data[i].len() {
-                                for &on in mask {
-                                    let z: f64 = normal.sample(&mut rng);
-                                    nz.push(if on { T::from_f64(z) } else { T::ZERO });
-                                }
-                            }
-                            nz
-                        })
-                        .collect(),
-                ),
-                _ => None,
-            };
+            let noise = epoch.filter(|_| noise_std > 0.0).map(|e| {
+                input_noise(
+                    data,
+                    part,
+                    &res.noise_mask[..model.n_io],
+                    noise_std,
+                    seed,
+                    e,
+                )
+            });
             let u0 = engine::stack_u0(model, u0);
             let sse = engine::forward(
                 model,
@@ -699,55 +685,16 @@ impl<T: Float> Trainer<T> {
         let threads = match self.cfg.threads {
             0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
             t => t,
-        }
-        .min(parts.len())
-        .max(1);
-        let mut sses = vec![0.0; parts.len()];
+        };
         let slots: Vec<(&mut Workspace<T>, &mut ChunkGrads<T>)> = self
             .workspaces
             .iter_mut()
             .zip(self.grads.iter_mut())
+            .take(parts.len())
             .collect();
-        if threads == 1 {
-            for (k, (ws, g)) in slots.into_iter().take(parts.len()).enumerate() {
-                sses[k] = work(parts[k], &u0_rows[k], ws, g);
-            }
-        } else {
-            // Deal the parts out round-robin to `threads` workers.
-            type Slot<'a, T> = (usize, &'a mut Workspace<T>, &'a mut ChunkGrads<T>);
-            let mut buckets: Vec<Vec<Slot<'_, T>>> = (0..threads).map(|_| Vec::new()).collect();
-            for (k, (ws, g)) in slots.into_iter().take(parts.len()).enumerate() {
-                buckets[k % threads].push((k, ws, g));
-            }
-            let work = &work;
-            let parts = &parts;
-            let u0_rows = &u0_rows;
-            let results: Vec<Vec<(usize, f64)>> = std::thread::scope(|s| {
-                let mut iter = buckets.into_iter();
-                let first = iter.next().unwrap_or_default();
-                let handles: Vec<_> = iter
-                    .map(|bucket| {
-                        s.spawn(move || {
-                            bucket
-                                .into_iter()
-                                .map(|(k, ws, g)| (k, work(parts[k], &u0_rows[k], ws, g)))
-                                .collect::<Vec<_>>()
-                        })
-                    })
-                    .collect();
-                let mut out = vec![first
-                    .into_iter()
-                    .map(|(k, ws, g)| (k, work(parts[k], &u0_rows[k], ws, g)))
-                    .collect::<Vec<_>>()];
-                for h in handles {
-                    out.push(h.join().expect("training worker panicked"));
-                }
-                out
-            });
-            for (k, sse) in results.into_iter().flatten() {
-                sses[k] = sse;
-            }
-        }
+        let sses = run_parts(threads, slots, |k, ws, g| {
+            work(parts[k], &u0_rows[k], ws, g)
+        });
         let total: f64 = sses.iter().sum();
         Ok((total / count as f64, parts.len()))
     }
@@ -1216,6 +1163,83 @@ impl<T: Float> Trainer<T> {
 const CSV_HEADER: &str = "epoch,train_loss,val_loss,grad_norm,elapsed_s";
 
 /// The epoch and elapsed seconds of a complete, well-formed log row.
+/// The input noise of one epoch for the sequences `part` of `data`: one
+/// N(0, `std`) draw per step and IO channel from a stream seeded by (`seed`,
+/// `epoch`, sequence index), step by step and channel by channel, masked
+/// channels drawn too (so the stream does not depend on the mask) and set
+/// to zero.
+fn input_noise<T: Float>(
+    data: &[Sequence<T>],
+    part: &[usize],
+    mask: &[bool],
+    std: f64,
+    seed: u64,
+    epoch: usize,
+) -> Vec<Vec<T>> {
+    let normal = Normal::new(0.0, std).expect("a finite, non-negative std (validated)");
+    part.iter()
+        .map(|&i| {
+            let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(seed, epoch as u64, i as u64));
+            let mut nz = Vec::with_capacity(data[i].len() * mask.len());
+            for _ in 0..data[i].len() {
+                for &on in mask {
+                    let z: f64 = normal.sample(&mut rng);
+                    nz.push(if on { T::from_f64(z) } else { T::ZERO });
+                }
+            }
+            nz
+        })
+        .collect()
+}
+
+/// Runs `work(k, workspace, grads)` for every slot `k`, dealt out
+/// round-robin to `threads` scoped threads (the caller's thread takes the
+/// first share); returns each slot's result in slot order.
+fn run_parts<T, F>(
+    threads: usize,
+    slots: Vec<(&mut Workspace<T>, &mut ChunkGrads<T>)>,
+    work: F,
+) -> Vec<f64>
+where
+    T: Float,
+    F: Fn(usize, &mut Workspace<T>, &mut ChunkGrads<T>) -> f64 + Sync,
+{
+    let threads = threads.min(slots.len()).max(1);
+    let mut out = vec![0.0; slots.len()];
+    if threads == 1 {
+        for (k, (ws, g)) in slots.into_iter().enumerate() {
+            out[k] = work(k, ws, g);
+        }
+        return out;
+    }
+    type Slot<'a, T> = (usize, &'a mut Workspace<T>, &'a mut ChunkGrads<T>);
+    let mut buckets: Vec<Vec<Slot<'_, T>>> = (0..threads).map(|_| Vec::new()).collect();
+    for (k, (ws, g)) in slots.into_iter().enumerate() {
+        buckets[k % threads].push((k, ws, g));
+    }
+    let work = &work;
+    let run = move |bucket: Vec<Slot<'_, T>>| {
+        bucket
+            .into_iter()
+            .map(|(k, ws, g)| (k, work(k, ws, g)))
+            .collect::<Vec<_>>()
+    };
+    let results: Vec<Vec<(usize, f64)>> = std::thread::scope(|s| {
+        let mut iter = buckets.into_iter();
+        let first = iter.next().unwrap_or_default();
+        let handles: Vec<_> = iter.map(|bucket| s.spawn(move || run(bucket))).collect();
+        let mut all = vec![run(first)];
+        for h in handles {
+            all.push(h.join().expect("training worker panicked"));
+        }
+        all
+    });
+    for (k, sse) in results.into_iter().flatten() {
+        out[k] = sse;
+    }
+    out
+}
+
 fn parse_row(line: &str) -> Option<(usize, f64)> {
     let f: Vec<&str> = line.split(',').collect();
     let [epoch, train, val, grad, elapsed] = f.as_slice() else {
