@@ -235,6 +235,21 @@ fn mix(a: u64, b: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The training progress bar over `steps` steps: hidden when `show` is
+/// off or there is nothing to do.
+fn progress_bar(show: bool, steps: usize) -> ProgressBar {
+    if !show || steps == 0 {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(steps as u64);
+    if let Ok(style) = ProgressStyle::with_template(
+        "{elapsed_precise} [{bar:30}] {pos}/{len} steps, eta {eta} {msg}",
+    ) {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar
+}
+
 impl Trainer {
     /// A fresh trainer for `cae`.
     pub fn new(cae: &Cae, config: TrainConfig) -> Result<Self> {
@@ -356,120 +371,34 @@ impl Trainer {
     /// indexed by `split`. With `restore_best`, the model ends with the
     /// weights of the best epoch.
     pub fn fit(&mut self, cae: &Cae, frames: &Frames<'_>, split: &Split) -> Result<TrainReport> {
-        cae.check_frames(frames)?;
-        if split.train().is_empty() {
-            return Err(Error::Empty("no training frames".into()));
-        }
-        for &i in split.train().iter().chain(split.val()) {
-            if i >= frames.len() {
-                return Err(Error::FrameIndex {
-                    index: i,
-                    len: frames.len(),
-                });
-            }
-        }
-        let cfg = self.config.clone();
-        let bs = cfg.batch_size;
-        let mut per_epoch = split.train().len() / bs + usize::from(split.train().len() % bs >= 2);
-        if let Some(cap) = cfg.steps_per_epoch {
-            per_epoch = per_epoch.min(cap.max(1));
-        }
-        if per_epoch == 0 {
-            return Err(Error::Empty(format!(
-                "{} training frame(s) cannot make a batch of at least 2",
-                split.train().len()
-            )));
-        }
+        let per_epoch = self.steps_per_epoch(cae, frames, split)?;
         let first = self.progress.epoch + 1;
         let remaining = if self.progress.stopped {
             0
         } else {
-            cfg.epochs.saturating_sub(self.progress.epoch)
+            self.config.epochs.saturating_sub(self.progress.epoch)
         };
-        let bar = if cfg.progress && remaining > 0 {
-            let bar = ProgressBar::new((remaining * per_epoch) as u64);
-            if let Ok(style) = ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:30}] {pos}/{len} steps, eta {eta} {msg}",
-            ) {
-                bar.set_style(style.progress_chars("=> "));
-            }
-            bar
-        } else {
-            ProgressBar::hidden()
-        };
+        let bar = progress_bar(self.config.progress, remaining * per_epoch);
         // Replace what a previous run left (a retrain's old rows, or rows a
         // killed run wrote after its last checkpoint) before the first
         // epoch, which can take a while.
-        if let Some(path) = &cfg.log_csv {
+        if let Some(path) = &self.config.log_csv {
             self.write_csv(path)?;
         }
         let mut run = 0;
         for epoch in first..first + remaining {
             let t0 = Instant::now();
-            let mut order = split.train().to_vec();
-            order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(cfg.seed, epoch as u64)));
-            let (mut sum, mut count) = (0f64, 0usize);
-            for (b, batch) in order.chunks(bs).take(per_epoch).enumerate() {
-                if batch.len() < 2 {
-                    continue;
-                }
-                let base = mix(mix(cfg.seed ^ 0xA5A5_5A5A, epoch as u64), b as u64);
-                let seeds: Vec<u64> = (0..batch.len() as u64).map(|j| mix(base, j)).collect();
-                let (input, target) = frames.to_augmented_tensors(batch, &seeds, &cfg.augment)?;
-                let loss = self.train_step(cae, &input, &target)?;
-                if !loss.is_finite() {
-                    bar.abandon();
-                    return Err(Error::Diverged {
-                        epoch,
-                        step: self.adam.steps() as usize,
-                        loss,
-                    });
-                }
-                sum += loss * batch.len() as f64;
-                count += batch.len();
-                bar.inc(1);
-                bar.set_message(format!("epoch {epoch} loss {:.5}", sum / count as f64));
-            }
-            let train_loss = sum / count.max(1) as f64;
+            let train_loss = self
+                .train_epoch(cae, frames, split, epoch, per_epoch, &bar)
+                .inspect_err(|_| bar.abandon())?;
             let val_loss = if split.val().is_empty() {
                 None
             } else {
-                Some(cae.reconstruction_mse(frames, Some(split.val()), cfg.eval_batch)?)
+                Some(cae.reconstruction_mse(frames, Some(split.val()), self.config.eval_batch)?)
             };
-            let monitored = val_loss.unwrap_or(train_loss);
-            let p = &mut self.progress;
-            let improved = p.best_loss.is_none_or(|b| monitored < b - cfg.min_delta);
-            if improved {
-                p.best_loss = Some(monitored);
-                p.best_epoch = epoch;
-                p.since_best = 0;
-                if cfg.restore_best {
-                    self.best = Some(cae.snapshot()?);
-                }
-            } else {
-                p.since_best += 1;
-            }
-            p.epoch = epoch;
-            p.adam_step = self.adam.steps();
-            p.history.push(EpochRecord {
-                epoch,
-                step: p.adam_step,
-                train_loss,
-                val_loss,
-                best_loss: p.best_loss.unwrap_or(monitored),
-                improved,
-                seconds: t0.elapsed().as_secs_f64(),
-            });
-            if cfg.patience.is_some_and(|pat| p.since_best >= pat) {
-                p.stopped = true;
-            }
+            let improved = self.record_epoch(cae, epoch, train_loss, val_loss, t0)?;
             run += 1;
-            if let Some(path) = &cfg.log_csv {
-                self.write_csv(path)?;
-            }
-            if let Some(path) = &cfg.checkpoint {
-                self.save_checkpoint(cae, path)?;
-            }
+            self.save_epoch(cae)?;
             bar.println(format!(
                 "epoch {epoch}: train {train_loss:.6}{}{}",
                 val_loss
@@ -482,7 +411,7 @@ impl Trainer {
             }
         }
         bar.finish_and_clear();
-        if cfg.restore_best {
+        if self.config.restore_best {
             if let Some(best) = &self.best {
                 cae.restore(best)?;
             }
@@ -495,6 +424,128 @@ impl Trainer {
             best_loss: p.best_loss.unwrap_or(f64::NAN),
             epochs_run: run,
         })
+    }
+
+    /// Checks `frames` and `split` against `cae` and returns the optimiser
+    /// steps an epoch takes (full batches, one short batch of at least 2,
+    /// capped by `steps_per_epoch`).
+    fn steps_per_epoch(&self, cae: &Cae, frames: &Frames<'_>, split: &Split) -> Result<usize> {
+        cae.check_frames(frames)?;
+        if split.train().is_empty() {
+            return Err(Error::Empty("no training frames".into()));
+        }
+        for &i in split.train().iter().chain(split.val()) {
+            if i >= frames.len() {
+                return Err(Error::FrameIndex {
+                    index: i,
+                    len: frames.len(),
+                });
+            }
+        }
+        let bs = self.config.batch_size;
+        let mut per_epoch = split.train().len() / bs + usize::from(split.train().len() % bs >= 2);
+        if let Some(cap) = self.config.steps_per_epoch {
+            per_epoch = per_epoch.min(cap.max(1));
+        }
+        if per_epoch == 0 {
+            return Err(Error::Empty(format!(
+                "{} training frame(s) cannot make a batch of at least 2",
+                split.train().len()
+            )));
+        }
+        Ok(per_epoch)
+    }
+
+    /// One epoch's optimiser steps over the shuffled training frames;
+    /// returns the mean training loss (frame-weighted).
+    fn train_epoch(
+        &mut self,
+        cae: &Cae,
+        frames: &Frames<'_>,
+        split: &Split,
+        epoch: usize,
+        per_epoch: usize,
+        bar: &ProgressBar,
+    ) -> Result<f64> {
+        let (seed, bs) = (self.config.seed, self.config.batch_size);
+        let mut order = split.train().to_vec();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(seed, epoch as u64)));
+        let (mut sum, mut count) = (0f64, 0usize);
+        for (b, batch) in order.chunks(bs).take(per_epoch).enumerate() {
+            if batch.len() < 2 {
+                continue;
+            }
+            let base = mix(mix(seed ^ 0xA5A5_5A5A, epoch as u64), b as u64);
+            let seeds: Vec<u64> = (0..batch.len() as u64).map(|j| mix(base, j)).collect();
+            let (input, target) =
+                frames.to_augmented_tensors(batch, &seeds, &self.config.augment)?;
+            let loss = self.train_step(cae, &input, &target)?;
+            if !loss.is_finite() {
+                return Err(Error::Diverged {
+                    epoch,
+                    step: self.adam.steps() as usize,
+                    loss,
+                });
+            }
+            sum += loss * batch.len() as f64;
+            count += batch.len();
+            bar.inc(1);
+            bar.set_message(format!("epoch {epoch} loss {:.5}", sum / count as f64));
+        }
+        Ok(sum / count.max(1) as f64)
+    }
+
+    /// Books an epoch's losses: the best so far (and its weights, with
+    /// `restore_best`), the history row, early stopping. Returns whether the
+    /// epoch improved on the best.
+    fn record_epoch(
+        &mut self,
+        cae: &Cae,
+        epoch: usize,
+        train_loss: f64,
+        val_loss: Option<f64>,
+        t0: Instant,
+    ) -> Result<bool> {
+        let cfg = &self.config;
+        let monitored = val_loss.unwrap_or(train_loss);
+        let p = &mut self.progress;
+        let improved = p.best_loss.is_none_or(|b| monitored < b - cfg.min_delta);
+        if improved {
+            p.best_loss = Some(monitored);
+            p.best_epoch = epoch;
+            p.since_best = 0;
+            if cfg.restore_best {
+                self.best = Some(cae.snapshot()?);
+            }
+        } else {
+            p.since_best += 1;
+        }
+        p.epoch = epoch;
+        p.adam_step = self.adam.steps();
+        p.history.push(EpochRecord {
+            epoch,
+            step: p.adam_step,
+            train_loss,
+            val_loss,
+            best_loss: p.best_loss.unwrap_or(monitored),
+            improved,
+            seconds: t0.elapsed().as_secs_f64(),
+        });
+        if cfg.patience.is_some_and(|pat| p.since_best >= pat) {
+            p.stopped = true;
+        }
+        Ok(improved)
+    }
+
+    /// After an epoch: the CSV log and the checkpoint, where configured.
+    fn save_epoch(&self, cae: &Cae) -> Result<()> {
+        if let Some(path) = &self.config.log_csv {
+            self.write_csv(path)?;
+        }
+        if let Some(path) = &self.config.checkpoint {
+            self.save_checkpoint(cae, path)?;
+        }
+        Ok(())
     }
 
     /// The loss log as CSV: `epoch,step,train_loss,val_loss,best_loss,improved,seconds`.
