@@ -272,26 +272,7 @@ fn states(r: &TrialRun) -> TrialStates {
 pub fn build(i: &Inputs<'_>) -> Result<Report> {
     let r = i.results;
     let test = &r.test;
-    let mut per_subtask: BTreeMap<String, (usize, usize)> = BTreeMap::new();
-    let mut per_position: BTreeMap<String, (usize, usize)> = BTreeMap::new();
-    for t in test {
-        for (s, ok) in &t.subtask_success {
-            let e = per_subtask.entry(s.name().to_string()).or_default();
-            e.0 += *ok as usize;
-            e.1 += 1;
-        }
-        let label = t
-            .spec
-            .position
-            .label
-            .split('#')
-            .next()
-            .unwrap_or_default()
-            .to_string();
-        let e = per_position.entry(label).or_default();
-        e.0 += t.success as usize;
-        e.1 += 1;
-    }
+    let (per_subtask, per_position) = success_tallies(test);
     let dynamics = if test.is_empty() {
         None
     } else {
@@ -304,55 +285,8 @@ pub fn build(i: &Inputs<'_>) -> Result<Report> {
         .collect();
     let p50 = percentile(&mut steps, 0.5);
     let p99 = percentile(&mut steps, 0.99);
-    let mut faults = controller::Faults::default();
-    for t in r.all() {
-        let f = &t.faults;
-        faults.frames_reused += f.frames_reused;
-        faults.commands_rejected += f.commands_rejected;
-        faults.overruns += f.overruns;
-        faults.source_ended |= f.source_ended;
-        faults.joints_clamped += f.joints_clamped;
-        faults.steps_capped += f.steps_capped;
-    }
-    let slipped: Vec<&TrialRun> = r.recovery.iter().filter(|t| t.slipped).collect();
-    let repeated = |t: &TrialRun| t.attempts.len() > t.spec.subtasks.len();
-    let recovered = slipped.iter().filter(|t| t.success).count();
-    let recovery = RecoveryReport {
-        injected: r.recovery.len(),
-        slipped: slipped.len(),
-        detected: slipped.iter().filter(|t| repeated(t)).count(),
-        recovered,
-        recovered_strict: slipped
-            .iter()
-            .filter(|t| t.outcome_success == Some(true))
-            .count(),
-        recovery_rate: if slipped.is_empty() {
-            f64::NAN
-        } else {
-            recovered as f64 / slipped.len() as f64
-        },
-        baseline_successes: r.no_recovery.iter().filter(|t| t.success).count(),
-        false_alarms: r
-            .recovery
-            .iter()
-            .filter(|t| !t.slipped && repeated(t))
-            .count(),
-        invisible: slipped
-            .iter()
-            .filter(|t| {
-                let Some(k) = t.spec.slip.as_ref().map(|s| s.subtask) else {
-                    return false;
-                };
-                let s = t.spec.subtasks[k];
-                t.attempts
-                    .iter()
-                    .find(|a| a.subtask == s)
-                    .and_then(|a| a.check.as_ref())
-                    .is_some_and(|c| !c.decisive)
-            })
-            .count(),
-        separation: i.separation.to_vec(),
-    };
+    let faults = total_faults(r.all());
+    let recovery = recovery_report(r, i.separation);
     let successes = test.iter().filter(|t| t.success).count();
     Ok(Report {
         layout: super::Layout::of(i.config)
@@ -418,6 +352,94 @@ fn f(v: f64, digits: usize) -> String {
     }
 }
 
+/// (successes, trials) by subtask or position name.
+type Tally = BTreeMap<String, (usize, usize)>;
+
+/// Successes of the test trials by subtask and by position (the label
+/// before its `#`).
+fn success_tallies(test: &[TrialRun]) -> (Tally, Tally) {
+    let mut per_subtask = Tally::new();
+    let mut per_position = Tally::new();
+    for t in test {
+        for (s, ok) in &t.subtask_success {
+            let e = per_subtask.entry(s.name().to_string()).or_default();
+            e.0 += *ok as usize;
+            e.1 += 1;
+        }
+        let label = t
+            .spec
+            .position
+            .label
+            .split('#')
+            .next()
+            .unwrap_or_default()
+            .to_string();
+        let e = per_position.entry(label).or_default();
+        e.0 += t.success as usize;
+        e.1 += 1;
+    }
+    (per_subtask, per_position)
+}
+
+/// The controller's faults summed over `trials`.
+fn total_faults<'a>(trials: impl Iterator<Item = &'a TrialRun>) -> controller::Faults {
+    let mut faults = controller::Faults::default();
+    for t in trials {
+        let f = &t.faults;
+        faults.frames_reused += f.frames_reused;
+        faults.commands_rejected += f.commands_rejected;
+        faults.overruns += f.overruns;
+        faults.source_ended |= f.source_ended;
+        faults.joints_clamped += f.joints_clamped;
+        faults.steps_capped += f.steps_capped;
+    }
+    faults
+}
+
+/// The slip trials' tally: slipped, detected, recovered, false alarms and
+/// slips the monitor could not see.
+fn recovery_report(r: &Results, separation: &[(String, f64)]) -> RecoveryReport {
+    let slipped: Vec<&TrialRun> = r.recovery.iter().filter(|t| t.slipped).collect();
+    let repeated = |t: &TrialRun| t.attempts.len() > t.spec.subtasks.len();
+    let recovered = slipped.iter().filter(|t| t.success).count();
+    RecoveryReport {
+        injected: r.recovery.len(),
+        slipped: slipped.len(),
+        detected: slipped.iter().filter(|t| repeated(t)).count(),
+        recovered,
+        recovered_strict: slipped
+            .iter()
+            .filter(|t| t.outcome_success == Some(true))
+            .count(),
+        recovery_rate: if slipped.is_empty() {
+            f64::NAN
+        } else {
+            recovered as f64 / slipped.len() as f64
+        },
+        baseline_successes: r.no_recovery.iter().filter(|t| t.success).count(),
+        false_alarms: r
+            .recovery
+            .iter()
+            .filter(|t| !t.slipped && repeated(t))
+            .count(),
+        invisible: slipped
+            .iter()
+            .filter(|t| {
+                let Some(k) = t.spec.slip.as_ref().map(|s| s.subtask) else {
+                    return false;
+                };
+                let s = t.spec.subtasks[k];
+                t.attempts
+                    .iter()
+                    .find(|a| a.subtask == s)
+                    .and_then(|a| a.check.as_ref())
+                    .is_some_and(|c| !c.decisive)
+            })
+            .count(),
+        separation: separation.to_vec(),
+    }
+}
+
 /// The report as Markdown.
 pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
     let mut s = String::new();
@@ -426,6 +448,17 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
         s,
         "Closed-loop trials of the untrained test pattern (B-A-C-E), the simulated Nextage driven only by the MTRNN's outputs, judged by the simulator's cloth state.\n"
     );
+    summary_table(&mut s, r);
+    per_subtask_and_position(&mut s, r);
+    dynamics_section(&mut s, r);
+    recovery_section(&mut s, r);
+    cae_section(&mut s, r, i);
+    mtrnn_trials_and_time(&mut s, r, i);
+    s
+}
+
+/// The headline table: this run against the paper.
+fn summary_table(s: &mut String, r: &Report) {
     let _ = writeln!(s, "| measure | this run | paper |");
     let _ = writeln!(s, "|---|---|---|");
     let _ = writeln!(
@@ -476,6 +509,10 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
         f(r.step_p50_ms, 2),
         f(r.step_p99_ms, 2)
     );
+}
+
+/// Successes of the test pattern by subtask and by position.
+fn per_subtask_and_position(s: &mut String, r: &Report) {
     let _ = writeln!(s, "\n## Per subtask (test pattern)\n");
     let _ = writeln!(s, "| subtask | successes |");
     let _ = writeln!(s, "|---|---|");
@@ -488,6 +525,10 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
     for (k, (a, b)) in &r.per_position_success {
         let _ = writeln!(s, "| {k} | {a}/{b} |");
     }
+}
+
+/// The internal-dynamics claims (Figs. 5-6 of the paper).
+fn dynamics_section(s: &mut String, r: &Report) {
     let _ = writeln!(s, "\n## Internal dynamics\n");
     if let Some(d) = &r.dynamics {
         let _ = writeln!(
@@ -524,6 +565,10 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
     } else {
         let _ = writeln!(s, "Too few test subtasks to measure.");
     }
+}
+
+/// The slip trials and the stage monitor's separation.
+fn recovery_section(s: &mut String, r: &Report) {
     let _ = writeln!(s, "\n## Error recovery\n");
     let v = &r.recovery;
     let _ = writeln!(
@@ -548,6 +593,10 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
             .collect::<Vec<_>>()
             .join(", ")
     );
+}
+
+/// The CAE's training, reconstruction and fold-stage confusion.
+fn cae_section(s: &mut String, r: &Report, i: &Inputs<'_>) {
     let _ = writeln!(s, "\n## CAE\n");
     let _ = writeln!(
         s,
@@ -571,6 +620,10 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
         let cells: Vec<String> = row.iter().map(|v| v.to_string()).collect();
         let _ = writeln!(s, "| {} | {} |", names[k], cells.join(" | "));
     }
+}
+
+/// The MTRNN's training, every trial, and the stage times.
+fn mtrnn_trials_and_time(s: &mut String, r: &Report, i: &Inputs<'_>) {
     let _ = writeln!(s, "\n## MTRNN\n");
     let _ = writeln!(
         s,
@@ -603,7 +656,6 @@ pub fn markdown(r: &Report, i: &Inputs<'_>) -> String {
         "data {:.0} s, CAE {:.0} s, features {:.0} s, MTRNN {:.0} s, trials {:.0} s, report {:.0} s; total {:.0} s (cached stages count 0).",
         st.data_s, st.cae_s, st.features_s, st.mtrnn_s, st.trials_s, st.report_s, r.wall_s
     );
-    s
 }
 
 /// Writes `report.json`, `report.md` and `trials.json`.
