@@ -1041,57 +1041,17 @@ pub(crate) fn prepare(cae: &Cae, isa: Isa, sharing: Sharing) -> Result<Plan> {
         } else {
             (vec![1.0; cout], vec![0.0; cout])
         };
-        let (oh, ow) = (h / STRIDE, w / STRIDE);
-        let cpad = cout.div_ceil(LANES) * LANES;
-        let mut groups = Vec::new();
-        let (mut c, mut woff) = (0, 0);
-        let per_channel = KERNEL * KERNEL * cs;
-        while c < cpad {
-            let left = (cpad - c) / LANES;
-            let nv = if left >= 4 {
-                4
-            } else if left >= 2 {
-                2
-            } else {
-                1
-            };
-            groups.push(Group { c0: c, nv, woff });
-            woff += per_channel * nv * LANES;
-            c += nv * LANES;
-        }
-        let mut packed = Aligned::zeros(woff);
-        let pw = packed.as_mut_slice();
-        for g in &groups {
-            let width = g.nv * LANES;
-            for co in g.c0..(g.c0 + width).min(cout) {
-                for ki in 0..KERNEL {
-                    for kj in 0..KERNEL {
-                        for ci in 0..cin {
-                            let src = weight[((co * cin + ci) * KERNEL + ki) * KERNEL + kj];
-                            let k = (ki * KERNEL + kj) * cs + ci;
-                            pw[g.woff + k * width + co - g.c0] = (src as f64 * scale[co]) as f32;
-                        }
-                    }
-                }
-            }
-        }
-        let mut b = vec![0f32; cpad];
-        for co in 0..cout {
-            b[co] = (bias[co] as f64 * scale[co] + shift[co]) as f32;
-        }
-        convs.push(ConvLayer {
-            in_row: w + 2 * PADDING,
+        let geometry = ConvGeometry {
+            h,
+            w,
+            cin,
             cs,
-            run: KERNEL * cs,
-            oh,
-            ow,
-            cpad,
+            cout,
             out_border: if i + 1 < n { PADDING } else { 0 },
-            groups,
-            weights: packed,
-            bias: b,
-        });
-        (h, w, cin, cs) = (oh, ow, cout, cpad);
+        };
+        let layer = pack_conv(&geometry, weight, bias, &scale, &shift);
+        (h, w, cin, cs) = (layer.oh, layer.ow, cout, layer.cpad);
+        convs.push(layer);
     }
     // fc1: columns from the [c, h, w] flattening to [h, w, cpad].
     let (fh, fw, fc) = (h, w, cin);
@@ -1109,8 +1069,115 @@ pub(crate) fn prepare(cae: &Cae, isa: Isa, sharing: Sharing) -> Result<Plan> {
     let fc2 = pack_dense(features, fc1.n_out_pad, fc2_b, |o, i| {
         (i < hidden).then(|| fc2_w[o * hidden + i])
     });
-    // Buffer sizes the kernels rely on (asserted again, cheaply, per call).
-    let frame_buf = (h0 + 2 * PADDING) * (w0 + 2 * PADDING) * c0;
+    check_buffers(
+        (h0 + 2 * PADDING) * (w0 + 2 * PADDING) * c0,
+        &convs,
+        &fc1,
+        &fc2,
+    )?;
+    let (stages, shared) = shared_stages(&convs, &fc1, sharing);
+    Ok(Plan {
+        height: h0,
+        width: w0,
+        channels: c0,
+        features,
+        isa,
+        convs,
+        fc1,
+        fc2,
+        shared,
+        stages,
+    })
+}
+
+/// A convolution's geometry: an `h x w` input of `cin` channels stored
+/// with stride `cs` (the previous layer's padded count), `cout` outputs
+/// with a zero border of `out_border` (the next convolution's padding).
+#[derive(Clone, Copy)]
+struct ConvGeometry {
+    h: usize,
+    w: usize,
+    cin: usize,
+    cs: usize,
+    cout: usize,
+    out_border: usize,
+}
+
+/// Packs one convolution: output channels padded to whole vectors and dealt
+/// into groups of 4, 2 or 1 vectors, each group's weights laid out
+/// `[ki][kj][ci][lane]` with batch norm's per-channel scale folded in, and
+/// the bias with its shift.
+fn pack_conv(
+    g: &ConvGeometry,
+    weight: &[f32],
+    bias: &[f32],
+    scale: &[f64],
+    shift: &[f64],
+) -> ConvLayer {
+    let ConvGeometry {
+        h,
+        w,
+        cin,
+        cs,
+        cout,
+        out_border,
+    } = *g;
+    let cpad = cout.div_ceil(LANES) * LANES;
+    let mut groups = Vec::new();
+    let (mut c, mut woff) = (0, 0);
+    let per_channel = KERNEL * KERNEL * cs;
+    while c < cpad {
+        let left = (cpad - c) / LANES;
+        let nv = if left >= 4 {
+            4
+        } else if left >= 2 {
+            2
+        } else {
+            1
+        };
+        groups.push(Group { c0: c, nv, woff });
+        woff += per_channel * nv * LANES;
+        c += nv * LANES;
+    }
+    let mut packed = Aligned::zeros(woff);
+    let pw = packed.as_mut_slice();
+    for g in &groups {
+        let width = g.nv * LANES;
+        for co in g.c0..(g.c0 + width).min(cout) {
+            for ki in 0..KERNEL {
+                for kj in 0..KERNEL {
+                    for ci in 0..cin {
+                        let src = weight[((co * cin + ci) * KERNEL + ki) * KERNEL + kj];
+                        let k = (ki * KERNEL + kj) * cs + ci;
+                        pw[g.woff + k * width + co - g.c0] = (src as f64 * scale[co]) as f32;
+                    }
+                }
+            }
+        }
+    }
+    let mut b = vec![0f32; cpad];
+    for co in 0..cout {
+        b[co] = (bias[co] as f64 * scale[co] + shift[co]) as f32;
+    }
+    ConvLayer {
+        in_row: w + 2 * PADDING,
+        cs,
+        run: KERNEL * cs,
+        oh: h / STRIDE,
+        ow: w / STRIDE,
+        cpad,
+        out_border,
+        groups,
+        weights: packed,
+        bias: b,
+    }
+}
+
+/// Checks the buffer sizes the kernels rely on (asserted again, cheaply,
+/// per call): each layer's input fits what the one before writes (the
+/// padded frame of `frame_buf` floats first), and the fully connected
+/// layers fit the last convolution and each other.
+fn check_buffers(frame_buf: usize, convs: &[ConvLayer], fc1: &Sparse, fc2: &Dense) -> Result<()> {
     for (i, l) in convs.iter().enumerate() {
         let src = if i == 0 {
             frame_buf
@@ -1123,12 +1190,18 @@ pub(crate) fn prepare(cae: &Cae, isa: Isa, sharing: Sharing) -> Result<Plan> {
             )));
         }
     }
-    if convs[n - 1].out_len() != fc1.n_in || fc2.n_in != fc1.n_out_pad {
+    if convs[convs.len() - 1].out_len() != fc1.n_in || fc2.n_in != fc1.n_out_pad {
         return Err(Error::Config(
             "internal: fully connected layers do not fit".into(),
         ));
     }
-    // Stages worth sharing between two threads.
+    Ok(())
+}
+
+/// The stages worth sharing between two threads (by `sharing`: large
+/// convolutions and a large fc1), and for each convolution and then fc1
+/// the 1-based index of its stage (0: not shared).
+fn shared_stages(convs: &[ConvLayer], fc1: &Sparse, sharing: Sharing) -> (Vec<Stage>, Vec<usize>) {
     let mut stages = Vec::new();
     let mut shared = Vec::new();
     let share = |size: usize, threshold: usize| match sharing {
@@ -1162,18 +1235,7 @@ pub(crate) fn prepare(cae: &Cae, isa: Isa, sharing: Sharing) -> Result<Plan> {
     } else {
         shared.push(0);
     }
-    Ok(Plan {
-        height: h0,
-        width: w0,
-        channels: c0,
-        features,
-        isa,
-        convs,
-        fc1,
-        fc2,
-        shared,
-        stages,
-    })
+    (stages, shared)
 }
 
 /// Packs an `n_out x n_in` matrix given by `w(o, i)` (`None`: zero) into
