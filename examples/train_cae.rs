@@ -296,6 +296,72 @@ fn main() -> Result<()> {
     if split.train().is_empty() {
         bail!("every sequence is held out; lower --val-demos");
     }
+    let trained = train(&args, &data, &frames, &split)?;
+    let cae = &trained.cae;
+
+    // Evaluation.
+    let t1 = Instant::now();
+    let features = cae.features(&frames, 64)?;
+    let encode_s = t1.elapsed().as_secs_f64();
+    let dim = cae.config().features;
+    let saturated = saturated_features(&features, dim);
+    println!("{saturated} of {dim} features saturated (below 0.001 or above 0.999) on every frame");
+    let val_mse = if split.val().is_empty() {
+        None
+    } else {
+        Some(cae.reconstruction_mse(&frames, Some(split.val()), 64)?)
+    };
+    let separation = stage_separation(&data, &groups, &features, dim)?;
+    if let Some(m) = val_mse {
+        println!("held-out reconstruction MSE {m:.6}; features of all frames in {encode_s:.2} s");
+    }
+
+    draw_grid(
+        &args.out.join("grid.png"),
+        cae,
+        &frames,
+        &split,
+        &trained.config.augment,
+        args.seed,
+    )?;
+    let demo = val_groups.first().copied().unwrap_or(0);
+    let (start, len) = data.sequences[demo];
+    draw_features(
+        &args.out.join("features.png"),
+        &features[start * dim..(start + len) * dim],
+        dim,
+        demo,
+    )?;
+    let evaluation = Evaluation {
+        encode_s,
+        val_mse,
+        saturated,
+        separation,
+    };
+    write_report(&args.out, &data, frames.len(), &trained, &evaluation)?;
+    println!("wrote {}", args.out.display());
+    Ok(())
+}
+
+/// A trained CAE, its training settings and report, and the seconds it took.
+struct Trained {
+    cae: Cae,
+    config: TrainConfig,
+    report: cae::TrainReport,
+    seconds: f64,
+}
+
+/// What the evaluation measured.
+struct Evaluation {
+    encode_s: f64,
+    val_mse: Option<f64>,
+    saturated: usize,
+    separation: Option<cae::Separation>,
+}
+
+/// Trains a CAE on `frames` (resuming from the run's checkpoint with
+/// `--resume`) and saves it to `cae.safetensors`.
+fn train(args: &Args, data: &Data, frames: &Frames<'_>, split: &Split) -> Result<Trained> {
     let config = CaeConfig {
         height: data.height,
         width: data.width,
@@ -334,11 +400,11 @@ fn main() -> Result<()> {
         Trainer::new(&cae, train_config.clone())?
     };
     let t0 = Instant::now();
-    let report = trainer.fit(&cae, &frames, &split)?;
-    let train_s = t0.elapsed().as_secs_f64();
+    let report = trainer.fit(&cae, frames, split)?;
+    let seconds = t0.elapsed().as_secs_f64();
     cae.save(args.out.join("cae.safetensors"))?;
     println!(
-        "{} epochs in {train_s:.1} s{}; best epoch {} (loss {:.6})",
+        "{} epochs in {seconds:.1} s{}; best epoch {} (loss {:.6})",
         report.epochs_run,
         if report.stopped_early {
             " (stopped early)"
@@ -348,13 +414,17 @@ fn main() -> Result<()> {
         report.best_epoch,
         report.best_loss
     );
+    Ok(Trained {
+        cae,
+        config: train_config,
+        report,
+        seconds,
+    })
+}
 
-    // Evaluation.
-    let t1 = Instant::now();
-    let features = cae.features(&frames, 64)?;
-    let encode_s = t1.elapsed().as_secs_f64();
-    let dim = cae.config().features;
-    let saturated = (0..dim)
+/// Features (of `dim` per frame) below 0.001 or above 0.999 on every frame.
+fn saturated_features(features: &[f32], dim: usize) -> usize {
+    (0..dim)
         .filter(|&d| {
             features
                 .iter()
@@ -362,78 +432,76 @@ fn main() -> Result<()> {
                 .step_by(dim)
                 .all(|&v| !(1e-3..=1.0 - 1e-3).contains(&v))
         })
-        .count();
-    println!("{saturated} of {dim} features saturated (below 0.001 or above 0.999) on every frame");
-    let val_mse = if split.val().is_empty() {
-        None
-    } else {
-        Some(cae.reconstruction_mse(&frames, Some(split.val()), 64)?)
-    };
-    let mut separation = None;
+        .count()
+}
+
+/// The fold stage told from the features by a nearest-centroid classifier
+/// fitted on the labelled frames of the training sequences and scored on
+/// those of the held-out ones; `None` when either side has none.
+fn stage_separation(
+    data: &Data,
+    groups: &[usize],
+    features: &[f32],
+    dim: usize,
+) -> Result<Option<cae::Separation>> {
     let (fit, eval): (Vec<Labelled>, Vec<Labelled>) = data
         .labelled
         .iter()
         .partition(|(f, _)| !data.held_out[groups[*f]]);
-    if !fit.is_empty() && !eval.is_empty() {
-        let pick = |v: &[(usize, usize)]| -> (Vec<f32>, Vec<usize>) {
-            (
-                v.iter()
-                    .flat_map(|&(f, _)| features[f * dim..(f + 1) * dim].to_vec())
-                    .collect(),
-                v.iter().map(|&(_, s)| s).collect(),
-            )
-        };
-        let (ff, fl) = pick(&fit);
-        let (ef, el) = pick(&eval);
-        let nc = NearestCentroid::fit(&ff, dim, &fl)?;
-        match nc.evaluate(&ef, &el) {
-            Ok(sep) => {
-                println!(
-                    "nearest-centroid fold stage on held-out frames: {:.1}% ({}/{})",
-                    100.0 * sep.accuracy,
-                    sep.correct,
-                    sep.total
-                );
-                separation = Some(sep);
-            }
-            Err(e) => println!("no stage evaluation: {e}"),
+    if fit.is_empty() || eval.is_empty() {
+        return Ok(None);
+    }
+    let pick = |v: &[(usize, usize)]| -> (Vec<f32>, Vec<usize>) {
+        (
+            v.iter()
+                .flat_map(|&(f, _)| features[f * dim..(f + 1) * dim].to_vec())
+                .collect(),
+            v.iter().map(|&(_, s)| s).collect(),
+        )
+    };
+    let (ff, fl) = pick(&fit);
+    let (ef, el) = pick(&eval);
+    let nc = NearestCentroid::fit(&ff, dim, &fl)?;
+    match nc.evaluate(&ef, &el) {
+        Ok(sep) => {
+            println!(
+                "nearest-centroid fold stage on held-out frames: {:.1}% ({}/{})",
+                100.0 * sep.accuracy,
+                sep.correct,
+                sep.total
+            );
+            Ok(Some(sep))
+        }
+        Err(e) => {
+            println!("no stage evaluation: {e}");
+            Ok(None)
         }
     }
-    if let Some(m) = val_mse {
-        println!("held-out reconstruction MSE {m:.6}; features of all frames in {encode_s:.2} s");
-    }
+}
 
-    draw_grid(
-        &args.out.join("grid.png"),
-        &cae,
-        &frames,
-        &split,
-        &train_config.augment,
-        args.seed,
-    )?;
-    let demo = val_groups.first().copied().unwrap_or(0);
-    let (start, len) = data.sequences[demo];
-    draw_features(
-        &args.out.join("features.png"),
-        &features[start * dim..(start + len) * dim],
-        dim,
-        demo,
-    )?;
-
+/// Writes `report.json` (atomically) into `out`.
+fn write_report(
+    out: &Path,
+    data: &Data,
+    frames: usize,
+    trained: &Trained,
+    e: &Evaluation,
+) -> Result<()> {
+    let report = &trained.report;
     let mut report_json = BTreeMap::new();
     report_json.insert("source", serde_json::json!(data.source));
-    report_json.insert("frames", serde_json::json!(frames.len()));
-    report_json.insert("config", serde_json::to_value(cae.config())?);
-    report_json.insert("train", serde_json::to_value(&train_config)?);
+    report_json.insert("frames", serde_json::json!(frames));
+    report_json.insert("config", serde_json::to_value(trained.cae.config())?);
+    report_json.insert("train", serde_json::to_value(&trained.config)?);
     report_json.insert("epochs_run", serde_json::json!(report.epochs_run));
     report_json.insert("stopped_early", serde_json::json!(report.stopped_early));
     report_json.insert("best_epoch", serde_json::json!(report.best_epoch));
     report_json.insert("best_loss", serde_json::json!(report.best_loss));
-    report_json.insert("train_seconds", serde_json::json!(train_s));
-    report_json.insert("encode_all_seconds", serde_json::json!(encode_s));
-    report_json.insert("val_reconstruction_mse", serde_json::json!(val_mse));
-    report_json.insert("saturated_features", serde_json::json!(saturated));
-    if let Some(sep) = &separation {
+    report_json.insert("train_seconds", serde_json::json!(trained.seconds));
+    report_json.insert("encode_all_seconds", serde_json::json!(e.encode_s));
+    report_json.insert("val_reconstruction_mse", serde_json::json!(e.val_mse));
+    report_json.insert("saturated_features", serde_json::json!(e.saturated));
+    if let Some(sep) = &e.separation {
         report_json.insert(
             "stage_separation",
             serde_json::json!({
@@ -446,10 +514,9 @@ fn main() -> Result<()> {
         );
     }
     plot::atomic_write(
-        &args.out.join("report.json"),
+        &out.join("report.json"),
         serde_json::to_string_pretty(&report_json)?.as_bytes(),
     )?;
-    println!("wrote {}", args.out.display());
     Ok(())
 }
 
