@@ -84,61 +84,15 @@ struct Args {
 fn main() -> Result<()> {
     let args = Args::parse();
     let t_all = Instant::now();
-    let mut config: WorldConfig = match &args.config {
-        Some(p) => serde_json::from_str(
-            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        )
-        .with_context(|| format!("parsing the cell settings in {}", p.display()))?,
-        None => WorldConfig::default(),
-    };
-    if let Some(s) = args.image_size {
-        config.camera.width = s;
-        config.camera.height = s;
-    }
-    config.validate()?;
+    let config = world_config(&args)?;
     if args.gif_stride == 0 || args.gif_scale == 0 || args.gif_scale > 8 {
         bail!("--gif-stride must be >= 1 and --gif-scale 1 to 8");
     }
-    let train_positions = if args.train_positions.is_empty() {
-        training_positions()
-    } else {
-        args.train_positions.clone()
-    };
-    let test_positions = if args.test_positions.is_empty() {
-        if args.train_positions.is_empty() {
-            test_positions()
-        } else {
-            bail!("with --train-position, give the test positions too (--test-position)");
-        }
-    } else {
-        args.test_positions.clone()
-    };
-
+    let (train_positions, test_positions) = positions(&args)?;
     // Everything that can be checked is checked before the (seconds-long)
     // recording starts, so that a bad option writes nothing.
     let tasks = TaskSet::table_one();
-    let gif_role = tasks
-        .pattern(&args.gif_pattern)
-        .with_context(|| format!("--gif-pattern {}", args.gif_pattern))?
-        .role;
-    let gif_positions = match gif_role {
-        Role::Train => &train_positions,
-        Role::Test => &test_positions,
-    };
-    if !gif_positions.iter().any(|p| p.label == args.gif_position) {
-        bail!(
-            "--gif-position {}: {} is a {} pattern, recorded at the {} positions {}",
-            args.gif_position,
-            args.gif_pattern,
-            role_name(gif_role),
-            role_name(gif_role),
-            gif_positions
-                .iter()
-                .map(|p| p.label.as_str())
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
-    }
+    check_gif(&args, &tasks, &train_positions, &test_positions)?;
     if args.out.exists() && !args.out.is_dir() {
         bail!("--out {} exists and is not a directory", args.out.display());
     }
@@ -170,49 +124,8 @@ fn main() -> Result<()> {
 
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    let mut files = Vec::new();
-    for set in &sets {
-        let dataset = build_dataset(set, &tasks, &config, "foldsim (examples/make_dataset.rs)")?;
-        let name = role_name(set.role);
-        let path = args.out.join(format!("{name}.safetensors"));
-        dataset.save(&path)?;
-        println!(
-            "wrote {} ({} sequences x {} steps x {} channels, images {:?})",
-            path.display(),
-            dataset.len(),
-            dataset.steps(),
-            dataset.width(),
-            dataset.images().map(|f| (f.count(), f.height(), f.width()))
-        );
-        files.push(path.clone());
-        if args.eipl {
-            let e = dataset.export_eipl(args.out.join(format!("eipl_{name}")), None)?;
-            files.push(e.joints);
-            files.extend(e.images);
-            files.push(e.meta);
-        }
-    }
-
-    let sheet = args.out.join("contact_sheet.png");
-    contact_sheet(&sets, &sheet)?;
-    files.push(sheet.clone());
-    println!("wrote {}", sheet.display());
-
-    let rec = sets
-        .iter()
-        .flat_map(|s| &s.records)
-        .find(|r| r.name == args.gif_pattern && r.position.label == args.gif_position)
-        .with_context(|| {
-            format!(
-                "no recorded sequence of '{}' at position '{}' for the GIF",
-                args.gif_pattern, args.gif_position
-            )
-        })?;
-    let gif = args.out.join("demo.gif");
-    write_gif(rec, &tasks, args.gif_stride, args.gif_scale, &gif)?;
-    files.push(gif.clone());
-    println!("wrote {}", gif.display());
-
+    let mut files = write_datasets(&args, &sets, &tasks, &config)?;
+    write_pictures(&args, &sets, &tasks, &mut files)?;
     let config_path = args.out.join("config.json");
     plot::atomic_write(
         &config_path,
@@ -251,6 +164,135 @@ fn main() -> Result<()> {
     if judged.successful != judged.total {
         bail!("some demonstrations do not match the nominal fold (see the warnings)");
     }
+    Ok(())
+}
+
+/// The cell's settings: `--config` or the defaults, with `--image-size`.
+fn world_config(args: &Args) -> Result<WorldConfig> {
+    let mut config: WorldConfig = match &args.config {
+        Some(p) => serde_json::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("parsing the cell settings in {}", p.display()))?,
+        None => WorldConfig::default(),
+    };
+    if let Some(s) = args.image_size {
+        config.camera.width = s;
+        config.camera.height = s;
+    }
+    config.validate()?;
+    Ok(config)
+}
+
+/// The training and test positions: the options', or Table I's.
+fn positions(args: &Args) -> Result<(Vec<ShirtPosition>, Vec<ShirtPosition>)> {
+    let train_positions = if args.train_positions.is_empty() {
+        training_positions()
+    } else {
+        args.train_positions.clone()
+    };
+    let test_positions = if args.test_positions.is_empty() {
+        if args.train_positions.is_empty() {
+            test_positions()
+        } else {
+            bail!("with --train-position, give the test positions too (--test-position)");
+        }
+    } else {
+        args.test_positions.clone()
+    };
+    Ok((train_positions, test_positions))
+}
+
+/// Checks that the GIF's pattern exists and is recorded at its position.
+fn check_gif(
+    args: &Args,
+    tasks: &TaskSet,
+    train_positions: &[ShirtPosition],
+    test_positions: &[ShirtPosition],
+) -> Result<()> {
+    let gif_role = tasks
+        .pattern(&args.gif_pattern)
+        .with_context(|| format!("--gif-pattern {}", args.gif_pattern))?
+        .role;
+    let gif_positions = match gif_role {
+        Role::Train => train_positions,
+        Role::Test => test_positions,
+    };
+    if !gif_positions.iter().any(|p| p.label == args.gif_position) {
+        bail!(
+            "--gif-position {}: {} is a {} pattern, recorded at the {} positions {}",
+            args.gif_position,
+            args.gif_pattern,
+            role_name(gif_role),
+            role_name(gif_role),
+            gif_positions
+                .iter()
+                .map(|p| p.label.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    Ok(())
+}
+
+/// Writes each set's dataset (and, with `--eipl`, its EIPL files); returns
+/// the files written.
+fn write_datasets(
+    args: &Args,
+    sets: &[RecordedSet],
+    tasks: &TaskSet,
+    config: &WorldConfig,
+) -> Result<Vec<PathBuf>> {
+    let mut files = Vec::new();
+    for set in sets {
+        let dataset = build_dataset(set, tasks, config, "foldsim (examples/make_dataset.rs)")?;
+        let name = role_name(set.role);
+        let path = args.out.join(format!("{name}.safetensors"));
+        dataset.save(&path)?;
+        println!(
+            "wrote {} ({} sequences x {} steps x {} channels, images {:?})",
+            path.display(),
+            dataset.len(),
+            dataset.steps(),
+            dataset.width(),
+            dataset.images().map(|f| (f.count(), f.height(), f.width()))
+        );
+        files.push(path.clone());
+        if args.eipl {
+            let e = dataset.export_eipl(args.out.join(format!("eipl_{name}")), None)?;
+            files.push(e.joints);
+            files.extend(e.images);
+            files.push(e.meta);
+        }
+    }
+    Ok(files)
+}
+
+/// Writes the contact sheet and the GIF, adding them to `files`.
+fn write_pictures(
+    args: &Args,
+    sets: &[RecordedSet],
+    tasks: &TaskSet,
+    files: &mut Vec<PathBuf>,
+) -> Result<()> {
+    let sheet = args.out.join("contact_sheet.png");
+    contact_sheet(sets, &sheet)?;
+    files.push(sheet.clone());
+    println!("wrote {}", sheet.display());
+    let rec = sets
+        .iter()
+        .flat_map(|s| &s.records)
+        .find(|r| r.name == args.gif_pattern && r.position.label == args.gif_position)
+        .with_context(|| {
+            format!(
+                "no recorded sequence of '{}' at position '{}' for the GIF",
+                args.gif_pattern, args.gif_position
+            )
+        })?;
+    let gif = args.out.join("demo.gif");
+    write_gif(rec, tasks, args.gif_stride, args.gif_scale, &gif)?;
+    files.push(gif.clone());
+    println!("wrote {}", gif.display());
     Ok(())
 }
 
