@@ -189,143 +189,178 @@ fn draw(
     plot::png(&path, 1500, 900, |root| {
         let (top, bottom) = root.split_vertically(450);
         let panels = top.split_evenly((1, 3));
-        for (p, (&(start, end), &(k, _))) in panels.iter().zip(spans.iter().zip(order)) {
-            let mut chart = ChartBuilder::on(p)
-                .caption(
-                    format!("subtask {} (closed loop)", NAMES[k]),
-                    (plot::FONT, 22),
-                )
-                .margin(10)
-                .x_label_area_size(30)
-                .y_label_area_size(40)
-                .build_cartesian_2d(0.0..1.0, 0.0..1.0)
-                .map_err(plot::err)?;
-            chart
-                .configure_mesh()
-                .x_desc("x")
-                .y_desc("y")
-                .label_style((plot::FONT, 14))
-                .draw()
-                .map_err(plot::err)?;
-            let target: Vec<(f64, f64)> = (start..end)
-                .map(|t| (test.row(t)[0], test.row(t)[1]))
-                .collect();
-            let out: Vec<(f64, f64)> = (start..end)
-                .filter_map(|t| gen.prediction(t).map(|p| (p[0], p[1])))
-                .collect();
-            chart
-                .draw_series(LineSeries::new(target, plot::color(7).stroke_width(3)))
-                .map_err(plot::err)?
-                .label("target")
-                .legend(|(x, y)| {
-                    PathElement::new([(x, y), (x + 20, y)], plot::color(7).stroke_width(3))
-                });
-            chart
-                .draw_series(LineSeries::new(out, plot::color(k).stroke_width(2)))
-                .map_err(plot::err)?
-                .label("generated")
-                .legend(move |(x, y)| {
-                    PathElement::new([(x, y), (x + 20, y)], plot::color(k).stroke_width(2))
-                });
-            chart
-                .configure_series_labels()
-                .label_font((plot::FONT, 14))
-                .border_style(BLACK)
-                .background_style(WHITE.mix(0.8))
-                .draw()
-                .map_err(plot::err)?;
+        for (p, (&span, &(k, _))) in panels.iter().zip(spans.iter().zip(order)) {
+            draw_subtask(p, test, gen, span, k)?;
         }
         let (left, right) = bottom.split_horizontally(1000);
-        let len = test.len();
-        let mut chart = ChartBuilder::on(&left)
-            .caption(
-                "untrained order B-A-C: target (grey) and closed-loop output",
-                (plot::FONT, 22),
-            )
-            .margin(10)
-            .x_label_area_size(30)
-            .y_label_area_size(40)
-            .build_cartesian_2d(0..len, 0.0..1.0)
-            .map_err(plot::err)?;
-        chart
-            .configure_mesh()
-            .x_desc("step")
-            .label_style((plot::FONT, 14))
-            .draw()
-            .map_err(plot::err)?;
-        for &(s, e) in spans {
-            chart
-                .draw_series(std::iter::once(Rectangle::new(
-                    [(s, 0.0), (e, 1.0)],
-                    RGBColor(240, 240, 240).filled(),
-                )))
-                .map_err(plot::err)?;
-        }
-        for c in 0..5 {
-            let target: Vec<(usize, f64)> = (0..len).map(|t| (t, test.row(t)[c])).collect();
-            chart
-                .draw_series(LineSeries::new(target, plot::color(7).mix(0.6)))
-                .map_err(plot::err)?;
-        }
-        for c in 0..2 {
-            let out: Vec<(usize, f64)> = (1..len)
-                .filter_map(|t| gen.prediction(t).map(|p| (t, p[c])))
-                .collect();
-            chart
-                .draw_series(LineSeries::new(out, plot::color(c).stroke_width(2)))
-                .map_err(plot::err)?;
-        }
-        let traj = &pca.trajectories[0];
-        let (mut lo0, mut hi0, mut lo1, mut hi1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-        for p in traj {
-            lo0 = lo0.min(p[0]);
-            hi0 = hi0.max(p[0]);
-            lo1 = lo1.min(p[1]);
-            hi1 = hi1.max(p[1]);
-        }
-        let pad = |lo: f64, hi: f64| {
-            let d = (hi - lo).max(1e-6) * 0.08;
-            (lo - d)..(hi + d)
-        };
-        let r = &pca.pca.explained_variance_ratio;
-        let mut chart = ChartBuilder::on(&right)
-            .caption("Cs, PCA", (plot::FONT, 22))
-            .margin(10)
-            .x_label_area_size(30)
-            .y_label_area_size(40)
-            .build_cartesian_2d(pad(lo0, hi0), pad(lo1, hi1))
-            .map_err(plot::err)?;
-        chart
-            .configure_mesh()
-            .x_desc(format!("PC1 ({:.0}%)", 100.0 * r[0]))
-            .y_desc(format!("PC2 ({:.0}%)", 100.0 * r[1]))
-            .label_style((plot::FONT, 12))
-            .draw()
-            .map_err(plot::err)?;
-        let mut prev = 0;
-        for (i, (&(_, end), &(k, _))) in spans.iter().zip(order).enumerate() {
-            let seg: Vec<(f64, f64)> = traj[prev..end.min(traj.len())]
-                .iter()
-                .map(|p| (p[0], p[1]))
-                .collect();
-            chart
-                .draw_series(LineSeries::new(seg, plot::color(k).stroke_width(2)))
-                .map_err(plot::err)?
-                .label(format!("{} ({})", NAMES[k], i + 1))
-                .legend(move |(x, y)| {
-                    PathElement::new([(x, y), (x + 20, y)], plot::color(k).stroke_width(2))
-                });
-            prev = end;
-        }
-        chart
-            .configure_series_labels()
-            .label_font((plot::FONT, 14))
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.8))
-            .draw()
-            .map_err(plot::err)?;
-        Ok(())
+        draw_sequence(&left, test, gen, spans)?;
+        draw_cs(&right, spans, order, pca)
     })?;
     println!("wrote {}", path.display());
+    Ok(())
+}
+
+/// A drawing area of the figure.
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// One subtask's closed-loop (x, y) against its target.
+fn draw_subtask(
+    p: &Area<'_>,
+    test: &Sequence<f64>,
+    gen: &mtrnn::Generation<f64>,
+    (start, end): (usize, usize),
+    k: usize,
+) -> Result<()> {
+    let mut chart = ChartBuilder::on(p)
+        .caption(
+            format!("subtask {} (closed loop)", NAMES[k]),
+            (plot::FONT, 22),
+        )
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(40)
+        .build_cartesian_2d(0.0..1.0, 0.0..1.0)
+        .map_err(plot::err)?;
+    chart
+        .configure_mesh()
+        .x_desc("x")
+        .y_desc("y")
+        .label_style((plot::FONT, 14))
+        .draw()
+        .map_err(plot::err)?;
+    let target: Vec<(f64, f64)> = (start..end)
+        .map(|t| (test.row(t)[0], test.row(t)[1]))
+        .collect();
+    let out: Vec<(f64, f64)> = (start..end)
+        .filter_map(|t| gen.prediction(t).map(|p| (p[0], p[1])))
+        .collect();
+    chart
+        .draw_series(LineSeries::new(target, plot::color(7).stroke_width(3)))
+        .map_err(plot::err)?
+        .label("target")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], plot::color(7).stroke_width(3)));
+    chart
+        .draw_series(LineSeries::new(out, plot::color(k).stroke_width(2)))
+        .map_err(plot::err)?
+        .label("generated")
+        .legend(move |(x, y)| {
+            PathElement::new([(x, y), (x + 20, y)], plot::color(k).stroke_width(2))
+        });
+    chart
+        .configure_series_labels()
+        .label_font((plot::FONT, 14))
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()
+        .map_err(plot::err)?;
+    Ok(())
+}
+
+/// The whole untrained sequence: targets in grey, outputs in colour, the
+/// subtasks shaded.
+fn draw_sequence(
+    left: &Area<'_>,
+    test: &Sequence<f64>,
+    gen: &mtrnn::Generation<f64>,
+    spans: &[(usize, usize)],
+) -> Result<()> {
+    let len = test.len();
+    let mut chart = ChartBuilder::on(left)
+        .caption(
+            "untrained order B-A-C: target (grey) and closed-loop output",
+            (plot::FONT, 22),
+        )
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(40)
+        .build_cartesian_2d(0..len, 0.0..1.0)
+        .map_err(plot::err)?;
+    chart
+        .configure_mesh()
+        .x_desc("step")
+        .label_style((plot::FONT, 14))
+        .draw()
+        .map_err(plot::err)?;
+    for &(s, e) in spans {
+        chart
+            .draw_series(std::iter::once(Rectangle::new(
+                [(s, 0.0), (e, 1.0)],
+                RGBColor(240, 240, 240).filled(),
+            )))
+            .map_err(plot::err)?;
+    }
+    for c in 0..5 {
+        let target: Vec<(usize, f64)> = (0..len).map(|t| (t, test.row(t)[c])).collect();
+        chart
+            .draw_series(LineSeries::new(target, plot::color(7).mix(0.6)))
+            .map_err(plot::err)?;
+    }
+    for c in 0..2 {
+        let out: Vec<(usize, f64)> = (1..len)
+            .filter_map(|t| gen.prediction(t).map(|p| (t, p[c])))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(out, plot::color(c).stroke_width(2)))
+            .map_err(plot::err)?;
+    }
+    Ok(())
+}
+
+/// The Cs trajectory in its first two principal components, by subtask.
+fn draw_cs(
+    right: &Area<'_>,
+    spans: &[(usize, usize)],
+    order: &[(usize, usize)],
+    pca: &mtrnn::GroupPca,
+) -> Result<()> {
+    let traj = &pca.trajectories[0];
+    let (mut lo0, mut hi0, mut lo1, mut hi1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for p in traj {
+        lo0 = lo0.min(p[0]);
+        hi0 = hi0.max(p[0]);
+        lo1 = lo1.min(p[1]);
+        hi1 = hi1.max(p[1]);
+    }
+    let pad = |lo: f64, hi: f64| {
+        let d = (hi - lo).max(1e-6) * 0.08;
+        (lo - d)..(hi + d)
+    };
+    let r = &pca.pca.explained_variance_ratio;
+    let mut chart = ChartBuilder::on(right)
+        .caption("Cs, PCA", (plot::FONT, 22))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(40)
+        .build_cartesian_2d(pad(lo0, hi0), pad(lo1, hi1))
+        .map_err(plot::err)?;
+    chart
+        .configure_mesh()
+        .x_desc(format!("PC1 ({:.0}%)", 100.0 * r[0]))
+        .y_desc(format!("PC2 ({:.0}%)", 100.0 * r[1]))
+        .label_style((plot::FONT, 12))
+        .draw()
+        .map_err(plot::err)?;
+    let mut prev = 0;
+    for (i, (&(_, end), &(k, _))) in spans.iter().zip(order).enumerate() {
+        let seg: Vec<(f64, f64)> = traj[prev..end.min(traj.len())]
+            .iter()
+            .map(|p| (p[0], p[1]))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(seg, plot::color(k).stroke_width(2)))
+            .map_err(plot::err)?
+            .label(format!("{} ({})", NAMES[k], i + 1))
+            .legend(move |(x, y)| {
+                PathElement::new([(x, y), (x + 20, y)], plot::color(k).stroke_width(2))
+            });
+        prev = end;
+    }
+    chart
+        .configure_series_labels()
+        .label_font((plot::FONT, 14))
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()
+        .map_err(plot::err)?;
     Ok(())
 }
