@@ -99,121 +99,156 @@ pub fn pca_trajectory(
     plot::png(path, 1600, 700, |root| {
         let (left, right) = root.split_horizontally(1000);
         let k = traj.first().map_or(0, |p| p.len()).min(3);
-        let yr = range(traj.iter().flat_map(|p| p.iter().take(k).copied()));
-        let mut chart = ChartBuilder::on(&left)
-            .caption(format!("{group} in PCA space over a test trial (grey: instruction phases, dashed: onsets)"), (FONT, 20))
-            .margin(10)
-            .x_label_area_size(30)
-            .y_label_area_size(50)
-            .build_cartesian_2d(0..traj.len(), yr.clone())
-            .map_err(err)?;
-        chart
-            .configure_mesh()
-            .disable_mesh()
-            .x_desc("step")
-            .label_style((FONT, 13))
-            .draw()
-            .map_err(err)?;
-        for s in segments {
-            chart
-                .draw_series(std::iter::once(Rectangle::new(
-                    [(s.start, yr.start), (s.behaviour, yr.end)],
-                    RGBColor(230, 230, 230).filled(),
-                )))
-                .map_err(err)?;
-            chart
-                .draw_series(DashedLineSeries::new(
-                    vec![(s.onset, yr.start), (s.onset, yr.end)],
-                    6,
-                    4,
-                    BLACK.stroke_width(1),
-                ))
-                .map_err(err)?;
-            chart
-                .draw_series(std::iter::once(Text::new(
-                    format!(
-                        "{} ({})",
-                        s.subtask,
-                        NAMES.get(s.instruction).unwrap_or(&"?")
-                    ),
-                    (s.behaviour + 4, yr.end - (yr.end - yr.start) * 0.06),
-                    (FONT, 16),
-                )))
-                .map_err(err)?;
-        }
-        for c in 0..k {
-            let line: Vec<(usize, f64)> = traj.iter().enumerate().map(|(t, p)| (t, p[c])).collect();
-            chart
-                .draw_series(LineSeries::new(line, color(c).stroke_width(2)))
-                .map_err(err)?
-                .label(format!(
-                    "PC{} ({:.0}%)",
-                    c + 1,
-                    100.0 * ratio.get(c).copied().unwrap_or(0.0)
-                ))
-                .legend(move |(x, y)| {
-                    PathElement::new([(x, y), (x + 20, y)], color(c).stroke_width(2))
-                });
-        }
-        chart
-            .configure_series_labels()
-            .label_font((FONT, 14))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
+        pca_over_time(&left, group, traj, ratio, segments, k)?;
         if k >= 2 {
-            let mut plane = ChartBuilder::on(&right)
-                .caption(format!("{group}: PC1-PC2"), (FONT, 20))
-                .margin(10)
-                .x_label_area_size(30)
-                .y_label_area_size(50)
-                .build_cartesian_2d(
-                    range(traj.iter().map(|p| p[0])),
-                    range(traj.iter().map(|p| p[1])),
-                )
-                .map_err(err)?;
-            plane
-                .configure_mesh()
-                .disable_mesh()
-                .x_desc(format!("PC1 ({:.0}%)", 100.0 * ratio[0]))
-                .y_desc(format!("PC2 ({:.0}%)", 100.0 * ratio[1]))
-                .label_style((FONT, 13))
-                .draw()
-                .map_err(err)?;
-            for (i, s) in segments.iter().enumerate() {
-                let seg: Vec<(f64, f64)> = traj[s.start..s.end.min(traj.len())]
-                    .iter()
-                    .map(|p| (p[0], p[1]))
-                    .collect();
-                plane
-                    .draw_series(LineSeries::new(seg, color(i).stroke_width(2)))
-                    .map_err(err)?
-                    .label(format!("{} ({})", s.subtask, i + 1))
-                    .legend(move |(x, y)| {
-                        PathElement::new([(x, y), (x + 20, y)], color(i).stroke_width(2))
-                    });
-                if let Some(p) = traj.get(s.behaviour - 1) {
-                    plane
-                        .draw_series(std::iter::once(Circle::new(
-                            (p[0], p[1]),
-                            5,
-                            BLACK.filled(),
-                        )))
-                        .map_err(err)?;
-                }
-            }
-            plane
-                .configure_series_labels()
-                .label_font((FONT, 14))
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .draw()
-                .map_err(err)?;
+            pca_plane(&right, group, traj, ratio, segments)?;
         }
         Ok(())
     })
 }
+
+/// The first `k` principal components against the step, the instruction
+/// phases shaded and the onsets dashed.
+fn pca_over_time(
+    left: &Area<'_>,
+    group: &str,
+    traj: &[Vec<f64>],
+    ratio: &[f64],
+    segments: &[Segment],
+    k: usize,
+) -> Result<()> {
+    let yr = range(traj.iter().flat_map(|p| p.iter().take(k).copied()));
+    let mut chart = ChartBuilder::on(left)
+        .caption(
+            format!(
+                "{group} in PCA space over a test trial (grey: instruction phases, dashed: onsets)"
+            ),
+            (FONT, 20),
+        )
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0..traj.len(), yr.clone())
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_desc("step")
+        .label_style((FONT, 13))
+        .draw()
+        .map_err(err)?;
+    for s in segments {
+        chart
+            .draw_series(std::iter::once(Rectangle::new(
+                [(s.start, yr.start), (s.behaviour, yr.end)],
+                RGBColor(230, 230, 230).filled(),
+            )))
+            .map_err(err)?;
+        chart
+            .draw_series(DashedLineSeries::new(
+                vec![(s.onset, yr.start), (s.onset, yr.end)],
+                6,
+                4,
+                BLACK.stroke_width(1),
+            ))
+            .map_err(err)?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                format!(
+                    "{} ({})",
+                    s.subtask,
+                    NAMES.get(s.instruction).unwrap_or(&"?")
+                ),
+                (s.behaviour + 4, yr.end - (yr.end - yr.start) * 0.06),
+                (FONT, 16),
+            )))
+            .map_err(err)?;
+    }
+    for c in 0..k {
+        let line: Vec<(usize, f64)> = traj.iter().enumerate().map(|(t, p)| (t, p[c])).collect();
+        chart
+            .draw_series(LineSeries::new(line, color(c).stroke_width(2)))
+            .map_err(err)?
+            .label(format!(
+                "PC{} ({:.0}%)",
+                c + 1,
+                100.0 * ratio.get(c).copied().unwrap_or(0.0)
+            ))
+            .legend(move |(x, y)| {
+                PathElement::new([(x, y), (x + 20, y)], color(c).stroke_width(2))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .label_font((FONT, 14))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    Ok(())
+}
+
+/// The trajectory in the PC1-PC2 plane, by subtask, each instruction
+/// phase's end marked.
+fn pca_plane(
+    right: &Area<'_>,
+    group: &str,
+    traj: &[Vec<f64>],
+    ratio: &[f64],
+    segments: &[Segment],
+) -> Result<()> {
+    let mut plane = ChartBuilder::on(right)
+        .caption(format!("{group}: PC1-PC2"), (FONT, 20))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(50)
+        .build_cartesian_2d(
+            range(traj.iter().map(|p| p[0])),
+            range(traj.iter().map(|p| p[1])),
+        )
+        .map_err(err)?;
+    plane
+        .configure_mesh()
+        .disable_mesh()
+        .x_desc(format!("PC1 ({:.0}%)", 100.0 * ratio[0]))
+        .y_desc(format!("PC2 ({:.0}%)", 100.0 * ratio[1]))
+        .label_style((FONT, 13))
+        .draw()
+        .map_err(err)?;
+    for (i, s) in segments.iter().enumerate() {
+        let seg: Vec<(f64, f64)> = traj[s.start..s.end.min(traj.len())]
+            .iter()
+            .map(|p| (p[0], p[1]))
+            .collect();
+        plane
+            .draw_series(LineSeries::new(seg, color(i).stroke_width(2)))
+            .map_err(err)?
+            .label(format!("{} ({})", s.subtask, i + 1))
+            .legend(move |(x, y)| {
+                PathElement::new([(x, y), (x + 20, y)], color(i).stroke_width(2))
+            });
+        if let Some(p) = traj.get(s.behaviour - 1) {
+            plane
+                .draw_series(std::iter::once(Circle::new(
+                    (p[0], p[1]),
+                    5,
+                    BLACK.filled(),
+                )))
+                .map_err(err)?;
+        }
+    }
+    plane
+        .configure_series_labels()
+        .label_font((FONT, 14))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    Ok(())
+}
+
+/// A drawing area of a figure.
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
 
 /// One scatter panel of labelled points in PCA space.
 pub struct Scatter<'a> {
