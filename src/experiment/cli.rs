@@ -253,72 +253,12 @@ impl Args {
     /// # Errors
     /// When the config file cannot be read or a value is out of range.
     pub fn config(&self) -> Result<ExperimentConfig> {
-        let mut c = match &self.config {
-            Some(p) => serde_json::from_str(
-                &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-            )
-            .with_context(|| {
-                format!(
-                    "parsing the settings in {} (the form of a run directory's config.json)",
-                    p.display()
-                )
-            })?,
-            None if self.quick => {
-                ExperimentConfig::quick_on(self.layout.unwrap_or(Layout::Default))
-            }
-            None => ExperimentConfig::default(),
-        };
+        let mut c = self.base_config()?;
         if let (Some(layout), false) = (self.layout, self.quick) {
             layout.apply(&mut c);
         }
-        if let Some(budget) = self.budget {
-            let Some(layout) = Layout::of(&c) else {
-                bail!("--budget needs a layout's positions, not positions of one's own");
-            };
-            let test = c.data.test_positions.clone();
-            budget.apply(layout, &mut c);
-            if self.quick {
-                // The smoke configuration's subset: its first two positions
-                // (and their second demonstrations).
-                let keep: Vec<String> = layout
-                    .training_positions()
-                    .into_iter()
-                    .take(2)
-                    .map(|p| p.label)
-                    .collect();
-                c.keep_training_positions(|p| {
-                    keep.iter()
-                        .any(|k| p.label == *k || p.label == format!("{k}b"))
-                });
-                c.data.test_positions = test;
-            }
-        }
-        if !self.train_positions.is_empty() {
-            c.data.train_positions = self.train_positions.clone();
-            c.trials.train_trial_positions = None;
-        }
-        if !self.test_positions.is_empty() {
-            c.data.test_positions = self.test_positions.clone();
-        }
-        if let Some(s) = self.shirt_scale {
-            if !(s.is_finite() && (0.5..=1.5).contains(&s)) {
-                bail!("--shirt-scale {s} is outside 0.5..1.5");
-            }
-            let sh = &mut c.data.world.shirt;
-            sh.body_width *= s;
-            sh.body_length *= s;
-            sh.sleeve_length *= s;
-            sh.sleeve_width *= s;
-            sh.neck_width *= s;
-            sh.neck_depth *= s;
-        }
-        if let Some(s) = self.image_size {
-            if s == 0 || s % 8 != 0 {
-                bail!("--image-size {s} must be a positive multiple of 8");
-            }
-            c.data.world.camera.width = s;
-            c.data.world.camera.height = s;
-        }
+        self.apply_budget(&mut c)?;
+        self.apply_cell(&mut c)?;
         macro_rules! set {
             ($($field:expr => $value:expr),* $(,)?) => {
                 $(if let Some(v) = $value { $field = v; })*
@@ -365,6 +305,85 @@ impl Args {
             c.check_positions(&[("--position", p)])?;
         }
         Ok(c)
+    }
+
+    /// The settings the options start from: `--config`, the smoke
+    /// configuration (`--quick`) or the defaults.
+    fn base_config(&self) -> Result<ExperimentConfig> {
+        Ok(match &self.config {
+            Some(p) => serde_json::from_str(
+                &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            )
+            .with_context(|| {
+                format!(
+                    "parsing the settings in {} (the form of a run directory's config.json)",
+                    p.display()
+                )
+            })?,
+            None if self.quick => {
+                ExperimentConfig::quick_on(self.layout.unwrap_or(Layout::Default))
+            }
+            None => ExperimentConfig::default(),
+        })
+    }
+
+    /// `--budget`: the data budget on the layout's positions (in the smoke
+    /// configuration, on its first two only).
+    fn apply_budget(&self, c: &mut ExperimentConfig) -> Result<()> {
+        if let Some(budget) = self.budget {
+            let Some(layout) = Layout::of(c) else {
+                bail!("--budget needs a layout's positions, not positions of one's own");
+            };
+            let test = c.data.test_positions.clone();
+            budget.apply(layout, c);
+            if self.quick {
+                // The smoke configuration's subset: its first two positions
+                // (and their second demonstrations).
+                let keep: Vec<String> = layout
+                    .training_positions()
+                    .into_iter()
+                    .take(2)
+                    .map(|p| p.label)
+                    .collect();
+                c.keep_training_positions(|p| {
+                    keep.iter()
+                        .any(|k| p.label == *k || p.label == format!("{k}b"))
+                });
+                c.data.test_positions = test;
+            }
+        }
+        Ok(())
+    }
+
+    /// The positions, the shirt's size and the image size of the options.
+    fn apply_cell(&self, c: &mut ExperimentConfig) -> Result<()> {
+        if !self.train_positions.is_empty() {
+            c.data.train_positions = self.train_positions.clone();
+            c.trials.train_trial_positions = None;
+        }
+        if !self.test_positions.is_empty() {
+            c.data.test_positions = self.test_positions.clone();
+        }
+        if let Some(s) = self.shirt_scale {
+            if !(s.is_finite() && (0.5..=1.5).contains(&s)) {
+                bail!("--shirt-scale {s} is outside 0.5..1.5");
+            }
+            let sh = &mut c.data.world.shirt;
+            sh.body_width *= s;
+            sh.body_length *= s;
+            sh.sleeve_length *= s;
+            sh.sleeve_width *= s;
+            sh.neck_width *= s;
+            sh.neck_depth *= s;
+        }
+        if let Some(s) = self.image_size {
+            if s == 0 || s % 8 != 0 {
+                bail!("--image-size {s} must be a positive multiple of 8");
+            }
+            c.data.world.camera.width = s;
+            c.data.world.camera.height = s;
+        }
+        Ok(())
     }
 }
 
