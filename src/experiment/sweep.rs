@@ -758,15 +758,45 @@ fn markdown(plan: &SweepPlan, machine: &Machine, rows: &[SweepRow]) -> Result<St
     Ok(md)
 }
 
+/// How a panel counts a row: (successes, trials).
+type Count = fn(&SweepRow) -> (usize, usize);
+
 /// `sweep_successes.png`: a dot per run, test-pattern successes (left) and
 /// training-pattern successes (right) against the MTRNN seed, coloured by
 /// CAE seed, with each CAE seed's mean dashed.
 fn figure(path: &Path, plan: &SweepPlan, rows: &[SweepRow]) -> Result<()> {
-    type Count = fn(&SweepRow) -> (usize, usize);
     let panels: [(&str, Count); 2] = [
         ("test pattern", |r| (r.test_successes, r.test_trials)),
         ("training patterns", |r| (r.train_successes, r.train_trials)),
     ];
+    plot::png(path, 1400, 620, |root| {
+        let (head, body) = root.split_vertically(50);
+        head.draw(&Text::new(
+            format!(
+                "Seed sweep: successes per run ({} CAE x {} MTRNN seeds; dashed: mean per CAE seed)",
+                plan.cae_seeds.len(),
+                plan.mtrnn_seeds.len()
+            ),
+            (20, 12),
+            (FONT, 24),
+        ))
+        .map_err(err)?;
+        for (area, (what, get)) in body.split_evenly((1, 2)).iter().zip(panels) {
+            success_panel(area, plan, rows, what, get)?;
+        }
+        Ok(())
+    })
+}
+
+/// One panel of the sweep's figure: each run's successes by MTRNN seed, a
+/// colour and a dashed mean per CAE seed.
+fn success_panel(
+    area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    plan: &SweepPlan,
+    rows: &[SweepRow],
+    what: &str,
+    get: Count,
+) -> Result<()> {
     let n = plan.mtrnn_seeds.len();
     let m = plan.cae_seeds.len();
     let seed_label = |x: &f64| {
@@ -786,92 +816,78 @@ fn figure(path: &Path, plan: &SweepPlan, rows: &[SweepRow]) -> Result<()> {
             String::new()
         }
     };
-    plot::png(path, 1400, 620, |root| {
-        let (head, body) = root.split_vertically(50);
-        head.draw(&Text::new(
-            format!(
-                "Seed sweep: successes per run ({} CAE x {} MTRNN seeds; dashed: mean per CAE seed)",
-                m, n
-            ),
-            (20, 12),
-            (FONT, 24),
-        ))
+    let of = rows.iter().map(|r| get(r).1).max().unwrap_or(0).max(1);
+    let mut chart = ChartBuilder::on(area)
+        .caption(format!("{what}: successes of {of}"), (FONT, 18))
+        .margin(12)
+        .x_label_area_size(44)
+        .y_label_area_size(50)
+        .build_cartesian_2d(-0.5f64..(n as f64 - 0.5), -0.5f64..(of as f64 + 0.5))
         .map_err(err)?;
-        for (area, (what, get)) in body.split_evenly((1, 2)).iter().zip(panels) {
-            let of = rows.iter().map(|r| get(r).1).max().unwrap_or(0).max(1);
-            let mut chart = ChartBuilder::on(area)
-                .caption(format!("{what}: successes of {of}"), (FONT, 18))
-                .margin(12)
-                .x_label_area_size(44)
-                .y_label_area_size(50)
-                .build_cartesian_2d(-0.5f64..(n as f64 - 0.5), -0.5f64..(of as f64 + 0.5))
-                .map_err(err)?;
-            chart
-                .configure_mesh()
-                .disable_x_mesh()
-                .light_line_style(WHITE)
-                .x_labels(n + 1)
-                .y_labels((of + 1).min(13))
-                .x_label_formatter(&seed_label)
-                .y_label_formatter(&count_label)
-                .x_desc("MTRNN seed")
-                .y_desc("successes")
-                .label_style((FONT, 14))
-                .axis_desc_style((FONT, 15))
-                .draw()
-                .map_err(err)?;
-            for (k, &cae) in plan.cae_seeds.iter().enumerate() {
-                let off = if m > 1 {
-                    (k as f64 / (m - 1) as f64 - 0.5) * 0.3
-                } else {
-                    0.0
-                };
-                let pts: Vec<(f64, f64)> = rows
-                    .iter()
-                    .filter(|r| r.cae_seed == cae)
-                    .filter_map(|r| {
-                        let i = plan.mtrnn_seeds.iter().position(|&s| s == r.mtrnn_seed)?;
-                        Some((i as f64 + off, get(r).0 as f64))
-                    })
-                    .collect();
-                if pts.is_empty() {
-                    continue;
-                }
-                let c = color(k);
-                chart
-                    .draw_series(pts.iter().map(|&p| Circle::new(p, 7, c.filled())))
-                    .map_err(err)?
-                    .label(format!("CAE seed {cae}"))
-                    .legend(move |(x, y)| Circle::new((x, y), 6, c.filled()));
-                let mean = pts.iter().map(|p| p.1).sum::<f64>() / pts.len() as f64;
-                chart
-                    .draw_series(DashedLineSeries::new(
-                        vec![(-0.5, mean), (n as f64 - 0.5, mean)],
-                        8,
-                        5,
-                        c.stroke_width(2),
-                    ))
-                    .map_err(err)?;
-            }
-            // The legend in the half the dots leave free (most runs succeed
-            // often, so usually the lower one).
-            let high = rows.iter().filter(|r| 2 * get(r).0 > of).count();
-            let corner = if 2 * high >= rows.len() {
-                SeriesLabelPosition::LowerRight
-            } else {
-                SeriesLabelPosition::UpperRight
-            };
-            chart
-                .configure_series_labels()
-                .position(corner)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .label_font((FONT, 14))
-                .draw()
-                .map_err(err)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .light_line_style(WHITE)
+        .x_labels(n + 1)
+        .y_labels((of + 1).min(13))
+        .x_label_formatter(&seed_label)
+        .y_label_formatter(&count_label)
+        .x_desc("MTRNN seed")
+        .y_desc("successes")
+        .label_style((FONT, 14))
+        .axis_desc_style((FONT, 15))
+        .draw()
+        .map_err(err)?;
+    for (k, &cae) in plan.cae_seeds.iter().enumerate() {
+        let off = if m > 1 {
+            (k as f64 / (m - 1) as f64 - 0.5) * 0.3
+        } else {
+            0.0
+        };
+        let pts: Vec<(f64, f64)> = rows
+            .iter()
+            .filter(|r| r.cae_seed == cae)
+            .filter_map(|r| {
+                let i = plan.mtrnn_seeds.iter().position(|&s| s == r.mtrnn_seed)?;
+                Some((i as f64 + off, get(r).0 as f64))
+            })
+            .collect();
+        if pts.is_empty() {
+            continue;
         }
-        Ok(())
-    })
+        let c = color(k);
+        chart
+            .draw_series(pts.iter().map(|&p| Circle::new(p, 7, c.filled())))
+            .map_err(err)?
+            .label(format!("CAE seed {cae}"))
+            .legend(move |(x, y)| Circle::new((x, y), 6, c.filled()));
+        let mean = pts.iter().map(|p| p.1).sum::<f64>() / pts.len() as f64;
+        chart
+            .draw_series(DashedLineSeries::new(
+                vec![(-0.5, mean), (n as f64 - 0.5, mean)],
+                8,
+                5,
+                c.stroke_width(2),
+            ))
+            .map_err(err)?;
+    }
+    // The legend in the half the dots leave free (most runs succeed
+    // often, so usually the lower one).
+    let high = rows.iter().filter(|r| 2 * get(r).0 > of).count();
+    let corner = if 2 * high >= rows.len() {
+        SeriesLabelPosition::LowerRight
+    } else {
+        SeriesLabelPosition::UpperRight
+    };
+    chart
+        .configure_series_labels()
+        .position(corner)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font((FONT, 14))
+        .draw()
+        .map_err(err)?;
+    Ok(())
 }
 
 #[cfg(test)]
