@@ -254,6 +254,30 @@ struct Header {
 }
 
 fn parse(bytes: &[u8], path: &Path) -> Result<NpyArray> {
+    let (text, end) = header_text(bytes, path)?;
+    let header =
+        parse_header(&text).map_err(|r| npy_err(path, format!("bad header {text:?}: {r}")))?;
+    let body = &bytes[end..];
+    check_body(&header, body.len(), path)?;
+    let data = decode(&header, body);
+    let data = if header.fortran && header.shape.len() > 1 {
+        match data {
+            NpyData::F32(v) => NpyData::F32(fortran_to_c(&v, &header.shape)),
+            NpyData::F64(v) => NpyData::F64(fortran_to_c(&v, &header.shape)),
+            NpyData::U8(v) => NpyData::U8(fortran_to_c(&v, &header.shape)),
+        }
+    } else {
+        data
+    };
+    Ok(NpyArray {
+        shape: header.shape,
+        data,
+    })
+}
+
+/// The header's text and where the data starts, after the magic number,
+/// the version and the header length have been checked.
+fn header_text(bytes: &[u8], path: &Path) -> Result<(String, usize)> {
     if bytes.len() < 10 || &bytes[..6] != MAGIC {
         return Err(npy_err(
             path,
@@ -297,8 +321,11 @@ fn parse(bytes: &[u8], path: &Path) -> Result<NpyArray> {
     } else {
         raw.iter().map(|&b| b as char).collect()
     };
-    let header =
-        parse_header(&text).map_err(|r| npy_err(path, format!("bad header {text:?}: {r}")))?;
+    Ok((text, end))
+}
+
+/// Checks that the data after the header holds exactly the header's shape.
+fn check_body(header: &Header, body_len: usize, path: &Path) -> Result<()> {
     let count = element_count(&header.shape)
         .ok_or_else(|| npy_err(path, format!("shape {:?} is too large", header.shape)))?;
     let item = match header.kind {
@@ -309,29 +336,33 @@ fn parse(bytes: &[u8], path: &Path) -> Result<NpyArray> {
     let need = count
         .checked_mul(item)
         .ok_or_else(|| npy_err(path, format!("shape {:?} is too large", header.shape)))?;
-    let body = &bytes[end..];
-    if body.len() < need {
+    if body_len < need {
         return Err(npy_err(
             path,
             format!(
                 "data truncated: shape {:?} needs {need} bytes, found {}",
-                header.shape,
-                body.len()
+                header.shape, body_len
             ),
         ));
     }
-    if body.len() > need {
+    if body_len > need {
         return Err(npy_err(
             path,
             format!(
                 "{} unexpected bytes after the data of shape {:?}",
-                body.len() - need,
+                body_len - need,
                 header.shape
             ),
         ));
     }
+    Ok(())
+}
+
+/// The elements of `body` in the header's type and byte order (still in
+/// the file's element order).
+fn decode(header: &Header, body: &[u8]) -> NpyData {
     let be = header.big_endian;
-    let data = match header.kind {
+    match header.kind {
         Kind::F32 => NpyData::F32(
             body.chunks_exact(4)
                 .map(|c| {
@@ -358,20 +389,7 @@ fn parse(bytes: &[u8], path: &Path) -> Result<NpyArray> {
                 .collect(),
         ),
         Kind::U8 => NpyData::U8(body.to_vec()),
-    };
-    let data = if header.fortran && header.shape.len() > 1 {
-        match data {
-            NpyData::F32(v) => NpyData::F32(fortran_to_c(&v, &header.shape)),
-            NpyData::F64(v) => NpyData::F64(fortran_to_c(&v, &header.shape)),
-            NpyData::U8(v) => NpyData::U8(fortran_to_c(&v, &header.shape)),
-        }
-    } else {
-        data
-    };
-    Ok(NpyArray {
-        shape: header.shape,
-        data,
-    })
+    }
 }
 
 /// Reorders column-major elements into row-major order.
