@@ -296,25 +296,7 @@ fn main() {
         .collect();
     cae::set_isa(None);
     let fast = measure(&fast_model, &frames, scale, &format!("fast ({default})"));
-    {
-        // For reference (not a target): the paper's configuration, with batch norm.
-        let bn = Cae::new(CaeConfig::default(), 0).expect("model");
-        let x = frames
-            .to_tensor(&(0..BATCH).collect::<Vec<_>>())
-            .expect("batch");
-        let mut trainer = Trainer::new(
-            &bn,
-            TrainConfig {
-                progress: false,
-                ..TrainConfig::default()
-            },
-        )
-        .expect("trainer");
-        let steps = time(2, 10 * scale, || {
-            trainer.train_step(&bn, &x, &x).expect("step");
-        });
-        summary("fast train step, batch norm on", &steps, 1.0, " s ");
-    }
+    batch_norm_step(&frames, scale);
     if with_stock {
         let mut stock_model = Cae::new(config, 0).expect("model");
         stock_model.set_kernels(Kernels::Stock);
@@ -327,6 +309,60 @@ fn main() {
             fast.batch_encode_fps / stock.batch_encode_fps
         );
     }
+    let (diff, enc_diff) = paths_agree(&fast_model, &frames);
+    println!(
+        "max |fast - stock| feature difference on 4 frames: {diff:.2e}, |FrameEncoder - fast|: {enc_diff:.2e}; load average now {}",
+        loadavg()
+    );
+    let threads = rayon::current_num_threads();
+    let (train_peak, train_name) = peak.for_threads(threads);
+    let train_gflops = peak::gflops(train_flops, fast.train_step_s);
+    println!(
+        "FLOPs (model shapes): train step {:.2} GFLOP ({BATCH} frames), encode {:.2} MFLOP per frame; \
+         train step {train_gflops:.1} GFLOP/s; train_peak_frac against the {train_name} peak \
+         ({threads} rayon threads); the train step is measured under {default} only \
+         (the same code in every kernel set)",
+        train_flops / 1e9,
+        encode / 1e6
+    );
+    let default_encoder = fast.frame_encoder.unwrap_or((f64::NAN, 1));
+    let all = others.into_iter().chain(std::iter::once((
+        default,
+        default_encoder,
+        fast.batch_encode_fps,
+    )));
+    let train = (fast.train_step_s, train_gflops / train_peak);
+    let lines: Vec<String> = all.map(|r| last_line(&peak, encode, train, r)).collect();
+    for line in lines {
+        println!("{line}");
+    }
+}
+
+/// For reference (not a target): the training step of the paper's
+/// configuration, with batch norm.
+fn batch_norm_step(frames: &Frames<'_>, scale: usize) {
+    let bn = Cae::new(CaeConfig::default(), 0).expect("model");
+    let x = frames
+        .to_tensor(&(0..BATCH).collect::<Vec<_>>())
+        .expect("batch");
+    let mut trainer = Trainer::new(
+        &bn,
+        TrainConfig {
+            progress: false,
+            ..TrainConfig::default()
+        },
+    )
+    .expect("trainer");
+    let steps = time(2, 10 * scale, || {
+        trainer.train_step(&bn, &x, &x).expect("step");
+    });
+    summary("fast train step, batch norm on", &steps, 1.0, " s ");
+}
+
+/// A check that the paths compute the same thing: the largest feature
+/// difference on 4 frames between the fast and the stock candle path, and
+/// between `FrameEncoder` and the fast path.
+fn paths_agree(fast_model: &Cae, frames: &Frames<'_>) -> (f32, f32) {
     // A check that both paths compute the same thing.
     let x: Tensor = frames.to_tensor(&[0, 1, 2, 3]).expect("frames");
     let mut twin = fast_model.clone();
@@ -349,7 +385,7 @@ fn main() {
         .iter()
         .zip(&b)
         .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
-    let mut encoder = FrameEncoder::new(&fast_model).expect("frame encoder");
+    let mut encoder = FrameEncoder::new(fast_model).expect("frame encoder");
     let mut z = vec![0f32; encoder.dim()];
     let mut enc_diff = 0f32;
     for i in 0..4 {
@@ -360,47 +396,29 @@ fn main() {
             enc_diff = enc_diff.max((p - q).abs());
         }
     }
+    (diff, enc_diff)
+}
+
+/// One kernel set's last line, `(isa, (encode ms, encoder threads),
+/// batched frames/s)`, with the training step's `(seconds, fraction of
+/// peak)`; prints the encoder's GFLOP/s first.
+fn last_line(
+    peak: &peak::Peak,
+    encode: f64,
+    (train_step_s, train_frac): (f64, f64),
+    (level, (ms, enc_threads), fps): (Isa, (f64, usize), f64),
+) -> String {
+    let (enc_peak, enc_name) = peak.for_threads(enc_threads);
+    let enc_gflops = peak::gflops(encode, ms / 1e3);
     println!(
-        "max |fast - stock| feature difference on 4 frames: {diff:.2e}, |FrameEncoder - fast|: {enc_diff:.2e}; load average now {}",
-        loadavg()
+        "{level:<8}: encode {enc_gflops:.1} GFLOP/s, encode_peak_frac against the {enc_name} peak \
+         (FrameEncoder threads: {enc_threads})"
     );
-    let threads = rayon::current_num_threads();
-    let (train_peak, train_name) = peak.for_threads(threads);
-    let train_gflops = peak::gflops(train_flops, fast.train_step_s);
-    println!(
-        "FLOPs (model shapes): train step {:.2} GFLOP ({BATCH} frames), encode {:.2} MFLOP per frame; \
-         train step {train_gflops:.1} GFLOP/s; train_peak_frac against the {train_name} peak \
-         ({threads} rayon threads); the train step is measured under {default} only \
-         (the same code in every kernel set)",
-        train_flops / 1e9,
-        encode / 1e6
-    );
-    let default_encoder = fast.frame_encoder.unwrap_or((f64::NAN, 1));
-    let all = others.into_iter().chain(std::iter::once((
-        default,
-        default_encoder,
-        fast.batch_encode_fps,
-    )));
-    let lines: Vec<String> = all
-        .map(|(level, (ms, enc_threads), fps)| {
-            let (enc_peak, enc_name) = peak.for_threads(enc_threads);
-            let enc_gflops = peak::gflops(encode, ms / 1e3);
-            println!(
-                "{level:<8}: encode {enc_gflops:.1} GFLOP/s, encode_peak_frac against the {enc_name} peak \
-                 (FrameEncoder threads: {enc_threads})"
-            );
-            format!(
-                "train_step_s={:.4} encode_ms={ms:.3} batch_encode_fps={fps:.1} isa={level} \
-                 peak_gflops={:.1} train_peak_frac={:.3} encode_peak_frac={:.3} peak1_gflops={:.1}",
-                fast.train_step_s,
-                peak.all,
-                train_gflops / train_peak,
-                enc_gflops / enc_peak,
-                peak.one
-            )
-        })
-        .collect();
-    for line in lines {
-        println!("{line}");
-    }
+    format!(
+        "train_step_s={train_step_s:.4} encode_ms={ms:.3} batch_encode_fps={fps:.1} isa={level} \
+         peak_gflops={:.1} train_peak_frac={train_frac:.3} encode_peak_frac={:.3} peak1_gflops={:.1}",
+        peak.all,
+        enc_gflops / enc_peak,
+        peak.one
+    )
 }
