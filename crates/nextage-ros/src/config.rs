@@ -353,22 +353,34 @@ impl RosConfig {
     /// # Errors
     /// [`Error::Config`] naming the setting.
     pub fn validate(&self) -> Result<()> {
-        let bad = |what: &str, reason: String| {
-            Err(Error::Config {
-                what: what.into(),
-                reason,
-            })
-        };
-        let topic = |what: &str, t: &str| {
-            if t.starts_with('/') && t.len() > 1 && !t.contains(char::is_whitespace) {
-                Ok(())
-            } else {
-                bad(
-                    what,
-                    format!("'{t}' is not a global ROS name (it must start with '/')"),
-                )
-            }
-        };
+        self.validate_topics()?;
+        self.validate_groups()?;
+        positive("command_duration_s", self.command_duration_s)?;
+        positive("stale_after_s", self.stale_after_s)?;
+        positive("startup_timeout_s", self.startup_timeout_s)?;
+        positive("master_check_s", self.master_check_s)?;
+        positive("camera.late_after_s", self.camera.late_after_s)?;
+        positive("camera.timeout_s", self.camera.timeout_s)?;
+        positive("grippers.timeout_s", self.grippers.timeout_s)?;
+        self.validate_camera()?;
+        let g = &self.grippers;
+        if !(g.close_threshold.is_finite() && (0.0..=1.0).contains(&g.close_threshold)) {
+            return bad(
+                "grippers.close_threshold",
+                format!("{} is not in [0, 1]", g.close_threshold),
+            );
+        }
+        if g.initial.iter().any(|v| !(0.0..=1.0).contains(v)) {
+            return bad(
+                "grippers.initial",
+                format!("{:?} is not in [0, 1]", g.initial),
+            );
+        }
+        Ok(())
+    }
+
+    /// Every topic is a global ROS name.
+    fn validate_topics(&self) -> Result<()> {
         topic("joint_states_topic", &self.joint_states_topic)?;
         topic("camera.topic", &self.camera.topic)?;
         for k in 0..2 {
@@ -381,6 +393,11 @@ impl RosConfig {
         if let Some(s) = &self.grippers.command_topic {
             topic("grippers.command_topic", s)?;
         }
+        Ok(())
+    }
+
+    /// At least one group, each with a topic and joints, no joint in two.
+    fn validate_groups(&self) -> Result<()> {
         if self.groups.is_empty() {
             return bad("groups", "no joint group to command".into());
         }
@@ -396,20 +413,12 @@ impl RosConfig {
                 }
             }
         }
-        let positive = |what: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                bad(what, format!("{v} is not a positive number of seconds"))
-            }
-        };
-        positive("command_duration_s", self.command_duration_s)?;
-        positive("stale_after_s", self.stale_after_s)?;
-        positive("startup_timeout_s", self.startup_timeout_s)?;
-        positive("master_check_s", self.master_check_s)?;
-        positive("camera.late_after_s", self.camera.late_after_s)?;
-        positive("camera.timeout_s", self.camera.timeout_s)?;
-        positive("grippers.timeout_s", self.grippers.timeout_s)?;
+        Ok(())
+    }
+
+    /// The output size, the crop (no smaller than the output, inside the
+    /// expected frame) and the encoding.
+    fn validate_camera(&self) -> Result<()> {
         let [w, h] = self.camera.output_size;
         if w == 0 || h == 0 {
             return bad("camera.output_size", format!("{w} x {h} is empty"));
@@ -439,20 +448,37 @@ impl RosConfig {
                 format!("'{}' is not supported (rgb8 or bgr8)", self.camera.encoding),
             );
         }
-        let g = &self.grippers;
-        if !(g.close_threshold.is_finite() && (0.0..=1.0).contains(&g.close_threshold)) {
-            return bad(
-                "grippers.close_threshold",
-                format!("{} is not in [0, 1]", g.close_threshold),
-            );
-        }
-        if g.initial.iter().any(|v| !(0.0..=1.0).contains(v)) {
-            return bad(
-                "grippers.initial",
-                format!("{:?} is not in [0, 1]", g.initial),
-            );
-        }
         Ok(())
+    }
+}
+
+/// A configuration error naming the setting.
+fn bad(what: &str, reason: String) -> Result<()> {
+    Err(Error::Config {
+        what: what.into(),
+        reason,
+    })
+}
+
+/// `t` is a global ROS name: a leading '/', something after it, no
+/// whitespace.
+fn topic(what: &str, t: &str) -> Result<()> {
+    if t.starts_with('/') && t.len() > 1 && !t.contains(char::is_whitespace) {
+        Ok(())
+    } else {
+        bad(
+            what,
+            format!("'{t}' is not a global ROS name (it must start with '/')"),
+        )
+    }
+}
+
+/// `v` is a positive, finite number of seconds.
+fn positive(what: &str, v: f64) -> Result<()> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        bad(what, format!("{v} is not a positive number of seconds"))
     }
 }
 
