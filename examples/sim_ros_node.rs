@@ -32,7 +32,7 @@ use anyhow::{anyhow, Context, Result};
 use clap::Parser;
 use foldsim::{training_positions, ShirtPosition, Slip, World, WorldConfig};
 use nextage_ros::msg::{motion_switching_msgs, sensor_msgs, std_msgs, std_srvs, trajectory_msgs};
-use nextage_ros::roslibrust::ros1::NodeHandle;
+use nextage_ros::roslibrust::ros1::{NodeHandle, ServiceServer};
 use nextage_ros::{RosConfig, Sync};
 use serde::Deserialize;
 
@@ -96,6 +96,33 @@ impl Cell {
             grippers,
             probes: HashMap::new(),
         }
+    }
+
+    /// Takes a command heard on `topic`: its last point's positions become
+    /// targets (the gripper joints' go to the grippers). A trajectory
+    /// without points is a probe: its `frame_id` is kept, and `false` says
+    /// that nothing was commanded.
+    fn take_command(
+        &mut self,
+        topic: &str,
+        m: &trajectory_msgs::JointTrajectory,
+        grippers: &[String],
+    ) -> bool {
+        let Some(point) = m.points.last() else {
+            self.probes
+                .insert(topic.to_string(), m.header.frame_id.clone());
+            return false;
+        };
+        for (n, &q) in m.joint_names.iter().zip(&point.positions) {
+            match grippers.iter().position(|g| g == n) {
+                Some(side) => self.grippers[side] = q,
+                None => {
+                    self.targets.insert(n.clone(), q);
+                }
+            }
+        }
+        self.heard.insert(topic.to_string());
+        true
     }
 
     /// One world step towards the targets.
@@ -189,14 +216,54 @@ fn main() -> Result<()> {
     runtime.block_on(serve(config, args))
 }
 
+/// The cell, shared by the subscribers, the services and the stepping loop.
+type Shared = Arc<Mutex<Cell>>;
+
+/// A request to publish the cell's state and frame (one per step or reset).
+type PublishRequests = tokio::sync::mpsc::UnboundedSender<()>;
+
 async fn serve(config: RosConfig, args: Args) -> Result<()> {
     let master = config.master();
     let node = NodeHandle::new(&master, &args.name)
         .await
         .map_err(|e| anyhow!("cannot reach the ROS master at {master}: {e}"))?;
     let world = World::new(WorldConfig::default(), &training_positions()[0])?;
-    let cell = Arc::new(Mutex::new(Cell::new(world)));
+    let cell: Shared = Arc::new(Mutex::new(Cell::new(world)));
     let joints = nextage_ros::arm_joints();
+    let publish = spawn_publisher(&node, &config, &cell, &joints).await?;
+    let lockstep = config.sync == Sync::Lockstep;
+    subscribe_commands(&node, &config, &cell, &joints, &publish, lockstep).await?;
+    let mut servers = serve_grippers(&node, &config, &cell).await?;
+    if let Some(name) = &config.sim_control {
+        servers.push(serve_control(&node, name, &cell, &publish).await?);
+    }
+    let _ = publish.send(());
+    eprintln!(
+        "sim_ros_node: serving the simulated cell on {master} ({})",
+        if lockstep {
+            "lockstep".to_string()
+        } else {
+            format!("{} Hz", args.rate_hz)
+        }
+    );
+    println!("ready");
+    if lockstep {
+        tokio::signal::ctrl_c().await?;
+    } else {
+        step_at_rate(&cell, &joints, &publish, args.rate_hz).await;
+    }
+    drop(servers);
+    Ok(())
+}
+
+/// Advertises the joint states and the camera, and spawns the one task
+/// that publishes both, in order, on each request it is sent.
+async fn spawn_publisher(
+    node: &NodeHandle,
+    config: &RosConfig,
+    cell: &Shared,
+    joints: &[String],
+) -> Result<PublishRequests> {
     let states = node
         .advertise::<sensor_msgs::JointState>(&config.joint_states_topic, 10, false)
         .await
@@ -205,31 +272,39 @@ async fn serve(config: RosConfig, args: Args) -> Result<()> {
         .advertise::<sensor_msgs::Image>(&config.camera.topic, 2, false)
         .await
         .map_err(|e| anyhow!("{e}"))?;
-    // Publishing happens on one task, in order: a request per step or reset.
     let (publish, mut requests) = tokio::sync::mpsc::unbounded_channel::<()>();
-    {
-        let (cell, joints) = (cell.clone(), joints.clone());
-        tokio::spawn(async move {
-            while requests.recv().await.is_some() {
-                let (state, image) = {
-                    let mut c = cell.lock().expect("the cell's lock");
-                    (c.joint_state(&joints), c.image())
-                };
-                if let Err(e) = states.publish(&state).await {
-                    eprintln!("sim_ros_node: joint states: {e}");
-                }
-                if let Err(e) = images.publish(&image).await {
-                    eprintln!("sim_ros_node: image: {e}");
-                }
+    let (cell, joints) = (cell.clone(), joints.to_vec());
+    tokio::spawn(async move {
+        while requests.recv().await.is_some() {
+            let (state, image) = {
+                let mut c = cell.lock().expect("the cell's lock");
+                (c.joint_state(&joints), c.image())
+            };
+            if let Err(e) = states.publish(&state).await {
+                eprintln!("sim_ros_node: joint states: {e}");
             }
-        });
-    }
-    let lockstep = config.sync == Sync::Lockstep;
+            if let Err(e) = images.publish(&image).await {
+                eprintln!("sim_ros_node: image: {e}");
+            }
+        }
+    });
+    Ok(publish)
+}
+
+/// Subscribes every command topic (each group's, and the grippers' when
+/// configured). In lockstep the cell steps once every topic has spoken.
+async fn subscribe_commands(
+    node: &NodeHandle,
+    config: &RosConfig,
+    cell: &Shared,
+    joints: &[String],
+    publish: &PublishRequests,
+    lockstep: bool,
+) -> Result<()> {
     let mut topics: Vec<String> = config.groups.iter().map(|g| g.topic.clone()).collect();
     if let Some(t) = &config.grippers.command_topic {
         topics.push(t.clone());
     }
-    let grippers = config.grippers.command_joints.clone();
     for topic in &topics {
         let mut sub = node
             .subscribe::<trajectory_msgs::JointTrajectory>(topic, 100)
@@ -237,36 +312,35 @@ async fn serve(config: RosConfig, args: Args) -> Result<()> {
             .map_err(|e| anyhow!("cannot subscribe {topic}: {e}"))?;
         let (cell, joints, topics, topic, publish, grippers) = (
             cell.clone(),
-            joints.clone(),
+            joints.to_vec(),
             topics.clone(),
             topic.clone(),
             publish.clone(),
-            grippers.clone(),
+            config.grippers.command_joints.clone(),
         );
         tokio::spawn(async move {
             while let Some(m) = sub.next().await {
                 let Ok(m) = m else { continue };
                 let mut c = cell.lock().expect("the cell's lock");
-                let Some(point) = m.points.last() else {
-                    c.probes.insert(topic.clone(), m.header.frame_id.clone());
-                    continue;
-                };
-                for (n, &q) in m.joint_names.iter().zip(&point.positions) {
-                    match grippers.iter().position(|g| g == n) {
-                        Some(side) => c.grippers[side] = q,
-                        None => {
-                            c.targets.insert(n.clone(), q);
-                        }
-                    }
-                }
-                c.heard.insert(topic.clone());
-                if lockstep && topics.iter().all(|t| c.heard.contains(t)) {
+                if c.take_command(&topic, &m, &grippers)
+                    && lockstep
+                    && topics.iter().all(|t| c.heard.contains(t))
+                {
                     c.step(&joints);
                     let _ = publish.send(());
                 }
             }
         });
     }
+    Ok(())
+}
+
+/// Serves each gripper's open and close services.
+async fn serve_grippers(
+    node: &NodeHandle,
+    config: &RosConfig,
+    cell: &Shared,
+) -> Result<Vec<ServiceServer>> {
     let mut servers = Vec::new();
     for side in 0..2 {
         for (close, name) in [
@@ -285,47 +359,41 @@ async fn serve(config: RosConfig, args: Args) -> Result<()> {
             servers.push(server);
         }
     }
-    if let Some(name) = &config.sim_control {
-        let (cell, publish) = (cell.clone(), publish.clone());
-        let server = node
-            .advertise_service::<motion_switching_msgs::Json, _>(name, move |req| {
-                let mut c = cell.lock().expect("the cell's lock");
-                let (response, publishes) = c.handle(&req.request)?;
-                drop(c);
-                if publishes {
-                    let _ = publish.send(());
-                }
-                Ok(motion_switching_msgs::JsonResponse { response })
-            })
-            .await
-            .map_err(|e| anyhow!("cannot serve {name}: {e}"))?;
-        servers.push(server);
-    }
-    let _ = publish.send(());
-    eprintln!(
-        "sim_ros_node: serving the simulated cell on {master} ({})",
-        if lockstep {
-            "lockstep".to_string()
-        } else {
-            format!("{} Hz", args.rate_hz)
+    Ok(servers)
+}
+
+/// Serves the simulator's control channel (`Request`s as JSON).
+async fn serve_control(
+    node: &NodeHandle,
+    name: &str,
+    cell: &Shared,
+    publish: &PublishRequests,
+) -> Result<ServiceServer> {
+    let (cell, publish) = (cell.clone(), publish.clone());
+    node.advertise_service::<motion_switching_msgs::Json, _>(name, move |req| {
+        let mut c = cell.lock().expect("the cell's lock");
+        let (response, publishes) = c.handle(&req.request)?;
+        drop(c);
+        if publishes {
+            let _ = publish.send(());
         }
-    );
-    println!("ready");
-    if lockstep {
-        tokio::signal::ctrl_c().await?;
-    } else {
-        let mut tick =
-            tokio::time::interval(std::time::Duration::from_secs_f64(1.0 / args.rate_hz));
-        loop {
-            tokio::select! {
-                _ = tick.tick() => {
-                    cell.lock().expect("the cell's lock").step(&joints);
-                    let _ = publish.send(());
-                }
-                _ = tokio::signal::ctrl_c() => break,
+        Ok(motion_switching_msgs::JsonResponse { response })
+    })
+    .await
+    .map_err(|e| anyhow!("cannot serve {name}: {e}"))
+}
+
+/// Steps the cell towards its latest targets at `rate_hz`, publishing
+/// after each step, until Ctrl-C.
+async fn step_at_rate(cell: &Shared, joints: &[String], publish: &PublishRequests, rate_hz: f64) {
+    let mut tick = tokio::time::interval(std::time::Duration::from_secs_f64(1.0 / rate_hz));
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {
+                cell.lock().expect("the cell's lock").step(joints);
+                let _ = publish.send(());
             }
+            _ = tokio::signal::ctrl_c() => break,
         }
     }
-    drop(servers);
-    Ok(())
 }
