@@ -268,6 +268,106 @@ struct Block<L> {
     bn: Option<BatchNorm2d>,
 }
 
+/// The parameters by name, for building the layers around them.
+struct Lookup<'a> {
+    by_name: HashMap<&'a str, &'a Var>,
+    config: &'a CaeConfig,
+}
+
+impl Lookup<'_> {
+    fn var(&self, name: &str) -> Result<Var> {
+        self.by_name
+            .get(name)
+            .map(|v| (*v).clone())
+            .ok_or_else(|| Error::Config(format!("internal: no parameter {name}")))
+    }
+
+    fn tensor(&self, name: &str) -> Result<Tensor> {
+        Ok(self.var(name)?.as_tensor().clone())
+    }
+
+    fn batch_norm(&self, prefix: &str) -> Result<BatchNorm2d> {
+        Ok(BatchNorm2d::new(
+            self.tensor(&format!("{prefix}.weight"))?,
+            self.tensor(&format!("{prefix}.bias"))?,
+            self.var(&format!("{prefix}.running_mean"))?,
+            self.var(&format!("{prefix}.running_var"))?,
+            self.config.bn_eps,
+            self.config.bn_momentum,
+            Activation::Relu,
+        ))
+    }
+
+    fn linear(&self, prefix: &str, act: Activation) -> Result<Linear> {
+        Ok(Linear::new(
+            self.tensor(&format!("{prefix}.weight"))?,
+            Some(self.tensor(&format!("{prefix}.bias"))?),
+            act,
+        ))
+    }
+
+    /// The encoder's convolutions, each followed by batch norm (and its
+    /// ReLU) when the model has it, else by a ReLU of its own.
+    fn encoder(&self) -> Result<Vec<Block<Conv2d>>> {
+        let with_bn = self.config.batch_norm;
+        (0..self.config.conv_channels.len())
+            .map(|i| {
+                let act = if with_bn {
+                    Activation::Identity
+                } else {
+                    Activation::Relu
+                };
+                let layer = Conv2d::new(
+                    self.tensor(&format!("encoder.conv{i}.weight"))?,
+                    Some(self.tensor(&format!("encoder.conv{i}.bias"))?),
+                    STRIDE,
+                    PADDING,
+                    act,
+                );
+                let bn = if with_bn {
+                    Some(self.batch_norm(&format!("encoder.bn{i}"))?)
+                } else {
+                    None
+                };
+                Ok(Block { layer, bn })
+            })
+            .collect()
+    }
+
+    /// The decoder's transposed convolutions: batch norm after each but
+    /// the last when the model has it; the last ends in a sigmoid.
+    fn decoder(&self) -> Result<Vec<Block<ConvTranspose2d>>> {
+        let n = self.config.conv_channels.len();
+        (0..n)
+            .map(|i| {
+                let last = i + 1 == n;
+                let with_bn = self.config.batch_norm && !last;
+                let act = if last {
+                    Activation::Sigmoid
+                } else if with_bn {
+                    Activation::Identity
+                } else {
+                    Activation::Relu
+                };
+                let layer = ConvTranspose2d::new(
+                    self.tensor(&format!("decoder.deconv{i}.weight"))?,
+                    Some(self.tensor(&format!("decoder.deconv{i}.bias"))?),
+                    STRIDE,
+                    PADDING,
+                    0,
+                    act,
+                );
+                let bn = if with_bn {
+                    Some(self.batch_norm(&format!("decoder.bn{i}"))?)
+                } else {
+                    None
+                };
+                Ok(Block { layer, bn })
+            })
+            .collect()
+    }
+}
+
 /// The convolutional autoencoder.
 ///
 /// ```
@@ -338,96 +438,24 @@ impl Cae {
             let var = Var::from_tensor(&io::tensor(v, &spec.shape)?)?;
             params.push(Param { spec, var });
         }
-        let by_name: HashMap<&str, &Var> = params
-            .iter()
-            .map(|p| (p.spec.name.as_str(), &p.var))
-            .collect();
-        let t = |name: &str| -> Result<Tensor> {
-            by_name
-                .get(name)
-                .map(|v| v.as_tensor().clone())
-                .ok_or_else(|| Error::Config(format!("internal: no parameter {name}")))
+        let lookup = Lookup {
+            by_name: params
+                .iter()
+                .map(|p| (p.spec.name.as_str(), &p.var))
+                .collect(),
+            config: &config,
         };
-        let v = |name: &str| -> Result<Var> {
-            by_name
-                .get(name)
-                .map(|v| (*v).clone())
-                .ok_or_else(|| Error::Config(format!("internal: no parameter {name}")))
-        };
-        let bn = |prefix: &str| -> Result<BatchNorm2d> {
-            Ok(BatchNorm2d::new(
-                t(&format!("{prefix}.weight"))?,
-                t(&format!("{prefix}.bias"))?,
-                v(&format!("{prefix}.running_mean"))?,
-                v(&format!("{prefix}.running_var"))?,
-                config.bn_eps,
-                config.bn_momentum,
-                Activation::Relu,
-            ))
-        };
-        let mut encoder = Vec::new();
-        for i in 0..config.conv_channels.len() {
-            let act = if config.batch_norm {
-                Activation::Identity
-            } else {
-                Activation::Relu
-            };
-            let layer = Conv2d::new(
-                t(&format!("encoder.conv{i}.weight"))?,
-                Some(t(&format!("encoder.conv{i}.bias"))?),
-                STRIDE,
-                PADDING,
-                act,
-            );
-            let bn = if config.batch_norm {
-                Some(bn(&format!("encoder.bn{i}"))?)
-            } else {
-                None
-            };
-            encoder.push(Block { layer, bn });
-        }
-        let lin = |p: &str, act| -> Result<Linear> {
-            Ok(Linear::new(
-                t(&format!("{p}.weight"))?,
-                Some(t(&format!("{p}.bias"))?),
-                act,
-            ))
-        };
+        let encoder = lookup.encoder()?;
         let enc_fc = [
-            lin("encoder.fc1", Activation::Relu)?,
-            lin("encoder.fc2", Activation::Sigmoid)?,
+            lookup.linear("encoder.fc1", Activation::Relu)?,
+            lookup.linear("encoder.fc2", Activation::Sigmoid)?,
         ];
         let dec_fc = [
-            lin("decoder.fc1", Activation::Relu)?,
-            lin("decoder.fc2", Activation::Relu)?,
+            lookup.linear("decoder.fc1", Activation::Relu)?,
+            lookup.linear("decoder.fc2", Activation::Relu)?,
         ];
-        let mut decoder = Vec::new();
-        let n = config.conv_channels.len();
-        for i in 0..n {
-            let last = i + 1 == n;
-            let with_bn = config.batch_norm && !last;
-            let act = if last {
-                Activation::Sigmoid
-            } else if with_bn {
-                Activation::Identity
-            } else {
-                Activation::Relu
-            };
-            let layer = ConvTranspose2d::new(
-                t(&format!("decoder.deconv{i}.weight"))?,
-                Some(t(&format!("decoder.deconv{i}.bias"))?),
-                STRIDE,
-                PADDING,
-                0,
-                act,
-            );
-            let bn = if with_bn {
-                Some(bn(&format!("decoder.bn{i}"))?)
-            } else {
-                None
-            };
-            decoder.push(Block { layer, bn });
-        }
+        let decoder = lookup.decoder()?;
+        drop(lookup);
         Ok(Cae {
             config,
             params,
