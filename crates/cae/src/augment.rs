@@ -138,8 +138,24 @@ impl Augment {
             return Ok(());
         }
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let draw = self.draw(h, w, &mut rng);
+        translate(&clean[..n], &mut out[..n], (c, h, w), draw.shift);
+        let colour =
+            self.brightness > 0.0 || self.contrast > 0.0 || self.saturation > 0.0 || self.hue > 0.0;
+        if colour && c == 3 {
+            draw.colour_rgb(&mut out[..n]);
+        } else if colour {
+            draw.colour_grey(&mut out[..n]);
+        }
+        self.noise_and_clamp(&mut out[..n], &mut rng);
+        Ok(())
+    }
+
+    /// Draws one image's shift and colour factors, in this order: the
+    /// shift (x, then y), brightness, contrast, saturation, hue.
+    fn draw(&self, h: usize, w: usize, rng: &mut ChaCha8Rng) -> Draw {
         let s = self.max_shift.min(h.max(w)) as i64;
-        let (dx, dy) = if s > 0 {
+        let shift = if s > 0 {
             (rng.random_range(-s..=s), rng.random_range(-s..=s))
         } else {
             (0, 0)
@@ -151,80 +167,117 @@ impl Augment {
                 1.0
             }
         };
-        let bf = jitter(self.brightness);
-        let cf = jitter(self.contrast);
-        let sf = jitter(self.saturation);
+        let brightness = jitter(self.brightness);
+        let contrast = jitter(self.contrast);
+        let saturation = jitter(self.saturation);
         let theta = if self.hue > 0.0 {
             rng.random_range(-self.hue..=self.hue) * std::f32::consts::TAU
         } else {
             0.0
         };
-        // Translate (replicating the edges).
-        for ch in 0..c {
-            let src = &clean[ch * hw..(ch + 1) * hw];
-            let dst = &mut out[ch * hw..(ch + 1) * hw];
-            for y in 0..h {
-                let sy = (y as i64 - dy).clamp(0, h as i64 - 1) as usize;
-                for x in 0..w {
-                    let sx = (x as i64 - dx).clamp(0, w as i64 - 1) as usize;
-                    dst[y * w + x] = src[sy * w + sx];
-                }
-            }
+        Draw {
+            shift,
+            brightness,
+            contrast,
+            saturation,
+            theta,
         }
-        // Colour: brightness, contrast, saturation and hue compose into one
-        // affine map p -> A p + o (contrast blends towards the mean grey).
-        let colour =
-            self.brightness > 0.0 || self.contrast > 0.0 || self.saturation > 0.0 || self.hue > 0.0;
-        if colour && c == 3 {
-            let mut mean = 0f64;
-            for p in 0..hw {
-                mean += (0..3)
-                    .map(|ch| (LUMA[ch] * out[ch * hw + p]) as f64)
-                    .sum::<f64>();
-            }
-            let mean = (mean / hw.max(1) as f64) as f32;
-            let mut sat = [[0f32; 3]; 3];
-            for (i, row) in sat.iter_mut().enumerate() {
-                for (j, v) in row.iter_mut().enumerate() {
-                    *v = (1.0 - sf) * LUMA[j] + if i == j { sf } else { 0.0 };
-                }
-            }
-            let mut a = if theta != 0.0 {
-                mul(&hue_matrix(theta), &sat)
-            } else {
-                sat
-            };
-            for row in a.iter_mut() {
-                for v in row.iter_mut() {
-                    *v *= cf * bf;
-                }
-            }
-            let o = (1.0 - cf) * bf * mean;
-            for p in 0..hw {
-                let px = [out[p], out[hw + p], out[2 * hw + p]];
-                for (ch, row) in a.iter().enumerate() {
-                    out[ch * hw + p] = row[0] * px[0] + row[1] * px[1] + row[2] * px[2] + o;
-                }
-            }
-        } else if colour {
-            let mean = out[..n].iter().map(|&v| v as f64).sum::<f64>() / n.max(1) as f64;
-            let o = (1.0 - cf) * bf * mean as f32;
-            for v in out[..n].iter_mut() {
-                *v = cf * bf * *v + o;
-            }
-        }
-        // Noise, then clamp.
+    }
+
+    /// Adds the pixel noise (when configured), then clamps to `[0, 1]`.
+    fn noise_and_clamp(&self, out: &mut [f32], rng: &mut ChaCha8Rng) {
         if self.noise_std > 0.0 {
-            for v in out[..n].iter_mut() {
+            for v in out.iter_mut() {
                 let z: f32 = rng.sample(StandardNormal);
                 *v = (*v + self.noise_std * z).clamp(0.0, 1.0);
             }
         } else {
-            for v in out[..n].iter_mut() {
+            for v in out.iter_mut() {
                 *v = v.clamp(0.0, 1.0);
             }
         }
-        Ok(())
+    }
+}
+
+/// One image's random draw: the shift in pixels `(dx, dy)`, the
+/// brightness, contrast and saturation factors and the hue rotation.
+struct Draw {
+    shift: (i64, i64),
+    brightness: f32,
+    contrast: f32,
+    saturation: f32,
+    theta: f32,
+}
+
+impl Draw {
+    /// Brightness, contrast, saturation and hue on a `[3, h, w]` image,
+    /// composed into one affine map p -> A p + o (contrast blends towards
+    /// the mean grey).
+    fn colour_rgb(&self, out: &mut [f32]) {
+        let hw = out.len() / 3;
+        let (bf, cf, sf) = (self.brightness, self.contrast, self.saturation);
+        let mut mean = 0f64;
+        for p in 0..hw {
+            mean += (0..3)
+                .map(|ch| (LUMA[ch] * out[ch * hw + p]) as f64)
+                .sum::<f64>();
+        }
+        let mean = (mean / hw.max(1) as f64) as f32;
+        let mut sat = [[0f32; 3]; 3];
+        for (i, row) in sat.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = (1.0 - sf) * LUMA[j] + if i == j { sf } else { 0.0 };
+            }
+        }
+        let mut a = if self.theta != 0.0 {
+            mul(&hue_matrix(self.theta), &sat)
+        } else {
+            sat
+        };
+        for row in a.iter_mut() {
+            for v in row.iter_mut() {
+                *v *= cf * bf;
+            }
+        }
+        let o = (1.0 - cf) * bf * mean;
+        for p in 0..hw {
+            let px = [out[p], out[hw + p], out[2 * hw + p]];
+            for (ch, row) in a.iter().enumerate() {
+                out[ch * hw + p] = row[0] * px[0] + row[1] * px[1] + row[2] * px[2] + o;
+            }
+        }
+    }
+
+    /// Brightness and contrast on an image that is not RGB.
+    fn colour_grey(&self, out: &mut [f32]) {
+        let (bf, cf) = (self.brightness, self.contrast);
+        let mean = out.iter().map(|&v| v as f64).sum::<f64>() / out.len().max(1) as f64;
+        let o = (1.0 - cf) * bf * mean as f32;
+        for v in out.iter_mut() {
+            *v = cf * bf * *v + o;
+        }
+    }
+}
+
+/// Translates each channel of a `[c, h, w]` image by `(dx, dy)` pixels,
+/// replicating the edges.
+fn translate(
+    clean: &[f32],
+    out: &mut [f32],
+    (c, h, w): (usize, usize, usize),
+    (dx, dy): (i64, i64),
+) {
+    let hw = h * w;
+    for ch in 0..c {
+        let src = &clean[ch * hw..(ch + 1) * hw];
+        let dst = &mut out[ch * hw..(ch + 1) * hw];
+        for y in 0..h {
+            let sy = (y as i64 - dy).clamp(0, h as i64 - 1) as usize;
+            for x in 0..w {
+                let sx = (x as i64 - dx).clamp(0, w as i64 - 1) as usize;
+                dst[y * w + x] = src[sy * w + sx];
+            }
+        }
     }
 }
 
