@@ -356,6 +356,147 @@ fn front_class(cloth: &Cloth, tri: &[u32; 3]) -> u8 {
     }
 }
 
+/// A capsule projected into the output image: its ends `pa`, `pb` in
+/// pixels, their radii `ra`, `rb` in pixels, their depths, and what the
+/// per-pixel test needs.
+struct ProjectedCapsule {
+    pa: [f32; 2],
+    pb: [f32; 2],
+    ra: f32,
+    rb: f32,
+    /// The ends' depths (m) and the radius (m).
+    za: f32,
+    zb: f32,
+    r: f32,
+    /// `pb - pa`, and one over its squared length (0 for a point).
+    ab: [f32; 2],
+    inv: f32,
+    /// How far from the segment a pixel can be touched: the larger radius
+    /// plus a pixel.
+    big: f32,
+    col: [f32; 3],
+}
+
+impl ProjectedCapsule {
+    /// Projects the capsule whose ends are `a`, `b` in camera coordinates,
+    /// with focal length and principal point `(fx, cx, cy)` in output pixels.
+    #[inline]
+    fn new(cap: &Capsule, a: [f32; 3], b: [f32; 3], (fx, cx, cy): (f32, f32, f32)) -> Self {
+        let r = cap.radius as f32;
+        let pa = [fx * a[0] / a[2] + cx, fx * a[1] / a[2] + cy];
+        let pb = [fx * b[0] / b[2] + cx, fx * b[1] / b[2] + cy];
+        let ra = r * fx / a[2];
+        let rb = r * fx / b[2];
+        let ab = [pb[0] - pa[0], pb[1] - pa[1]];
+        let len2 = ab[0] * ab[0] + ab[1] * ab[1];
+        ProjectedCapsule {
+            pa,
+            pb,
+            ra,
+            rb,
+            za: a[2],
+            zb: b[2],
+            r,
+            ab,
+            inv: if len2 > 1e-6 { 1.0 / len2 } else { 0.0 },
+            big: ra.max(rb) + 1.0,
+            col: cap.colour.map(|v| v as f32),
+        }
+    }
+
+    /// The pixels of the row at height `py` to test, within `[x0, x1]`:
+    /// those within `big` of the part of the segment within `big` of the
+    /// row. `None` when there are none.
+    #[inline]
+    fn row_span(&self, py: f32, x0: usize, x1: f32) -> Option<(usize, usize)> {
+        let (pa, ab, big) = (self.pa, self.ab, self.big);
+        let (t0, t1) = if ab[1].abs() < 1e-6 {
+            if (py - pa[1]).abs() > big {
+                return None;
+            }
+            (0.0, 1.0)
+        } else {
+            let u = (py - big - pa[1]) / ab[1];
+            let v = (py + big - pa[1]) / ab[1];
+            (u.min(v).max(0.0), u.max(v).min(1.0))
+        };
+        if t0 > t1 {
+            return None;
+        }
+        let xa = pa[0] + t0 * ab[0];
+        let xb = pa[0] + t1 * ab[0];
+        let lo = ((xa.min(xb) - big).floor().max(x0 as f32)) as usize;
+        let hi = (xa.max(xb) + big).ceil().min(x1);
+        if hi < lo as f32 {
+            return None;
+        }
+        Some((lo, hi as usize))
+    }
+
+    /// The capsule at pixel centre `(px, py)`: its surface depth, shade and
+    /// coverage, or `None` when the pixel is outside its rim.
+    #[inline]
+    fn pixel(&self, px: f32, py: f32) -> Option<(f32, f32, f32)> {
+        let (pa, ab) = (self.pa, self.ab);
+        let t = (((px - pa[0]) * ab[0] + (py - pa[1]) * ab[1]) * self.inv).clamp(0.0, 1.0);
+        let qx = pa[0] + t * ab[0] - px;
+        let qy = pa[1] + t * ab[1] - py;
+        let rad = self.ra + t * (self.rb - self.ra);
+        let d2 = qx * qx + qy * qy;
+        let lim = rad + 0.5;
+        if d2 >= lim * lim {
+            return None;
+        }
+        let d = d2.sqrt();
+        let k = if d < rad {
+            (1.0 - d2 / (rad * rad)).sqrt()
+        } else {
+            0.0
+        };
+        let z = self.za + t * (self.zb - self.za) - self.r * k;
+        Some((z, 0.45 + 0.55 * k, (lim - d).min(1.0)))
+    }
+}
+
+/// The principal point in supersampled pixels: the image centre, or the
+/// point that puts `camera.center_on` (on the table top) there.
+fn principal_point(
+    camera: &CameraConfig,
+    cell: &CellConfig,
+    pose: &Isometry3<f64>,
+    fx: f64,
+    (sw, sh): (usize, usize),
+) -> Result<(f64, f64)> {
+    let (mut cx, mut cy) = (sw as f64 / 2.0, sh as f64 / 2.0);
+    if let Some(c) = camera.center_on {
+        let r = pose.rotation.to_rotation_matrix();
+        let t = pose.translation.vector;
+        let p = r.inverse() * (Vector3::new(c[0], c[1], cell.table_top_z) - t);
+        if p.z <= 0.05 {
+            return Err(Error::InvalidConfig {
+                what: "camera.center_on".into(),
+                reason: format!("({}, {}) is behind the head camera", c[0], c[1]),
+            });
+        }
+        cx -= fx * p.x / p.z;
+        cy -= fx * p.y / p.z;
+    }
+    Ok((cx, cy))
+}
+
+/// The cloth's colours shaded by layer count: `MAX_COUNT + 1` shades for
+/// each of the four cloth colours.
+fn cloth_lut() -> Vec<[u8; 3]> {
+    let mut lut = Vec::with_capacity(4 * (MAX_COUNT + 1));
+    for base in colours::CLOTH {
+        for n in 0..=MAX_COUNT {
+            let s = layer_shade(n);
+            lut.push(base.map(|v| (v as f32 * s).round().clamp(0.0, 255.0) as u8));
+        }
+    }
+    lut
+}
+
 impl Renderer {
     /// A renderer for `camera`, whose optical frame is at `pose` (camera to
     /// WAIST), looking at the cell `cell`.
@@ -380,18 +521,7 @@ impl Renderer {
             }
         }
         let t = pose.translation.vector;
-        let (mut cx, mut cy) = (sw as f64 / 2.0, sh as f64 / 2.0);
-        if let Some(c) = camera.center_on {
-            let p = r.inverse() * (Vector3::new(c[0], c[1], cell.table_top_z) - t);
-            if p.z <= 0.05 {
-                return Err(Error::InvalidConfig {
-                    what: "camera.center_on".into(),
-                    reason: format!("({}, {}) is behind the head camera", c[0], c[1]),
-                });
-            }
-            cx -= fx * p.x / p.z;
-            cy -= fx * p.y / p.z;
-        }
+        let (cx, cy) = principal_point(camera, cell, pose, fx, (sw, sh))?;
         let mut rr = Renderer {
             w,
             h,
@@ -419,13 +549,37 @@ impl Renderer {
             sorted_for: Vec::new(),
             tri_class: Vec::new(),
             class_for: None,
-            lut: Vec::new(),
+            lut: cloth_lut(),
             layer: Vec::new(),
             cached: None,
         };
-        // Background by ray casting.
+        rr.cast_background(pose, cell, fx, (cx, cy));
+        // Which image winding a face-up triangle has.
+        let z = cell.table_top_z;
+        let a = rr.project_fixed([0.30, 0.0, z]);
+        let b = rr.project_fixed([0.31, 0.0, z]);
+        let c = rr.project_fixed([0.31, 0.01, z]);
+        if let (Some(a), Some(b), Some(c)) = (a, b, c) {
+            rr.front_sign = orient(a, b, c).signum();
+        }
+        Ok(rr)
+    }
+
+    /// The background (table, its edge, floor and wall) by casting one ray
+    /// per supersampled pixel from the camera at `pose`, with focal length
+    /// `fx` and principal point `(cx, cy)` in supersampled pixels.
+    fn cast_background(
+        &mut self,
+        pose: &Isometry3<f64>,
+        cell: &CellConfig,
+        fx: f64,
+        (cx, cy): (f64, f64),
+    ) {
+        let r = pose.rotation.to_rotation_matrix();
+        let t = pose.translation.vector;
         let o = Point3::new(t.x, t.y, t.z);
-        for j in 0..sh {
+        let sw = self.sw;
+        for j in 0..self.sh {
             for i in 0..sw {
                 let dc = Vector3::new((i as f64 + 0.5 - cx) / fx, (j as f64 + 0.5 - cy) / fx, 1.0);
                 let d = r * dc;
@@ -448,26 +602,9 @@ impl Renderer {
                 } else {
                     colours::WALL
                 };
-                rr.background[j * sw + i] = c;
+                self.background[j * sw + i] = c;
             }
         }
-        // Which image winding a face-up triangle has.
-        let z = cell.table_top_z;
-        let a = rr.project_fixed([0.30, 0.0, z]);
-        let b = rr.project_fixed([0.31, 0.0, z]);
-        let c = rr.project_fixed([0.31, 0.01, z]);
-        if let (Some(a), Some(b), Some(c)) = (a, b, c) {
-            rr.front_sign = orient(a, b, c).signum();
-        }
-        let mut lut = Vec::with_capacity(4 * (MAX_COUNT + 1));
-        for base in colours::CLOTH {
-            for n in 0..=MAX_COUNT {
-                let s = layer_shade(n);
-                lut.push(base.map(|v| (v as f32 * s).round().clamp(0.0, 255.0) as u8));
-            }
-        }
-        rr.lut = lut;
-        Ok(rr)
     }
 
     #[inline]
@@ -704,10 +841,22 @@ impl Renderer {
         if capsules.is_empty() {
             return;
         }
-        let s = self.ss as f32;
-        let (fx, cx, cy) = (self.fx / s, self.cx / s, self.cy / s);
-        let (w, h) = (self.w, self.h);
         self.depth.fill(f32::INFINITY);
+        self.order_capsules(capsules);
+        let order = std::mem::take(&mut self.order);
+        for &(_, k, a, b) in &order {
+            let cap = &capsules[k];
+            let s = self.ss as f32;
+            let p = ProjectedCapsule::new(cap, a, b, (self.fx / s, self.cx / s, self.cy / s));
+            self.draw_capsule(&p, out);
+        }
+        self.order = order;
+    }
+
+    /// Puts the capsules' ends in camera coordinates, clipped to the near
+    /// plane, into `self.order`, far first (so that rims blend over what
+    /// lies behind them).
+    fn order_capsules(&mut self, capsules: &[Capsule]) {
         self.order.clear();
         for (k, cap) in capsules.iter().enumerate() {
             let mut a = self.to_camera(cap.a.map(|v| v as f32));
@@ -715,7 +864,6 @@ impl Renderer {
             if a[2] < NEAR && b[2] < NEAR {
                 continue;
             }
-            // Clip to the near plane.
             if a[2] < NEAR || b[2] < NEAR {
                 let (lo, hi) = if a[2] < NEAR {
                     (&mut a, b)
@@ -729,86 +877,50 @@ impl Renderer {
             }
             self.order.push((a[2] + b[2], k, a, b));
         }
-        // Far first, so rims blend over what lies behind them.
         self.order
             .sort_by(|p, q| q.0.total_cmp(&p.0).then(p.1.cmp(&q.1)));
-        for &(_, k, a, b) in &self.order {
-            let cap = &capsules[k];
-            let r = cap.radius as f32;
-            let pa = [fx * a[0] / a[2] + cx, fx * a[1] / a[2] + cy];
-            let pb = [fx * b[0] / b[2] + cx, fx * b[1] / b[2] + cy];
-            let ra = r * fx / a[2];
-            let rb = r * fx / b[2];
-            let big = ra.max(rb) + 1.0;
-            let x0 = ((pa[0] - big).min(pb[0] - big).floor().max(0.0)) as usize;
-            let x1 = (pa[0] + big).max(pb[0] + big).ceil().min(w as f32 - 1.0);
-            let y0 = ((pa[1] - big).min(pb[1] - big).floor().max(0.0)) as usize;
-            let y1 = (pa[1] + big).max(pb[1] + big).ceil().min(h as f32 - 1.0);
-            if x1 < x0 as f32 || y1 < y0 as f32 {
+    }
+
+    /// Draws one projected capsule over `out` (at the output resolution),
+    /// depth tested; its anti-aliased rim blends without writing depth.
+    fn draw_capsule(&mut self, p: &ProjectedCapsule, out: &mut [u8]) {
+        let (w, h) = (self.w, self.h);
+        let big = p.big;
+        let x0 = ((p.pa[0] - big).min(p.pb[0] - big).floor().max(0.0)) as usize;
+        let x1 = (p.pa[0] + big)
+            .max(p.pb[0] + big)
+            .ceil()
+            .min(w as f32 - 1.0);
+        let y0 = ((p.pa[1] - big).min(p.pb[1] - big).floor().max(0.0)) as usize;
+        let y1 = (p.pa[1] + big)
+            .max(p.pb[1] + big)
+            .ceil()
+            .min(h as f32 - 1.0);
+        if x1 < x0 as f32 || y1 < y0 as f32 {
+            return;
+        }
+        for y in y0..=y1 as usize {
+            let py = y as f32 + 0.5;
+            let Some((lo, hi)) = p.row_span(py, x0, x1) else {
                 continue;
-            }
-            let ab = [pb[0] - pa[0], pb[1] - pa[1]];
-            let len2 = ab[0] * ab[0] + ab[1] * ab[1];
-            let inv = if len2 > 1e-6 { 1.0 / len2 } else { 0.0 };
-            let col = cap.colour.map(|v| v as f32);
-            for y in y0..=y1 as usize {
-                let py = y as f32 + 0.5;
-                // The part of the segment within `big` of this row bounds
-                // the pixels to test.
-                let (t0, t1) = if ab[1].abs() < 1e-6 {
-                    if (py - pa[1]).abs() > big {
-                        continue;
-                    }
-                    (0.0, 1.0)
-                } else {
-                    let u = (py - big - pa[1]) / ab[1];
-                    let v = (py + big - pa[1]) / ab[1];
-                    (u.min(v).max(0.0), u.max(v).min(1.0))
+            };
+            for x in lo..=hi {
+                let Some((z, shade, cov)) = p.pixel(x as f32 + 0.5, py) else {
+                    continue;
                 };
-                if t0 > t1 {
+                let i = y * w + x;
+                if z >= self.depth[i] {
                     continue;
                 }
-                let xa = pa[0] + t0 * ab[0];
-                let xb = pa[0] + t1 * ab[0];
-                let lo = ((xa.min(xb) - big).floor().max(x0 as f32)) as usize;
-                let hi = (xa.max(xb) + big).ceil().min(x1);
-                if hi < lo as f32 {
-                    continue;
-                }
-                for x in lo..=hi as usize {
-                    let px = x as f32 + 0.5;
-                    let t = (((px - pa[0]) * ab[0] + (py - pa[1]) * ab[1]) * inv).clamp(0.0, 1.0);
-                    let qx = pa[0] + t * ab[0] - px;
-                    let qy = pa[1] + t * ab[1] - py;
-                    let rad = ra + t * (rb - ra);
-                    let d2 = qx * qx + qy * qy;
-                    let lim = rad + 0.5;
-                    if d2 >= lim * lim {
-                        continue;
+                let o = &mut out[i * 3..i * 3 + 3];
+                if cov >= 1.0 {
+                    self.depth[i] = z;
+                    for (o, &col) in o.iter_mut().zip(&p.col) {
+                        *o = (col * shade) as u8;
                     }
-                    let d = d2.sqrt();
-                    let k = if d < rad {
-                        (1.0 - d2 / (rad * rad)).sqrt()
-                    } else {
-                        0.0
-                    };
-                    let z = a[2] + t * (b[2] - a[2]) - r * k;
-                    let i = y * w + x;
-                    if z >= self.depth[i] {
-                        continue;
-                    }
-                    let shade = 0.45 + 0.55 * k;
-                    let cov = (lim - d).min(1.0);
-                    let o = &mut out[i * 3..i * 3 + 3];
-                    if cov >= 1.0 {
-                        self.depth[i] = z;
-                        for c in 0..3 {
-                            o[c] = (col[c] * shade) as u8;
-                        }
-                    } else {
-                        for c in 0..3 {
-                            o[c] = (o[c] as f32 * (1.0 - cov) + col[c] * shade * cov) as u8;
-                        }
+                } else {
+                    for (o, &col) in o.iter_mut().zip(&p.col) {
+                        *o = (*o as f32 * (1.0 - cov) + col * shade * cov) as u8;
                     }
                 }
             }
