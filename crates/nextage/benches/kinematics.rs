@@ -9,7 +9,7 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use nalgebra::{Isometry3, Matrix6xX};
-use nextage::{Arm, IkOptions, IkTarget, NamedPose, Nextage};
+use nextage::{Arm, Chain, IkOptions, IkTarget, NamedPose, Nextage};
 
 /// Median per-call time in microseconds of `f`, over `batches` batches of
 /// `reps` calls each (after one warm-up batch).
@@ -53,19 +53,7 @@ fn main() {
     let init = NamedPose::Initial.joints();
     let chain = robot.arm_chain_with_chest(Arm::Right);
     let mut rng = Lcg(42);
-
-    // Joint states near the initial pose (chest first, 7 joints).
-    let states: Vec<[f64; 7]> = (0..64)
-        .map(|_| {
-            let mut q = [0.0; 7];
-            q[0] = 0.05 * rng.next();
-            for k in 0..6 {
-                q[k + 1] = init.rarm[k] + 0.3 * rng.next();
-            }
-            chain.clamp(&mut q);
-            q
-        })
-        .collect();
+    let states = chain_states(chain, &init.rarm, &mut rng);
 
     let fk_us = median_us(201, 20_000, |i| {
         let q = &states[i % states.len()];
@@ -78,55 +66,11 @@ fn main() {
         black_box(chain.jacobian_into(black_box(q), &mut jac).ok());
     });
 
-    // IK: 6-D tool pose targets a few cm and degrees away from a warm start
-    // at the initial pose (arm chain, chest held at 0).
     let opts = IkOptions::default();
-    let mut targets: Vec<IkTarget> = Vec::new();
-    let mut iterations = 0usize;
-    let mut converged = 0usize;
-    while targets.len() < 64 {
-        let mut q = init.rarm;
-        for v in q.iter_mut() {
-            *v += 0.1 * rng.next();
-        }
-        let Ok(pose) = robot.tool_pose(Arm::Right, &q, 0.0) else {
-            continue;
-        };
-        let t = IkTarget::Pose(pose);
-        if let Ok(r) = robot.solve_ik(Arm::Right, &t, &init.rarm, 0.0, &opts) {
-            iterations += r.iterations;
-            converged += usize::from(r.converged);
-        }
-        targets.push(t);
-    }
-    let ik_us = median_us(101, 2_000, |i| {
-        let t = &targets[i % targets.len()];
-        black_box(
-            robot
-                .solve_ik(Arm::Right, black_box(t), &init.rarm, 0.0, &opts)
-                .ok(),
-        );
-    });
-
-    // 5-D pointing-down targets on the table-top workspace, for reference.
-    let down: Vec<IkTarget> = (0..64)
-        .map(|_| {
-            let p = nalgebra::Point3::new(
-                0.325 + 0.03 * rng.next(),
-                -0.18 + 0.03 * rng.next(),
-                -0.12 + 0.03 * rng.next(),
-            );
-            IkTarget::pointing_down(p)
-        })
-        .collect();
-    let ik5_us = median_us(51, 1_000, |i| {
-        let t = &down[i % down.len()];
-        black_box(
-            robot
-                .solve_ik(Arm::Right, black_box(t), &init.rarm, 0.0, &opts)
-                .ok(),
-        );
-    });
+    let warm = pose_targets(&robot, &init.rarm, &mut rng, &opts);
+    let ik_us = time_ik(&robot, &warm.targets, &init.rarm, (101, 2_000), &opts);
+    let down = down_targets(&mut rng);
+    let ik5_us = time_ik(&robot, &down, &init.rarm, (51, 1_000), &opts);
 
     let fk_all_q = robot.model_position(&init);
     let mut poses: Vec<Isometry3<f64>> = Vec::new();
@@ -140,10 +84,11 @@ fn main() {
     });
 
     println!(
-        "arm chain WAIST -> RARM tool: {} joints; IK warm starts: {converged}/{} converged, {:.2} iterations on average",
+        "arm chain WAIST -> RARM tool: {} joints; IK warm starts: {}/{} converged, {:.2} iterations on average",
         chain.dof(),
-        targets.len(),
-        iterations as f64 / targets.len() as f64
+        warm.converged,
+        warm.targets.len(),
+        warm.iterations as f64 / warm.targets.len() as f64
     );
     println!(
         "fk all {} links: {fk_all_us:.3} us",
@@ -151,4 +96,85 @@ fn main() {
     );
     println!("ik 5-D pointing down from the initial pose: {ik5_us:.3} us");
     println!("fk_us={fk_us:.3} jacobian_us={jacobian_us:.3} ik_us={ik_us:.3}");
+}
+
+/// 64 joint states near the initial pose (chest first, 7 joints).
+fn chain_states(chain: &Chain, rarm: &[f64; 6], rng: &mut Lcg) -> Vec<[f64; 7]> {
+    (0..64)
+        .map(|_| {
+            let mut q = [0.0; 7];
+            q[0] = 0.05 * rng.next();
+            for k in 0..6 {
+                q[k + 1] = rarm[k] + 0.3 * rng.next();
+            }
+            chain.clamp(&mut q);
+            q
+        })
+        .collect()
+}
+
+/// IK targets, and how the solver did on them from the initial pose.
+struct WarmTargets {
+    targets: Vec<IkTarget>,
+    iterations: usize,
+    converged: usize,
+}
+
+/// 64 6-D tool pose targets a few cm and degrees away from a warm start at
+/// the initial pose (arm chain, chest held at 0).
+fn pose_targets(robot: &Nextage, rarm: &[f64; 6], rng: &mut Lcg, opts: &IkOptions) -> WarmTargets {
+    let mut warm = WarmTargets {
+        targets: Vec::new(),
+        iterations: 0,
+        converged: 0,
+    };
+    while warm.targets.len() < 64 {
+        let mut q = *rarm;
+        for v in q.iter_mut() {
+            *v += 0.1 * rng.next();
+        }
+        let Ok(pose) = robot.tool_pose(Arm::Right, &q, 0.0) else {
+            continue;
+        };
+        let t = IkTarget::Pose(pose);
+        if let Ok(r) = robot.solve_ik(Arm::Right, &t, rarm, 0.0, opts) {
+            warm.iterations += r.iterations;
+            warm.converged += usize::from(r.converged);
+        }
+        warm.targets.push(t);
+    }
+    warm
+}
+
+/// 64 5-D pointing-down targets on the table-top workspace, for reference.
+fn down_targets(rng: &mut Lcg) -> Vec<IkTarget> {
+    (0..64)
+        .map(|_| {
+            let p = nalgebra::Point3::new(
+                0.325 + 0.03 * rng.next(),
+                -0.18 + 0.03 * rng.next(),
+                -0.12 + 0.03 * rng.next(),
+            );
+            IkTarget::pointing_down(p)
+        })
+        .collect()
+}
+
+/// Median IK time in microseconds over `targets` from the initial pose,
+/// in `(batches, reps)`.
+fn time_ik(
+    robot: &Nextage,
+    targets: &[IkTarget],
+    rarm: &[f64; 6],
+    (batches, reps): (usize, usize),
+    opts: &IkOptions,
+) -> f64 {
+    median_us(batches, reps, |i| {
+        let t = &targets[i % targets.len()];
+        black_box(
+            robot
+                .solve_ik(Arm::Right, black_box(t), rarm, 0.0, opts)
+                .ok(),
+        );
+    })
 }
