@@ -737,6 +737,43 @@ impl Renderer {
             self.tri_class = tris.iter().map(|t| front_class(cloth, t)).collect();
             self.class_for = Some((*cloth.spec(), tris.len()));
         }
+        self.project_vertices(cloth);
+        self.sort_triangles(tris, cloth.orders());
+        self.class.fill(0);
+        self.count.fill(0);
+        let keys = std::mem::take(&mut self.keys);
+        for &key in &keys {
+            let k = (key & 0xffff_ffff) as usize;
+            let t = tris[k];
+            if t.iter().any(|&i| !self.visible[i as usize]) {
+                continue;
+            }
+            let mut p = t.map(|i| self.proj[i as usize]);
+            let area = orient(p[0], p[1], p[2]);
+            if area == 0 {
+                continue;
+            }
+            let front = area.signum() == self.front_sign;
+            if area < 0 {
+                p.swap(1, 2);
+            }
+            let cls = if front { self.tri_class[k] } else { 3 } + 1;
+            self.fill_triangle(p, cls);
+        }
+        self.keys = keys;
+        for i in 0..self.sw * self.sh {
+            let cls = self.class[i];
+            if cls != 0 {
+                let n = (self.count[i] as usize).min(MAX_COUNT);
+                self.colour[i] = self.lut[(cls as usize - 1) * (MAX_COUNT + 1) + n];
+            }
+        }
+    }
+
+    /// Projects the cloth's vertices, each lifted by its layer order and
+    /// lift, to supersampled sub-pixel coordinates (`self.proj`), marking
+    /// those behind the near plane as not visible.
+    fn project_vertices(&mut self, cloth: &Cloth) {
         let n = cloth.len();
         self.proj.resize(n, [0, 0]);
         self.visible.resize(n, false);
@@ -758,79 +795,66 @@ impl Renderer {
                 (v * SUB as f32).round() as i64,
             ];
         }
-        if self.sorted_for.as_slice() != order || self.keys.len() != tris.len() {
-            self.keys.clear();
-            for (k, t) in tris.iter().enumerate() {
-                let o = t.iter().map(|&i| order[i as usize]).max().unwrap_or(0);
-                self.keys.push(((o as u64) << 32) | k as u64);
-            }
-            self.keys.sort_unstable();
-            self.sorted_for.clear();
-            self.sorted_for.extend_from_slice(order);
+    }
+
+    /// Orders the triangles bottom layer first (by their highest vertex
+    /// order, then index) into `self.keys`, unless the layer orders are
+    /// those of the last call.
+    fn sort_triangles(&mut self, tris: &[[u32; 3]], order: &[u32]) {
+        if self.sorted_for.as_slice() == order && self.keys.len() == tris.len() {
+            return;
         }
-        self.class.fill(0);
-        self.count.fill(0);
+        self.keys.clear();
+        for (k, t) in tris.iter().enumerate() {
+            let o = t.iter().map(|&i| order[i as usize]).max().unwrap_or(0);
+            self.keys.push(((o as u64) << 32) | k as u64);
+        }
+        self.keys.sort_unstable();
+        self.sorted_for.clear();
+        self.sorted_for.extend_from_slice(order);
+    }
+
+    /// Rasterises one triangle (sub-pixel vertices, counter-clockwise in
+    /// the image) with integer edge functions and a top-left fill rule: its
+    /// pixels take class `cls` and one more layer.
+    fn fill_triangle(&mut self, p: [[i64; 2]; 3], cls: u8) {
         let (sw, sh) = (self.sw as i64, self.sh as i64);
-        for &key in &self.keys {
-            let k = (key & 0xffff_ffff) as usize;
-            let t = tris[k];
-            if t.iter().any(|&i| !self.visible[i as usize]) {
-                continue;
-            }
-            let mut p = t.map(|i| self.proj[i as usize]);
-            let area = orient(p[0], p[1], p[2]);
-            if area == 0 {
-                continue;
-            }
-            let front = area.signum() == self.front_sign;
-            if area < 0 {
-                p.swap(1, 2);
-            }
-            let cls = if front { self.tri_class[k] } else { 3 } + 1;
-            let min_x = p.iter().map(|q| q[0]).min().unwrap_or(0);
-            let max_x = p.iter().map(|q| q[0]).max().unwrap_or(0);
-            let min_y = p.iter().map(|q| q[1]).min().unwrap_or(0);
-            let max_y = p.iter().map(|q| q[1]).max().unwrap_or(0);
-            // Pixels whose centre (x * SUB + SUB / 2) may be inside.
-            let x0 = ((min_x - SUB / 2).div_euclid(SUB)).max(0);
-            let x1 = ((max_x - SUB / 2).div_euclid(SUB) + 1).min(sw - 1);
-            let y0 = ((min_y - SUB / 2).div_euclid(SUB)).max(0);
-            let y1 = ((max_y - SUB / 2).div_euclid(SUB) + 1).min(sh - 1);
-            if x0 > x1 || y0 > y1 {
-                continue;
-            }
-            let edges = [(p[1], p[2]), (p[2], p[0]), (p[0], p[1])];
-            let bias = edges.map(|(a, b)| if owns(a, b) { 0 } else { -1 });
-            let step_x = edges.map(|(a, b)| -(b[1] - a[1]) * SUB);
-            let step_y = edges.map(|(a, b)| (b[0] - a[0]) * SUB);
-            let start = [x0 * SUB + SUB / 2, y0 * SUB + SUB / 2];
-            let mut row = [0i64; 3];
-            for e in 0..3 {
-                row[e] = edge(edges[e].0, edges[e].1, start) + bias[e];
-            }
-            for y in y0..=y1 {
-                let mut w = row;
-                let base = (y * sw) as usize;
-                for x in x0..=x1 {
-                    if (w[0] | w[1] | w[2]) >= 0 {
-                        let i = base + x as usize;
-                        self.class[i] = cls;
-                        self.count[i] = self.count[i].saturating_add(1);
-                    }
-                    for e in 0..3 {
-                        w[e] += step_x[e];
-                    }
+        let min_x = p.iter().map(|q| q[0]).min().unwrap_or(0);
+        let max_x = p.iter().map(|q| q[0]).max().unwrap_or(0);
+        let min_y = p.iter().map(|q| q[1]).min().unwrap_or(0);
+        let max_y = p.iter().map(|q| q[1]).max().unwrap_or(0);
+        // Pixels whose centre (x * SUB + SUB / 2) may be inside.
+        let x0 = ((min_x - SUB / 2).div_euclid(SUB)).max(0);
+        let x1 = ((max_x - SUB / 2).div_euclid(SUB) + 1).min(sw - 1);
+        let y0 = ((min_y - SUB / 2).div_euclid(SUB)).max(0);
+        let y1 = ((max_y - SUB / 2).div_euclid(SUB) + 1).min(sh - 1);
+        if x0 > x1 || y0 > y1 {
+            return;
+        }
+        let edges = [(p[1], p[2]), (p[2], p[0]), (p[0], p[1])];
+        let bias = edges.map(|(a, b)| if owns(a, b) { 0 } else { -1 });
+        let step_x = edges.map(|(a, b)| -(b[1] - a[1]) * SUB);
+        let step_y = edges.map(|(a, b)| (b[0] - a[0]) * SUB);
+        let start = [x0 * SUB + SUB / 2, y0 * SUB + SUB / 2];
+        let mut row = [0i64; 3];
+        for e in 0..3 {
+            row[e] = edge(edges[e].0, edges[e].1, start) + bias[e];
+        }
+        for y in y0..=y1 {
+            let mut w = row;
+            let base = (y * sw) as usize;
+            for x in x0..=x1 {
+                if (w[0] | w[1] | w[2]) >= 0 {
+                    let i = base + x as usize;
+                    self.class[i] = cls;
+                    self.count[i] = self.count[i].saturating_add(1);
                 }
                 for e in 0..3 {
-                    row[e] += step_y[e];
+                    w[e] += step_x[e];
                 }
             }
-        }
-        for i in 0..self.sw * self.sh {
-            let cls = self.class[i];
-            if cls != 0 {
-                let n = (self.count[i] as usize).min(MAX_COUNT);
-                self.colour[i] = self.lut[(cls as usize - 1) * (MAX_COUNT + 1) + n];
+            for e in 0..3 {
+                row[e] += step_y[e];
             }
         }
     }
