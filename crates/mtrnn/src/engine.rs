@@ -222,65 +222,33 @@ pub(crate) fn backward<T: Float>(
     let (n, n_io) = (model.n, model.n_io);
     let d = &model.dense;
     let np = d.np;
-    let bc = ws.bc;
-    let steps = ws.steps;
+    let (bc, steps) = (ws.bc, ws.steps);
     let row = bc * np;
-    let two_scale = scale + scale;
-    resize(&mut grads.w, n * np);
-    resize(&mut grads.b, np);
-    resize(&mut grads.u0, row);
-    grads.w.iter_mut().for_each(|v| *v = T::ZERO);
-    grads.b.iter_mut().for_each(|v| *v = T::ZERO);
-    grads.input.clear();
+    reset_grads(grads, n * np, np, row);
     if want_input {
         grads.input = seqs.iter().map(|s| vec![T::ZERO; s.len() * n_io]).collect();
     }
     resize(&mut ws.delta, steps * row);
     ws.gu_next.iter_mut().for_each(|v| *v = T::ZERO);
+    let loss = Loss {
+        weights: loss_w,
+        two_scale: scale + scale,
+    };
 
     for s in (1..=steps).rev() {
-        if s < steps {
+        let has_next = s < steps;
+        if has_next {
             ws.gx.iter_mut().for_each(|v| *v = T::ZERO);
             let dnext = &ws.delta[s * row..(s + 1) * row];
             T::gemm_acc(bc, np, n, dnext, np, 1, &d.w, np, &mut ws.gx, np);
         }
         let r = mix.at(s);
-        let has_next = s < steps;
         for (b, seq) in seqs.iter().enumerate() {
             let yb = &ws.y[s * row + b * np..s * row + (b + 1) * np];
-            let gxb = &ws.gx[b * np..(b + 1) * np];
-            let valid = s < seq.len();
-            // g: the gradient reaching y(s), unit by unit.
+            let gxb = has_next.then(|| &ws.gx[b * np..(b + 1) * np]);
             let g = &mut ws.g[..np];
-            let w_s = seq.step_weight(s);
-            for k in 0..n_io {
-                // Loss term: y(s) is compared with o(s) while s < len.
-                let mut g_loss = T::ZERO;
-                if valid {
-                    let w = loss_w.map_or(T::ONE, |w| w[k]) * w_s;
-                    g_loss = two_scale * w * (yb[k] - seq.row(s)[k]);
-                }
-                let mut gk = g_loss;
-                if has_next {
-                    gk += r[k] * gxb[k];
-                }
-                if want_input && valid {
-                    // o(s) is both the target at s and (a share 1-r of) the input at s.
-                    let g_in = if has_next {
-                        (T::ONE - r[k]) * gxb[k]
-                    } else {
-                        T::ZERO
-                    };
-                    grads.input[b][s * n_io + k] = g_in - g_loss;
-                }
-                g[k] = gk;
-            }
-            if has_next {
-                g[n_io..n].copy_from_slice(&gxb[n_io..n]);
-            } else {
-                g[n_io..n].fill(T::ZERO);
-            }
-            g[n..].fill(T::ZERO);
+            let input = grads.input.get_mut(b).map(Vec::as_mut_slice);
+            output_grad(g, yb, gxb, (seq, s), r, &loss, input, (n_io, n));
             let db = &mut ws.delta[(s - 1) * row + b * np..(s - 1) * row + (b + 1) * np];
             T::adjoint_row(
                 g,
@@ -294,10 +262,88 @@ pub(crate) fn backward<T: Float>(
         }
         std::mem::swap(&mut ws.gu, &mut ws.gu_next);
     }
+    initial_state_grads(model, ws, grads, want_input);
+    weight_grads(model, ws, grads);
+}
 
-    // t = 0.
+/// The loss's per-channel weights (`None`: all 1) and twice its scale.
+struct Loss<'a, T> {
+    weights: Option<&'a [T]>,
+    two_scale: T,
+}
+
+/// Sizes the gradient buffers and zeroes the weights' and biases'.
+fn reset_grads<T: Float>(grads: &mut ChunkGrads<T>, n_w: usize, np: usize, row: usize) {
+    resize(&mut grads.w, n_w);
+    resize(&mut grads.b, np);
+    resize(&mut grads.u0, row);
+    grads.w.iter_mut().for_each(|v| *v = T::ZERO);
+    grads.b.iter_mut().for_each(|v| *v = T::ZERO);
+    grads.input.clear();
+}
+
+/// The gradient `g` reaching one sequence's `y(s)`, unit by unit: the loss
+/// term while `s` is within the sequence, plus what `x(s)` passes back
+/// from the next step (`gxb`, `None` at the last step), the IO units' a
+/// share `r` of it (the rest went to the observed input). With `input`,
+/// the observed value's gradient at `s` (as target and as input) is
+/// written there too.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn output_grad<T: Float>(
+    g: &mut [T],
+    yb: &[T],
+    gxb: Option<&[T]>,
+    (seq, s): (&Sequence<T>, usize),
+    r: &[T],
+    loss: &Loss<'_, T>,
+    mut input: Option<&mut [T]>,
+    (n_io, n): (usize, usize),
+) {
+    let valid = s < seq.len();
+    let w_s = seq.step_weight(s);
+    for k in 0..n_io {
+        // Loss term: y(s) is compared with o(s) while s < len.
+        let mut g_loss = T::ZERO;
+        if valid {
+            let w = loss.weights.map_or(T::ONE, |w| w[k]) * w_s;
+            g_loss = loss.two_scale * w * (yb[k] - seq.row(s)[k]);
+        }
+        let mut gk = g_loss;
+        if let Some(gxb) = gxb {
+            gk += r[k] * gxb[k];
+        }
+        if let (Some(input), true) = (input.as_deref_mut(), valid) {
+            // o(s) is both the target at s and (a share 1-r of) the input at s.
+            let g_in = match gxb {
+                Some(gxb) => (T::ONE - r[k]) * gxb[k],
+                None => T::ZERO,
+            };
+            input[s * n_io + k] = g_in - g_loss;
+        }
+        g[k] = gk;
+    }
+    match gxb {
+        Some(gxb) => g[n_io..n].copy_from_slice(&gxb[n_io..n]),
+        None => g[n_io..n].fill(T::ZERO),
+    }
+    g[n..].fill(T::ZERO);
+}
+
+/// `dL/dU(0)` (through the leak and, for the context units, through X(0))
+/// and, when asked for, the observed inputs' gradient at t = 0.
+fn initial_state_grads<T: Float>(
+    model: &Mtrnn<T>,
+    ws: &mut Workspace<T>,
+    grads: &mut ChunkGrads<T>,
+    want_input: bool,
+) {
+    let (n, n_io) = (model.n, model.n_io);
+    let d = &model.dense;
+    let np = d.np;
+    let (bc, row) = (ws.bc, ws.bc * np);
     ws.gx.iter_mut().for_each(|v| *v = T::ZERO);
-    if steps > 0 {
+    if ws.steps > 0 {
         T::gemm_acc(bc, np, n, &ws.delta[..row], np, 1, &d.w, np, &mut ws.gx, np);
     }
     for b in 0..bc {
@@ -315,16 +361,21 @@ pub(crate) fn backward<T: Float>(
             }
         }
     }
+}
 
-    // dW = sum_s D(s)^T X(s-1): one GEMM with k = S * bc; db = column sums.
-    if steps > 0 {
-        let rows = steps * bc;
-        T::gemm_acc(n, np, rows, &ws.delta, 1, np, &ws.x, np, &mut grads.w, np);
-        for p in 0..rows {
-            let dp = &ws.delta[p * np..(p + 1) * np];
-            for (g, &v) in grads.b.iter_mut().zip(dp) {
-                *g += v;
-            }
+/// `dW = sum_s D(s)^T X(s-1)`: one GEMM with `k = S * bc`; `db`: the
+/// column sums of D.
+fn weight_grads<T: Float>(model: &Mtrnn<T>, ws: &Workspace<T>, grads: &mut ChunkGrads<T>) {
+    if ws.steps == 0 {
+        return;
+    }
+    let (n, np) = (model.n, model.dense.np);
+    let rows = ws.steps * ws.bc;
+    T::gemm_acc(n, np, rows, &ws.delta, 1, np, &ws.x, np, &mut grads.w, np);
+    for p in 0..rows {
+        let dp = &ws.delta[p * np..(p + 1) * np];
+        for (g, &v) in grads.b.iter_mut().zip(dp) {
+            *g += v;
         }
     }
 }
