@@ -33,7 +33,7 @@ use foldsim::record::mix_seed;
 use foldsim::{ShirtPosition, SlipMode, Subtask};
 use indicatif::{ProgressBar, ProgressStyle};
 use mtrnn::Mtrnn;
-use sequencer::{ChannelLayout, Dataset, Normaliser, Role, TaskSet};
+use sequencer::{ChannelLayout, Dataset, Normaliser, Pattern, Role, TaskSet};
 use serde::Serialize;
 
 pub use config::{Budget, CaeStage, DataConfig, ExperimentConfig, Layout, MtrnnStage, TrialConfig};
@@ -856,35 +856,65 @@ impl Experiment {
     /// Every trial of the run, with its kind: 0 test, 1 training pattern,
     /// 2 recovery, 3 the same slip without recovery, 4 blind.
     fn trial_specs(&self) -> Result<Vec<(usize, TrialSpec)>> {
-        let c = &self.config;
         let test_patterns: Vec<_> = self.tasks.patterns_with_role(Role::Test).collect();
-        let train_patterns: Vec<_> = self.tasks.patterns_with_role(Role::Train).collect();
-        let mut specs = Vec::new();
-        // Test trials: spread over the test positions.
-        let pos = &c.data.test_positions;
-        for i in 0..c.trials.test_trials {
-            let p = &pos[i % pos.len()];
-            let pat = test_patterns[i % test_patterns.len()];
-            specs.push((
-                0,
-                TrialSpec {
-                    label: format!("test {} at {}", pat.name, p.label),
-                    pattern: pat.name.clone(),
-                    subtasks: data::subtasks_of(pat)?,
-                    position: self.jittered(p, i / pos.len(), 1),
-                    slip: None,
-                    recover: false,
-                    keep_frames: i == 1 % c.trials.test_trials.max(1) && self.options.figures,
-                },
-            ));
+        let mut specs = self.test_specs(&test_patterns)?;
+        specs.extend(self.train_specs()?);
+        if let Some(pat) = test_patterns.first() {
+            specs.extend(self.recovery_specs(pat)?);
         }
+        if self.config.trials.blind_ablation {
+            // The same trials as the test pattern's (same positions, same
+            // shirt shifts, same count), with the camera cut off.
+            let blind: Vec<_> = specs
+                .iter()
+                .filter(|(kind, _)| *kind == 0)
+                .map(|(_, spec)| TrialSpec {
+                    label: spec.label.replacen("test", "blind", 1),
+                    keep_frames: false,
+                    ..spec.clone()
+                })
+                .collect();
+            specs.extend(blind.into_iter().map(|spec| (BLIND, spec)));
+        }
+        Ok(specs)
+    }
+
+    /// The test trials, spread over the test positions and patterns (kind 0).
+    fn test_specs(&self, test_patterns: &[&Pattern]) -> Result<Vec<(usize, TrialSpec)>> {
+        let c = &self.config;
+        let pos = &c.data.test_positions;
+        (0..c.trials.test_trials)
+            .map(|i| {
+                let p = &pos[i % pos.len()];
+                let pat = test_patterns[i % test_patterns.len()];
+                Ok((
+                    0,
+                    TrialSpec {
+                        label: format!("test {} at {}", pat.name, p.label),
+                        pattern: pat.name.clone(),
+                        subtasks: data::subtasks_of(pat)?,
+                        position: self.jittered(p, i / pos.len(), 1),
+                        slip: None,
+                        recover: false,
+                        keep_frames: i == 1 % c.trials.test_trials.max(1) && self.options.figures,
+                    },
+                ))
+            })
+            .collect()
+    }
+
+    /// The training patterns' trials at the training positions tried
+    /// (kind 1).
+    fn train_specs(&self) -> Result<Vec<(usize, TrialSpec)>> {
+        let c = &self.config;
         let tried = |p: &&ShirtPosition| {
             c.trials
                 .train_trial_positions
                 .as_ref()
                 .is_none_or(|l| l.contains(&p.label))
         };
-        for pat in &train_patterns {
+        let mut specs = Vec::new();
+        for pat in self.tasks.patterns_with_role(Role::Train) {
             for p in c.data.train_positions.iter().filter(tried) {
                 for i in 0..c.trials.train_trials_per_sequence {
                     specs.push((
@@ -902,54 +932,45 @@ impl Experiment {
                 }
             }
         }
-        // Recovery: a slip in one single-arm subtask of the test pattern,
-        // with recovery and, as a baseline, without.
-        if let Some(pat) = test_patterns.first() {
-            let subtasks = data::subtasks_of(pat)?;
-            let single: Vec<usize> = (0..subtasks.len())
-                .filter(|&k| subtasks[k].arms().len() == 1)
-                .collect();
-            for i in 0..c.trials.recovery_trials {
-                let p = &pos[i % pos.len()];
-                let k = single[i % single.len()];
-                for (kind, recover) in [(2, true), (3, false)] {
-                    specs.push((
-                        kind,
-                        TrialSpec {
-                            label: format!(
-                                "slip in {} ({}) at {}{}",
-                                subtasks[k],
-                                pat.name,
-                                p.label,
-                                if recover { ", recovering" } else { "" }
-                            ),
-                            pattern: pat.name.clone(),
-                            subtasks: subtasks.clone(),
-                            position: self.jittered(p, i / pos.len() + 1, 3),
-                            slip: Some(SlipPlan {
-                                subtask: k,
-                                mode: SlipMode::HoldNothing,
-                            }),
-                            recover,
-                            keep_frames: false,
-                        },
-                    ));
-                }
+        Ok(specs)
+    }
+
+    /// A slip in one single-arm subtask of the test pattern `pat`, with
+    /// recovery (kind 2) and, as a baseline, without (kind 3).
+    fn recovery_specs(&self, pat: &Pattern) -> Result<Vec<(usize, TrialSpec)>> {
+        let c = &self.config;
+        let pos = &c.data.test_positions;
+        let subtasks = data::subtasks_of(pat)?;
+        let single: Vec<usize> = (0..subtasks.len())
+            .filter(|&k| subtasks[k].arms().len() == 1)
+            .collect();
+        let mut specs = Vec::new();
+        for i in 0..c.trials.recovery_trials {
+            let p = &pos[i % pos.len()];
+            let k = single[i % single.len()];
+            for (kind, recover) in [(2, true), (3, false)] {
+                specs.push((
+                    kind,
+                    TrialSpec {
+                        label: format!(
+                            "slip in {} ({}) at {}{}",
+                            subtasks[k],
+                            pat.name,
+                            p.label,
+                            if recover { ", recovering" } else { "" }
+                        ),
+                        pattern: pat.name.clone(),
+                        subtasks: subtasks.clone(),
+                        position: self.jittered(p, i / pos.len() + 1, 3),
+                        slip: Some(SlipPlan {
+                            subtask: k,
+                            mode: SlipMode::HoldNothing,
+                        }),
+                        recover,
+                        keep_frames: false,
+                    },
+                ));
             }
-        }
-        if c.trials.blind_ablation {
-            // The same trials as the test pattern's (same positions, same
-            // shirt shifts, same count), with the camera cut off.
-            let blind: Vec<_> = specs
-                .iter()
-                .filter(|(kind, _)| *kind == 0)
-                .map(|(_, spec)| TrialSpec {
-                    label: spec.label.replacen("test", "blind", 1),
-                    keep_frames: false,
-                    ..spec.clone()
-                })
-                .collect();
-            specs.extend(blind.into_iter().map(|spec| (BLIND, spec)));
         }
         Ok(specs)
     }

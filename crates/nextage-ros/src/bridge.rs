@@ -395,29 +395,30 @@ impl Bridge {
     }
 }
 
+/// A task of the bridge's runtime.
+type Task = tokio::task::JoinHandle<()>;
+
 impl Inner {
+    /// Subscribes the joint states and the camera, and starts the tasks
+    /// that keep the latest of each, watch the master and catch Ctrl-C.
     fn start(inner: &Arc<Inner>) -> Result<()> {
-        let c = &inner.config;
-        let joints = inner
+        let joints = Inner::watch_joint_states(inner)?;
+        let images = Inner::watch_images(inner)?;
+        let master = Inner::watch_master(inner);
+        let interrupt = Inner::watch_interrupt(inner);
+        lock(&inner.tasks).extend([joints, images, master, interrupt]);
+        Ok(())
+    }
+
+    /// Keeps the latest joint state message, by joint name.
+    fn watch_joint_states(inner: &Arc<Inner>) -> Result<Task> {
+        let topic = &inner.config.joint_states_topic;
+        let mut joints = inner
             .runtime
-            .block_on(
-                inner
-                    .node
-                    .subscribe::<sensor_msgs::JointState>(&c.joint_states_topic, 10),
-            )
-            .map_err(|e| Error::Ros(format!("cannot subscribe {}: {e}", c.joint_states_topic)))?;
-        let images = inner
-            .runtime
-            .block_on(
-                inner
-                    .node
-                    .subscribe::<sensor_msgs::Image>(&c.camera.topic, 2),
-            )
-            .map_err(|e| Error::Ros(format!("cannot subscribe {}: {e}", c.camera.topic)))?;
-        let weak = Arc::downgrade(inner);
-        let mut joints = joints;
-        let w = weak.clone();
-        let t1 = inner.runtime.spawn(async move {
+            .block_on(inner.node.subscribe::<sensor_msgs::JointState>(topic, 10))
+            .map_err(|e| Error::Ros(format!("cannot subscribe {topic}: {e}")))?;
+        let w = Arc::downgrade(inner);
+        Ok(inner.runtime.spawn(async move {
             while let Some(m) = joints.next().await {
                 let Some(inner) = w.upgrade() else { break };
                 let Ok(m) = m else { continue };
@@ -437,10 +438,19 @@ impl Inner {
                 drop(s);
                 inner.arrived.notify_all();
             }
-        });
-        let mut images = images;
-        let w = weak.clone();
-        let t2 = inner.runtime.spawn(async move {
+        }))
+    }
+
+    /// Keeps the latest camera frame, converted (or the fault that kept
+    /// it from converting).
+    fn watch_images(inner: &Arc<Inner>) -> Result<Task> {
+        let topic = &inner.config.camera.topic;
+        let mut images = inner
+            .runtime
+            .block_on(inner.node.subscribe::<sensor_msgs::Image>(topic, 2))
+            .map_err(|e| Error::Ros(format!("cannot subscribe {topic}: {e}")))?;
+        let w = Arc::downgrade(inner);
+        Ok(inner.runtime.spawn(async move {
             while let Some(m) = images.next().await {
                 let Some(inner) = w.upgrade() else { break };
                 let frame = match m {
@@ -460,10 +470,15 @@ impl Inner {
                 drop(s);
                 inner.arrived.notify_all();
             }
-        });
-        let w = weak.clone();
-        let every = Duration::from_secs_f64(c.master_check_s);
-        let t3 = inner.runtime.spawn(async move {
+        }))
+    }
+
+    /// Asks the master for its topics every `master_check_s`, keeping the
+    /// error when it does not answer in that time.
+    fn watch_master(inner: &Arc<Inner>) -> Task {
+        let w = Arc::downgrade(inner);
+        let every = Duration::from_secs_f64(inner.config.master_check_s);
+        inner.runtime.spawn(async move {
             loop {
                 tokio::time::sleep(every).await;
                 let Some(inner) = w.upgrade() else { break };
@@ -481,18 +496,20 @@ impl Inner {
                     inner.arrived.notify_all();
                 }
             }
-        });
-        let w = weak;
-        let t4 = inner.runtime.spawn(async move {
+        })
+    }
+
+    /// Marks the bridge interrupted on Ctrl-C.
+    fn watch_interrupt(inner: &Arc<Inner>) -> Task {
+        let w = Arc::downgrade(inner);
+        inner.runtime.spawn(async move {
             if tokio::signal::ctrl_c().await.is_ok() {
                 if let Some(inner) = w.upgrade() {
                     inner.interrupted.store(true, Ordering::SeqCst);
                     inner.arrived.notify_all();
                 }
             }
-        });
-        lock(&inner.tasks).extend([t1, t2, t3, t4]);
-        Ok(())
+        })
     }
 
     fn now_s(&self) -> f64 {
