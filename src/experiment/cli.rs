@@ -64,7 +64,9 @@ pub struct Args {
     pub layout: Option<Layout>,
     /// How many demonstrations the MTRNN learns from: `paper` (each
     /// training pattern once at each training position, 12 sequences) or
-    /// `double` (each twice, the second with the shirt shifted by 3-4 mm).
+    /// `double` (each twice, the second with the shirt shifted by 3-4 mm)
+    /// or `scattered` (each once at the four positions and once at each of
+    /// 12 positions drawn over the rectangle they span, 48 sequences).
     /// Not with `--train-position`.
     #[arg(long, value_enum, conflicts_with = "train_positions")]
     pub budget: Option<Budget>,

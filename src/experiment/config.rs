@@ -362,6 +362,14 @@ pub enum Budget {
     /// Two: the second at the position shifted by
     /// [`Budget::SECOND_OFFSETS`] (`p1b`..`p4b`).
     Double,
+    /// Four: one at each training position and the rest at
+    /// [`Budget::SCATTERED`] positions drawn uniformly (seeded by
+    /// [`Budget::SCATTER_SEED`], whatever the data seed) from the rectangle
+    /// the training positions span (`s1`, `s2`, ...), so that the shirt's
+    /// place is a continuous factor the network must read from the camera
+    /// rather than four places it can remember. The test-only positions
+    /// play no part in the draw.
+    Scattered,
 }
 
 impl Budget {
@@ -377,36 +385,65 @@ impl Budget {
         [-0.002, -0.003],
     ];
 
+    /// How many scattered positions [`Budget::Scattered`] adds to the
+    /// four named ones (three demonstrations per named position).
+    pub const SCATTERED: usize = 12;
+
+    /// The seed of [`Budget::Scattered`]'s positions.
+    pub const SCATTER_SEED: u64 = 0x5ca7_7e2d;
+
+    /// Every budget, the smallest first.
+    pub const ALL: [Budget; 3] = [Budget::Paper, Budget::Double, Budget::Scattered];
+
     /// The name used on the command line.
     pub fn name(self) -> &'static str {
         match self {
             Budget::Paper => "paper",
             Budget::Double => "double",
+            Budget::Scattered => "scattered",
         }
     }
 
     /// The positions demonstrated for the MTRNN on `layout`: its training
     /// positions, then for [`Budget::Double`] each once more, shifted,
-    /// labelled with a `b` (coordinates rounded to the micrometre, so that
+    /// labelled with a `b`, or for [`Budget::Scattered`] the scattered
+    /// positions (coordinates rounded to the micrometre, so that
     /// `0.27 + 0.003` is written `0.273`).
     pub fn positions(self, layout: Layout) -> Vec<ShirtPosition> {
         let named = layout.training_positions();
+        let um = |v: f64| (v * 1e6).round() / 1e6;
         let mut all = named.clone();
-        if self == Budget::Double {
-            let um = |v: f64| (v * 1e6).round() / 1e6;
-            all.extend(named.iter().enumerate().map(|(i, p)| {
-                let d = Budget::SECOND_OFFSETS[i % Budget::SECOND_OFFSETS.len()];
-                ShirtPosition::new(format!("{}b", p.label), um(p.x + d[0]), um(p.y + d[1]))
-            }));
+        match self {
+            Budget::Paper => {}
+            Budget::Double => {
+                all.extend(named.iter().enumerate().map(|(i, p)| {
+                    let d = Budget::SECOND_OFFSETS[i % Budget::SECOND_OFFSETS.len()];
+                    ShirtPosition::new(format!("{}b", p.label), um(p.x + d[0]), um(p.y + d[1]))
+                }));
+            }
+            Budget::Scattered => {
+                let (x, y) = super::data::span(&named);
+                let drawn = super::data::scatter(Budget::SCATTERED, x, y, Budget::SCATTER_SEED);
+                all.extend(
+                    drawn
+                        .into_iter()
+                        .enumerate()
+                        .map(|(i, [px, py])| {
+                            ShirtPosition::new(format!("s{}", i + 1), um(px), um(py))
+                        }),
+                );
+            }
         }
         all
     }
 
-    /// Demonstrations per training position.
+    /// Demonstrations per named training position (for
+    /// [`Budget::Scattered`], on average: the scattered ones shared out).
     pub fn per_position(self) -> usize {
         match self {
             Budget::Paper => 1,
             Budget::Double => 2,
+            Budget::Scattered => 1 + Budget::SCATTERED / 4,
         }
     }
 
@@ -428,7 +465,7 @@ impl Budget {
         c.data.train_positions = self.positions(layout);
         c.trials.train_trial_positions = match self {
             Budget::Paper => None,
-            Budget::Double => Some(
+            Budget::Double | Budget::Scattered => Some(
                 layout
                     .training_positions()
                     .into_iter()
@@ -439,20 +476,13 @@ impl Budget {
     }
 
     /// The budget `c`'s training positions make on `layout`, if they are
-    /// one of the two (or a subset, as in the smoke configuration).
+    /// one of [`Budget::ALL`] (or a subset, as in the smoke
+    /// configuration): the smallest whose positions hold them all.
     pub fn of(c: &ExperimentConfig, layout: Layout) -> Option<Budget> {
-        let named = layout.training_positions();
-        let budget = if c.data.train_positions.iter().all(|p| named.contains(p)) {
-            Budget::Paper
-        } else {
-            Budget::Double
-        };
-        let all = budget.positions(layout);
-        c.data
-            .train_positions
-            .iter()
-            .all(|p| all.contains(p))
-            .then_some(budget)
+        Budget::ALL.into_iter().find(|b| {
+            let all = b.positions(layout);
+            c.data.train_positions.iter().all(|p| all.contains(p))
+        })
     }
 }
 
@@ -545,9 +575,8 @@ impl Layout {
     /// positions of one's own.
     pub fn of(c: &ExperimentConfig) -> Option<Layout> {
         [Layout::Default, Layout::Wide].into_iter().find(|l| {
-            let (train, test) = (Budget::Double.positions(*l), l.test_positions());
-            c.data.train_positions.iter().all(|p| train.contains(p))
-                && c.data.test_positions.iter().all(|p| test.contains(p))
+            let test = l.test_positions();
+            Budget::of(c, *l).is_some() && c.data.test_positions.iter().all(|p| test.contains(p))
         })
     }
 }
@@ -776,9 +805,31 @@ mod tests {
     }
 
     #[test]
+    fn the_scattered_budget_draws_its_positions_within_the_named_ones_rectangle() {
+        for layout in [Layout::Default, Layout::Wide] {
+            let p = Budget::Scattered.positions(layout);
+            let named = layout.training_positions();
+            assert_eq!(p.len(), 4 + Budget::SCATTERED);
+            assert_eq!(p[..4], named[..]);
+            let (x, y) = super::super::data::span(&named);
+            for (i, q) in p[4..].iter().enumerate() {
+                assert_eq!(q.label, format!("s{}", i + 1));
+                assert!((x[0]..=x[1]).contains(&q.x) && (y[0]..=y[1]).contains(&q.y));
+            }
+            // Drawn the same whatever the settings' seeds.
+            assert_eq!(p, Budget::Scattered.positions(layout));
+            let mut c = ExperimentConfig::with_layout(layout);
+            Budget::Scattered.apply(layout, &mut c);
+            c.data.seed += 1;
+            assert_eq!(c.data.train_positions, p);
+            assert_eq!(Budget::of(&c, layout), Some(Budget::Scattered));
+        }
+    }
+
+    #[test]
     fn budgets_are_told_from_the_positions_and_keep_the_trials_at_the_named_ones() {
         for layout in [Layout::Default, Layout::Wide] {
-            for budget in [Budget::Paper, Budget::Double] {
+            for budget in Budget::ALL {
                 let mut c = ExperimentConfig::with_layout(layout);
                 budget.apply(layout, &mut c);
                 assert_eq!(Layout::of(&c), Some(layout));
@@ -883,6 +934,11 @@ mod tests {
             // Applying the budget it has changes nothing; back again halves.
             Budget::Paper.apply(layout, &mut c);
             assert_eq!(c.mtrnn.epochs, 5000);
+            Budget::Double.apply(layout, &mut c);
+            assert_eq!(c.mtrnn.epochs, 2500);
+            // Twice the double budget's sequences: half its epochs.
+            Budget::Scattered.apply(layout, &mut c);
+            assert_eq!(c.mtrnn.epochs, 1250);
             Budget::Double.apply(layout, &mut c);
             assert_eq!(c.mtrnn.epochs, 2500);
         }

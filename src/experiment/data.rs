@@ -571,26 +571,48 @@ pub fn scattered_positions(
     around: &[ShirtPosition],
     seed: u64,
 ) -> Result<Vec<ShirtPosition>> {
-    let first = around.first().context("no positions to scatter around")?;
+    if around.is_empty() {
+        bail!("no positions to scatter around");
+    }
     if let Some(p) = around
         .iter()
         .find(|p| !(p.x.is_finite() && p.y.is_finite()))
     {
         bail!("shirt position '{}' has a non-finite coordinate", p.label);
     }
-    let (mut x, mut y) = ((first.x, first.x), (first.y, first.y));
-    for p in around {
-        x = (x.0.min(p.x), x.1.max(p.x));
-        y = (y.0.min(p.y), y.1.max(p.y));
-    }
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    Ok((1..=count)
-        .map(|i| {
-            let px = rng.random_range(x.0..=x.1);
-            let py = rng.random_range(y.0..=y.1);
-            ShirtPosition::new(format!("c{i}"), px, py)
-        })
+    let (x, y) = span(around);
+    Ok(scatter(count, x, y, seed)
+        .into_iter()
+        .enumerate()
+        .map(|(i, [px, py])| ShirtPosition::new(format!("c{}", i + 1), px, py))
         .collect())
+}
+
+/// The ranges `(x, y)` (m, low to high) that `positions` span; `(0, 0)`
+/// each when there are none.
+pub fn span(positions: &[ShirtPosition]) -> ([f64; 2], [f64; 2]) {
+    let Some(first) = positions.first() else {
+        return ([0.0; 2], [0.0; 2]);
+    };
+    let (mut x, mut y) = ([first.x; 2], [first.y; 2]);
+    for p in positions {
+        x = [x[0].min(p.x), x[1].max(p.x)];
+        y = [y[0].min(p.y), y[1].max(p.y)];
+    }
+    (x, y)
+}
+
+/// `count` points `[x, y]` drawn uniformly (seeded) from the rectangle
+/// `x` by `y` (each low to high, finite).
+pub fn scatter(count: usize, x: [f64; 2], y: [f64; 2], seed: u64) -> Vec<[f64; 2]> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..count)
+        .map(|_| {
+            let px = rng.random_range(x[0]..=x[1]);
+            let py = rng.random_range(y[0]..=y[1]);
+            [px, py]
+        })
+        .collect()
 }
 
 /// The CAE's extra demonstrations: every training pattern at `count`
