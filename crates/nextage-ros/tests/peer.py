@@ -41,6 +41,17 @@ lock = threading.Lock()
 position = {n: (0.1 if n.startswith("R") else -0.1) * int(n[-1]) for n in ARMS}
 position.update({"CHEST_JOINT0": 0.0, "HEAD_JOINT0": 0.0, "HEAD_JOINT1": 1.22})
 received = {"commands": [], "grippers": [], "states_published": 0, "images_published": 0}
+# One line at a time: print() writes the text and its newline in two
+# calls, so two subscriber threads reporting at once could run their lines
+# together, and the test would miss both reports.
+out_lock = threading.Lock()
+
+
+def say(line):
+    with out_lock:
+        sys.stdout.write(line + "\n")
+        sys.stdout.flush()
+
 
 rospy.init_node("nextage_peer", disable_signals=True)
 
@@ -61,7 +72,7 @@ def on_command(topic):
         # command (outside the lock: a test that does not read these lines
         # never holds up the peer's record).
         q0 = repr(msg.points[-1].positions[0]) if msg.points and msg.points[-1].positions else "none"
-        print("commands %d %s %s" % (count, topic, q0), flush=True)
+        say("commands %d %s %s" % (count, topic, q0))
     return cb
 
 
@@ -105,7 +116,7 @@ def finish(*_):
 
 signal.signal(signal.SIGTERM, finish)
 signal.signal(signal.SIGINT, finish)
-print("ready", flush=True)
+say("ready")
 # A message published before a subscriber's connection is up is lost:
 # "connected" tells the test when both command subscriptions are.
 connected = False
@@ -115,7 +126,7 @@ while not done.is_set() and rospy.get_time() - start < args.duration:
     now = rospy.get_time() - start
     if not connected and all(c.get_num_connections() > 0 for c in command_subscribers):
         connected = True
-        print("connected", flush=True)
+        say("connected")
     order = names[:]
     rng.shuffle(order)  # the bridge must match by name, not by order
     if args.stop_states_after < 0 or now < args.stop_states_after:
