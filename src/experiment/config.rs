@@ -424,14 +424,9 @@ impl Budget {
             Budget::Scattered => {
                 let (x, y) = super::data::span(&named);
                 let drawn = super::data::scatter(Budget::SCATTERED, x, y, Budget::SCATTER_SEED);
-                all.extend(
-                    drawn
-                        .into_iter()
-                        .enumerate()
-                        .map(|(i, [px, py])| {
-                            ShirtPosition::new(format!("s{}", i + 1), um(px), um(py))
-                        }),
-                );
+                all.extend(drawn.into_iter().enumerate().map(|(i, [px, py])| {
+                    ShirtPosition::new(format!("s{}", i + 1), um(px), um(py))
+                }));
             }
         }
         all
