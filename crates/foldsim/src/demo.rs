@@ -397,6 +397,32 @@ fn unit(a: [f64; 2], b: [f64; 2]) -> [f64; 2] {
 /// through.
 const MIN_LANDMARK_SPAN: f64 = 0.01;
 
+/// The error for a plan of `subtask` whose landmarks coincide.
+fn degenerate(subtask: Subtask) -> Error {
+    Error::InvalidConfig {
+        what: "cloth".into(),
+        reason: format!("landmarks for subtask {subtask} coincide; the cloth is degenerate"),
+    }
+}
+
+/// The fold line through landmarks `a` and `b` of `cloth`, its normal
+/// toward landmark `toward`. A line through two landmarks needs them well
+/// apart: after an unexpected fold they may lie (nearly) on top of each
+/// other, an error for `subtask`'s plan.
+fn line_through(
+    cloth: &Cloth,
+    subtask: Subtask,
+    [a, b]: [usize; 2],
+    toward: usize,
+) -> Result<FoldLine> {
+    let p = cloth.positions();
+    let (pa, pb) = (p[a], p[b]);
+    if (pa[0] - pb[0]).hypot(pa[1] - pb[1]) < MIN_LANDMARK_SPAN {
+        return Err(degenerate(subtask));
+    }
+    FoldLine::through(pa, pb, p[toward]).ok_or_else(|| degenerate(subtask))
+}
+
 /// The home pose's 12 arm angles (the Nextage initial pose).
 pub fn home_joints() -> [f64; DUAL_ARM_DOF] {
     NamedPose::Initial.joints().arms()
@@ -509,108 +535,120 @@ impl Demonstrator {
     /// within 1 cm of each other (an earlier fold laid one onto the other).
     pub fn fold_plan(&self, subtask: Subtask, cloth: &Cloth) -> Result<FoldPlan> {
         let lm = cloth.landmarks();
-        let p = |i: usize| cloth.positions()[i];
-        let degenerate = || Error::InvalidConfig {
-            what: "cloth".into(),
-            reason: format!("landmarks for subtask {subtask} coincide; the cloth is degenerate"),
-        };
-        // A line through two landmarks needs them well apart: after an
-        // unexpected fold they may lie (nearly) on top of each other.
-        let through = |a: usize, b: usize, toward: usize| {
-            let (pa, pb) = (p(a), p(b));
-            if (pa[0] - pb[0]).hypot(pa[1] - pb[1]) < MIN_LANDMARK_SPAN {
-                return Err(degenerate());
-            }
-            FoldLine::through(pa, pb, p(toward)).ok_or_else(degenerate)
-        };
-        let d = &self.config.demo;
-        let sleeve = |arm: Arm, seam: [usize; 2], tip: usize| -> Result<(PlannedGrasp, FoldLine)> {
-            let line = through(seam[0], seam[1], lm.centre)?;
-            let g = add(p(tip), line.normal, d.sleeve_inset);
-            let r = line.reflect(g);
-            Ok((
-                PlannedGrasp {
-                    arm,
-                    grasp: g,
-                    release: r,
-                },
-                line,
-            ))
-        };
         let (grasps, line) = match subtask {
             Subtask::A => {
-                let (g, l) = sleeve(Arm::Left, lm.left_seam, lm.left_sleeve_tip)?;
-                (vec![g], l)
+                self.sleeve_plan(cloth, subtask, Arm::Left, lm.left_seam, lm.left_sleeve_tip)?
             }
-            Subtask::B => {
-                let (g, l) = sleeve(Arm::Right, lm.right_seam, lm.right_sleeve_tip)?;
-                (vec![g], l)
-            }
-            Subtask::C => {
-                let line = through(lm.mid_left, lm.mid_right, lm.collar)?;
-                let corner = |arm: Arm, a: usize, b: usize| {
-                    let across = unit(p(a), p(b));
-                    let g = add(
-                        add(p(a), across, d.hem_inset[0]),
-                        line.normal,
-                        d.hem_inset[1],
-                    );
-                    PlannedGrasp {
-                        arm,
-                        grasp: g,
-                        release: line.reflect(g),
-                    }
-                };
-                (
-                    vec![
-                        corner(Arm::Right, lm.hem_right, lm.hem_left),
-                        corner(Arm::Left, lm.hem_left, lm.hem_right),
-                    ],
-                    line,
-                )
-            }
-            Subtask::D | Subtask::E => {
-                let c = p(lm.centre);
-                let axis = unit(c, p(lm.collar));
-                if (p(lm.collar)[0] - c[0]).hypot(p(lm.collar)[1] - c[1]) < MIN_LANDMARK_SPAN {
-                    return Err(degenerate());
-                }
-                let left = [-axis[1], axis[0]];
-                let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-                for q in cloth.positions() {
-                    let s = (q[0] - c[0]) * axis[0] + (q[1] - c[1]) * axis[1];
-                    lo = lo.min(s);
-                    hi = hi.max(s);
-                }
-                let base = add(c, axis, 0.5 * (lo + hi));
-                let m = self.config.cell.side_margin - d.side_clearance;
-                let ly = left[1].max(1e-6);
-                let (arm, sign, room) = if subtask == Subtask::D {
-                    // Left arm, releasing on the right: base.y - a * ly >= -m.
-                    (Arm::Left, 1.0, (base[1] + m) / ly)
-                } else {
-                    // Right arm, releasing on the left: base.y + a * ly <= m.
-                    (Arm::Right, -1.0, (m - base[1]) / ly)
-                };
-                let a = d.half_fold_offset.min(room).max(d.half_fold_min_offset);
-                let g = add(base, left, sign * a);
-                let r = add(base, left, -sign * a);
-                let line = FoldLine::bisector(g, r, 1e-9).ok_or_else(degenerate)?;
-                (
-                    vec![PlannedGrasp {
-                        arm,
-                        grasp: g,
-                        release: r,
-                    }],
-                    line,
-                )
-            }
+            Subtask::B => self.sleeve_plan(
+                cloth,
+                subtask,
+                Arm::Right,
+                lm.right_seam,
+                lm.right_sleeve_tip,
+            )?,
+            Subtask::C => self.hem_plan(cloth)?,
+            Subtask::D | Subtask::E => self.half_fold_plan(cloth, subtask)?,
         };
         Ok(FoldPlan {
             subtask,
             grasps,
             line,
         })
+    }
+
+    /// A or B: the fold line through the sleeve's `seam`; `arm` grasps
+    /// `sleeve_inset` inside the sleeve's `tip` and releases at its mirror
+    /// image.
+    fn sleeve_plan(
+        &self,
+        cloth: &Cloth,
+        subtask: Subtask,
+        arm: Arm,
+        seam: [usize; 2],
+        tip: usize,
+    ) -> Result<(Vec<PlannedGrasp>, FoldLine)> {
+        let line = line_through(cloth, subtask, seam, cloth.landmarks().centre)?;
+        let g = add(
+            cloth.positions()[tip],
+            line.normal,
+            self.config.demo.sleeve_inset,
+        );
+        let grasp = PlannedGrasp {
+            arm,
+            grasp: g,
+            release: line.reflect(g),
+        };
+        Ok((vec![grasp], line))
+    }
+
+    /// C: the fold line through the body's side points halfway up; each
+    /// arm grasps near its hem corner (`hem_inset`) and releases at the
+    /// mirror image.
+    fn hem_plan(&self, cloth: &Cloth) -> Result<(Vec<PlannedGrasp>, FoldLine)> {
+        let lm = cloth.landmarks();
+        let p = |i: usize| cloth.positions()[i];
+        let inset = self.config.demo.hem_inset;
+        let line = line_through(cloth, Subtask::C, [lm.mid_left, lm.mid_right], lm.collar)?;
+        let corner = |arm: Arm, a: usize, b: usize| {
+            let across = unit(p(a), p(b));
+            let g = add(add(p(a), across, inset[0]), line.normal, inset[1]);
+            PlannedGrasp {
+                arm,
+                grasp: g,
+                release: line.reflect(g),
+            }
+        };
+        let grasps = vec![
+            corner(Arm::Right, lm.hem_right, lm.hem_left),
+            corner(Arm::Left, lm.hem_left, lm.hem_right),
+        ];
+        Ok((grasps, line))
+    }
+
+    /// D or E: the fold line is the body's centre line (body centre to
+    /// collar); the arm grasps `half_fold_offset` to its side of it,
+    /// halfway along the cloth's current extent, and releases as far on the
+    /// other side, closer where the side margin needs it.
+    fn half_fold_plan(
+        &self,
+        cloth: &Cloth,
+        subtask: Subtask,
+    ) -> Result<(Vec<PlannedGrasp>, FoldLine)> {
+        let lm = cloth.landmarks();
+        let d = &self.config.demo;
+        let c = cloth.positions()[lm.centre];
+        let collar = cloth.positions()[lm.collar];
+        let axis = unit(c, collar);
+        if (collar[0] - c[0]).hypot(collar[1] - c[1]) < MIN_LANDMARK_SPAN {
+            return Err(degenerate(subtask));
+        }
+        let left = [-axis[1], axis[0]];
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for q in cloth.positions() {
+            let s = (q[0] - c[0]) * axis[0] + (q[1] - c[1]) * axis[1];
+            lo = lo.min(s);
+            hi = hi.max(s);
+        }
+        let base = add(c, axis, 0.5 * (lo + hi));
+        let m = self.config.cell.side_margin - d.side_clearance;
+        let ly = left[1].max(1e-6);
+        let (arm, sign, room) = if subtask == Subtask::D {
+            // Left arm, releasing on the right: base.y - a * ly >= -m.
+            (Arm::Left, 1.0, (base[1] + m) / ly)
+        } else {
+            // Right arm, releasing on the left: base.y + a * ly <= m.
+            (Arm::Right, -1.0, (m - base[1]) / ly)
+        };
+        let a = d.half_fold_offset.min(room).max(d.half_fold_min_offset);
+        let g = add(base, left, sign * a);
+        let r = add(base, left, -sign * a);
+        let line = FoldLine::bisector(g, r, 1e-9).ok_or_else(|| degenerate(subtask))?;
+        let grasp = PlannedGrasp {
+            arm,
+            grasp: g,
+            release: r,
+        };
+        Ok((vec![grasp], line))
     }
 
     fn out_of_reach(
