@@ -90,30 +90,45 @@ pub struct Cloth {
 
 const NONE: u32 = u32::MAX;
 
-impl Cloth {
-    /// A flat, unfolded shirt of `spec` lying at `position`.
-    ///
-    /// # Errors
-    /// [`Error::InvalidConfig`] for a bad spec and
-    /// [`Error::InvalidPosition`] for a bad position.
-    pub fn new(spec: &ShirtSpec, position: &ShirtPosition) -> Result<Cloth> {
-        let [hw, hl, sl, sw, hn, nd] = spec.grid()?;
-        position.validate()?;
-        let h = spec.spacing;
+/// The particles of a flat shirt on its grid (the [`Cloth`] fields of the
+/// same names), before its triangles and landmarks.
+struct FlatGrid {
+    rows: usize,
+    cols: usize,
+    /// Grid row of `u = 0`.
+    r0: i64,
+    /// Grid column of `v = 0`.
+    c0: i64,
+    grid_index: Vec<u32>,
+    grid: Vec<[u16; 2]>,
+    local: Vec<[f64; 2]>,
+    part: Vec<Part>,
+    pos: Vec<[f64; 2]>,
+}
+
+impl FlatGrid {
+    /// The particles of a shirt of grid dimensions `[hw, hl, sl, sw, hn,
+    /// nd]` ([`ShirtSpec::grid`]), `h` apart, lying flat at `position`.
+    fn lay_out(dims: [usize; 6], h: f64, position: &ShirtPosition) -> FlatGrid {
+        let [hw, hl, sl, sw, hn, nd] = dims;
         let rows = 2 * hl + 1;
         let cols = 2 * (hw + sl) + 1;
-        let c0 = (hw + sl) as i64; // column of v = 0
-        let r0 = hl as i64; // row of u = 0
-        let mut grid_index = vec![NONE; rows * cols];
-        let mut grid = Vec::new();
-        let mut local = Vec::new();
-        let mut part = Vec::new();
+        let mut g = FlatGrid {
+            rows,
+            cols,
+            r0: hl as i64,
+            c0: (hw + sl) as i64,
+            grid_index: vec![NONE; rows * cols],
+            grid: Vec::new(),
+            local: Vec::new(),
+            part: Vec::new(),
+            pos: Vec::new(),
+        };
         let (s, c) = position.yaw.sin_cos();
-        let mut pos = Vec::new();
         for i in 0..rows {
             for j in 0..cols {
-                let di = i as i64 - r0; // u in steps
-                let dj = j as i64 - c0; // v in steps
+                let di = i as i64 - g.r0; // u in steps
+                let dj = j as i64 - g.c0; // v in steps
                 let in_body = dj.unsigned_abs() as usize <= hw;
                 let in_neck = (dj.unsigned_abs() as usize) < hn && di > hl as i64 - nd as i64;
                 let in_sleeve = !in_body
@@ -124,54 +139,74 @@ impl Cloth {
                 }
                 let u = di as f64 * h;
                 let v = dj as f64 * h;
-                grid_index[i * cols + j] = grid.len() as u32;
-                grid.push([i as u16, j as u16]);
-                local.push([u, v]);
-                part.push(if in_body {
+                g.grid_index[i * cols + j] = g.grid.len() as u32;
+                g.grid.push([i as u16, j as u16]);
+                g.local.push([u, v]);
+                g.part.push(if in_body {
                     Part::Body
                 } else if dj > 0 {
                     Part::LeftSleeve
                 } else {
                     Part::RightSleeve
                 });
-                pos.push([position.x + c * u - s * v, position.y + s * u + c * v]);
+                g.pos
+                    .push([position.x + c * u - s * v, position.y + s * u + c * v]);
             }
         }
-        let at = |i: usize, j: usize| -> Option<u32> {
-            let k = grid_index[i * cols + j];
-            (k != NONE).then_some(k)
-        };
+        g
+    }
+
+    /// The particle at grid row `i`, column `j`, if there is one.
+    fn at(&self, i: usize, j: usize) -> Option<u32> {
+        let k = self.grid_index[i * self.cols + j];
+        (k != NONE).then_some(k)
+    }
+
+    /// Two triangles per grid square whose four corners are particles,
+    /// counter-clockwise seen from above in `(u, v)`.
+    fn triangles(&self) -> Vec<[u32; 3]> {
         let mut triangles = Vec::new();
-        for i in 0..rows - 1 {
-            for j in 0..cols - 1 {
-                if let (Some(a), Some(b), Some(cc), Some(d)) =
-                    (at(i, j), at(i + 1, j), at(i + 1, j + 1), at(i, j + 1))
-                {
-                    // Counter-clockwise seen from above in (u, v).
+        for i in 0..self.rows - 1 {
+            for j in 0..self.cols - 1 {
+                if let (Some(a), Some(b), Some(cc), Some(d)) = (
+                    self.at(i, j),
+                    self.at(i + 1, j),
+                    self.at(i + 1, j + 1),
+                    self.at(i, j + 1),
+                ) {
                     triangles.push([a, b, cc]);
                     triangles.push([a, cc, d]);
                 }
             }
         }
-        let idx = |di: i64, dj: i64| -> Result<usize> {
-            let i = r0 + di;
-            let j = c0 + dj;
-            let found = (0..rows as i64).contains(&i) && (0..cols as i64).contains(&j);
-            found
-                .then(|| at(i as usize, j as usize))
-                .flatten()
-                .map(|k| k as usize)
-                .ok_or_else(|| Error::InvalidConfig {
-                    what: "shirt".into(),
-                    reason: format!("no particle at grid step ({di}, {dj}); check the dimensions"),
-                })
-        };
-        let (hw, hl, sl, sw) = (hw as i64, hl as i64, sl as i64, sw as i64);
+        triangles
+    }
+
+    /// The particle `di` grid steps along `u` and `dj` along `v` from the
+    /// centre, or an error naming the step.
+    fn step(&self, di: i64, dj: i64) -> Result<usize> {
+        let i = self.r0 + di;
+        let j = self.c0 + dj;
+        let found = (0..self.rows as i64).contains(&i) && (0..self.cols as i64).contains(&j);
+        found
+            .then(|| self.at(i as usize, j as usize))
+            .flatten()
+            .map(|k| k as usize)
+            .ok_or_else(|| Error::InvalidConfig {
+                what: "shirt".into(),
+                reason: format!("no particle at grid step ({di}, {dj}); check the dimensions"),
+            })
+    }
+
+    /// The landmarks of a shirt of grid dimensions `dims`.
+    fn landmarks(&self, dims: [usize; 6]) -> Result<Landmarks> {
+        let [hw, hl, sl, sw, _, _] = dims.map(|d| d as i64);
+        let idx = |di: i64, dj: i64| self.step(di, dj);
         let mut collar_row = hl;
         while collar_row > 0 && idx(collar_row, 0).is_err() {
             collar_row -= 1;
         }
-        let landmarks = Landmarks {
+        Ok(Landmarks {
             left_seam: [idx(hl, hw)?, idx(hl - sw, hw)?],
             right_seam: [idx(hl, -hw)?, idx(hl - sw, -hw)?],
             left_sleeve_tip: idx(hl - sw / 2, hw + sl)?,
@@ -182,18 +217,33 @@ impl Cloth {
             mid_right: idx(0, -hw)?,
             centre: idx(0, 0)?,
             collar: idx(collar_row, 0)?,
-        };
-        let n = pos.len();
+        })
+    }
+}
+
+impl Cloth {
+    /// A flat, unfolded shirt of `spec` lying at `position`.
+    ///
+    /// # Errors
+    /// [`Error::InvalidConfig`] for a bad spec and
+    /// [`Error::InvalidPosition`] for a bad position.
+    pub fn new(spec: &ShirtSpec, position: &ShirtPosition) -> Result<Cloth> {
+        let dims = spec.grid()?;
+        position.validate()?;
+        let flat = FlatGrid::lay_out(dims, spec.spacing, position);
+        let triangles = flat.triangles();
+        let landmarks = flat.landmarks(dims)?;
+        let n = flat.pos.len();
         Ok(Cloth {
             spec: *spec,
             position: position.clone(),
-            rows,
-            cols,
-            grid_index,
-            grid,
-            local,
-            part,
-            pos,
+            rows: flat.rows,
+            cols: flat.cols,
+            grid_index: flat.grid_index,
+            grid: flat.grid,
+            local: flat.local,
+            part: flat.part,
+            pos: flat.pos,
             order: vec![0; n],
             lift: vec![0.0; n],
             triangles,
