@@ -354,17 +354,10 @@ impl Chain {
         let mut q_trial = vec![0.0; n];
         let mut dq = vec![0.0; n];
         let mut blocked = vec![false; n];
-        let base_mu = opts.damping * opts.damping;
-        let mut mu = base_mu;
-        // Near the solution the damping may fall far below λ², so the last
-        // steps are (almost) Gauss-Newton and converge fast even where the
-        // Jacobian is badly conditioned.
-        let min_mu = base_mu * 1e-6;
+        let mut damping = Damping::new(opts.damping);
         const MAX_BOUNCES: usize = 2;
         let mut bounces = 0;
-        let mut nu = 2.0;
-        // The best iterate before a bounce: (q, err2, position, orientation).
-        let mut best: Option<(Vec<f64>, f64, f64, f64)> = None;
+        let mut best: Option<Best> = None;
         let mut iterations = 0;
         let converged = |e: &Eval| {
             e.pos_err <= opts.position_tolerance && e.rot_err <= opts.orientation_tolerance
@@ -372,72 +365,54 @@ impl Chain {
 
         while !converged(&cur) && iterations < opts.max_iterations {
             iterations += 1;
-            self.limited_step(&cur, mu, &q, opts.clamp_to_limits, &mut blocked, &mut dq);
-            let largest = dq.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-            let scale = if largest > opts.max_step {
-                opts.max_step / largest
-            } else {
-                1.0
-            };
-            for k in 0..n {
-                q_trial[k] = q[k] + dq[k] * scale;
-            }
-            if opts.clamp_to_limits {
+            let clamp = opts.clamp_to_limits;
+            self.limited_step(&cur, damping.mu, &q, clamp, &mut blocked, &mut dq);
+            let largest = scaled_step(&q, &dq, opts.max_step, &mut q_trial);
+            if clamp {
                 self.clamp(&mut q_trial);
             }
             evaluate(self, target, &opts.weights, &q_trial, &mut trial);
             let actual = cur.err2 - trial.err2;
             if trial.err2.is_finite() && actual > 0.0 {
-                mu = accepted_damping(&cur, &q, &q_trial, actual, mu).max(min_mu);
-                nu = 2.0;
+                damping.accepted(accepted_damping(&cur, &q, &q_trial, actual, damping.mu));
                 std::mem::swap(&mut cur, &mut trial);
                 std::mem::swap(&mut q, &mut q_trial);
-            } else {
-                mu *= nu;
-                nu *= 2.0;
-                // Damping this large means no step lowers the error: a local
-                // minimum has been reached. If joints sit on a limit, it is
-                // often the limit that holds the solver there (an elbow
-                // stretched against its stop is also singular, so the
-                // gradient cannot say which way to bend it): move those
-                // joints back into their range and go on, at most twice.
-                if mu > 1e8 || largest < 1e-14 {
-                    if !opts.clamp_to_limits || bounces >= MAX_BOUNCES {
-                        break;
-                    }
-                    if best.as_ref().is_none_or(|b| cur.err2 < b.1) {
-                        best = Some((q.clone(), cur.err2, cur.pos_err, cur.rot_err));
-                    }
-                    if !self.bounce_off_limits(&mut q) {
-                        break;
-                    }
-                    bounces += 1;
-                    mu = base_mu;
-                    nu = 2.0;
-                    evaluate(self, target, &opts.weights, &q, &mut cur);
-                }
+                continue;
             }
+            damping.rejected();
+            // Damping this large means no step lowers the error: a local
+            // minimum has been reached. If joints sit on a limit, it is
+            // often the limit that holds the solver there (an elbow
+            // stretched against its stop is also singular, so the gradient
+            // cannot say which way to bend it): move those joints back into
+            // their range and go on, at most twice.
+            if !(damping.mu > 1e8 || largest < 1e-14) {
+                continue;
+            }
+            if !clamp || bounces >= MAX_BOUNCES {
+                break;
+            }
+            if best.as_ref().is_none_or(|b| cur.err2 < b.err2) {
+                best = Some(Best::of(&q, &cur));
+            }
+            if !self.bounce_off_limits(&mut q) {
+                break;
+            }
+            bounces += 1;
+            damping.reset();
+            evaluate(self, target, &opts.weights, &q, &mut cur);
         }
         let done = converged(&cur);
-        if let Some((bq, berr2, bpos, brot)) = best {
-            if !done && berr2 < cur.err2 {
-                return Ok(IkResult {
-                    converged: false,
-                    q: bq,
-                    iterations,
-                    position_error: bpos,
-                    orientation_error: brot,
-                    residual: berr2.sqrt(),
-                });
-            }
-        }
-        Ok(IkResult {
-            converged: done,
-            q,
-            iterations,
-            position_error: cur.pos_err,
-            orientation_error: cur.rot_err,
-            residual: cur.err2.sqrt(),
+        Ok(match best {
+            Some(b) if !done && b.err2 < cur.err2 => b.result(iterations),
+            _ => IkResult {
+                converged: done,
+                q,
+                iterations,
+                position_error: cur.pos_err,
+                orientation_error: cur.rot_err,
+                residual: cur.err2.sqrt(),
+            },
         })
     }
 
@@ -491,6 +466,94 @@ impl Chain {
         }
         moved
     }
+}
+
+/// The Levenberg-Marquardt damping `mu` (Nielsen's rule): it starts at
+/// λ², falls after an accepted step as the gain ratio says (near the
+/// solution far below λ², so that the last steps are almost Gauss-Newton
+/// and converge fast even where the Jacobian is badly conditioned), and
+/// rises ever faster after rejected ones.
+struct Damping {
+    mu: f64,
+    nu: f64,
+    base: f64,
+    min: f64,
+}
+
+impl Damping {
+    fn new(lambda: f64) -> Damping {
+        let base = lambda * lambda;
+        Damping {
+            mu: base,
+            nu: 2.0,
+            base,
+            min: base * 1e-6,
+        }
+    }
+
+    /// After an accepted step: `mu`, no lower than 1e-6 λ².
+    fn accepted(&mut self, mu: f64) {
+        self.mu = mu.max(self.min);
+        self.nu = 2.0;
+    }
+
+    /// After a rejected step.
+    fn rejected(&mut self) {
+        self.mu *= self.nu;
+        self.nu *= 2.0;
+    }
+
+    /// After moving joints off their limits: the start again.
+    fn reset(&mut self) {
+        self.mu = self.base;
+        self.nu = 2.0;
+    }
+}
+
+/// The best iterate before a bounce off the limits.
+struct Best {
+    q: Vec<f64>,
+    err2: f64,
+    pos_err: f64,
+    rot_err: f64,
+}
+
+impl Best {
+    fn of(q: &[f64], e: &Eval) -> Best {
+        Best {
+            q: q.to_vec(),
+            err2: e.err2,
+            pos_err: e.pos_err,
+            rot_err: e.rot_err,
+        }
+    }
+
+    /// The result that ends on it, unconverged.
+    fn result(self, iterations: usize) -> IkResult {
+        IkResult {
+            converged: false,
+            q: self.q,
+            iterations,
+            position_error: self.pos_err,
+            orientation_error: self.rot_err,
+            residual: self.err2.sqrt(),
+        }
+    }
+}
+
+/// `q + dq` into `q_trial`, `dq` scaled down so that no joint moves more
+/// than `max_step`; returns the largest `|dq|`.
+fn scaled_step(q: &[f64], dq: &[f64], max_step: f64, q_trial: &mut [f64]) -> f64 {
+    let largest = dq.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let scale = if largest > max_step {
+        max_step / largest
+    } else {
+        1.0
+    };
+    for ((t, &a), &d) in q_trial.iter_mut().zip(q).zip(dq) {
+        *t = a + d * scale;
+    }
+    largest
 }
 
 /// Nielsen's damping update after an accepted step from `q` to `q_trial`
