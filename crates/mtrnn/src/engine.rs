@@ -120,8 +120,7 @@ pub(crate) fn forward<T: Float>(
     loss_w: Option<&[T]>,
 ) -> f64 {
     let (n, n_io) = (model.n, model.n_io);
-    let d = &model.dense;
-    let np = d.np;
+    let np = model.dense.np;
     let bc = seqs.len();
     let max_len = seqs.iter().map(|s| s.len()).max().unwrap_or(1);
     let steps = max_len - 1;
@@ -133,77 +132,117 @@ pub(crate) fn forward<T: Float>(
     ws.y[..row].copy_from_slice(&u0[..row]);
     T::sigmoid_inplace(&mut ws.y[..row]);
     if steps > 0 {
-        for (b, seq) in seqs.iter().enumerate() {
-            let xb = &mut ws.x[b * np..(b + 1) * np];
-            let o = seq.row(0);
-            xb[..n_io].copy_from_slice(o);
-            if let Some(nz) = noise {
-                for k in 0..n_io {
-                    xb[k] += nz[b][k];
-                }
-            }
-            xb[n_io..n].copy_from_slice(&ws.y[b * np + n_io..b * np + n]);
-        }
+        first_inputs(model, ws, seqs, noise);
     }
 
     let mut sse = 0.0f64;
     for s in 1..=steps {
-        // pre-activation = bias + X(s-1) W^T, into u_cur.
-        let (x_prev, _) = ws.x[(s - 1) * row..].split_at(row);
-        for b in 0..bc {
-            ws.u_cur[b * np..(b + 1) * np].copy_from_slice(&d.bias);
-        }
-        T::gemm_acc(bc, np, n, x_prev, np, 1, &d.wt, np, &mut ws.u_cur, np);
-        for b in 0..bc {
-            let (up, uc) = (
-                &ws.u_prev[b * np..(b + 1) * np],
-                &mut ws.u_cur[b * np..(b + 1) * np],
-            );
-            T::leak_row(&d.a, up, &d.beta, uc);
-        }
-        let ys = &mut ws.y[s * row..(s + 1) * row];
-        ys.copy_from_slice(&ws.u_cur);
-        T::sigmoid_inplace(ys);
-        let r = mix.at(s);
+        advance(model, ws, s, bc);
+        let r = &mix.at(s)[..n_io];
         for (b, seq) in seqs.iter().enumerate() {
             let yb = &ws.y[s * row + b * np..s * row + (b + 1) * np];
             let valid = s < seq.len();
             if valid {
-                let o = seq.row(s);
-                let ws_t = seq.step_weight(s).to_f64();
-                for k in 0..n_io {
-                    let e = (yb[k] - o[k]).to_f64();
-                    let w = loss_w.map_or(1.0, |w| w[k].to_f64()) * ws_t;
-                    sse += w * e * e;
-                }
+                add_error(&mut sse, seq, s, &yb[..n_io], loss_w);
             }
             if s < steps {
                 let xb = &mut ws.x[s * row + b * np..s * row + (b + 1) * np];
-                if valid {
-                    let (o, r, y, xo) = (seq.row(s), &r[..n_io], &yb[..n_io], &mut xb[..n_io]);
-                    match noise {
-                        Some(nz) => {
-                            let nz = &nz[b][s * n_io..(s + 1) * n_io];
-                            for k in 0..n_io {
-                                let obs = o[k] + nz[k];
-                                xo[k] = r[k] * y[k] + (T::ONE - r[k]) * obs;
-                            }
-                        }
-                        None => {
-                            for k in 0..n_io {
-                                xo[k] = r[k] * y[k] + (T::ONE - r[k]) * o[k];
-                            }
-                        }
-                    }
-                } else {
-                    xb[..n_io].copy_from_slice(&yb[..n_io]);
-                }
-                xb[n_io..n].copy_from_slice(&yb[n_io..n]);
+                let observed = valid.then(|| {
+                    let nz = noise.map(|nz| &nz[b][s * n_io..(s + 1) * n_io]);
+                    (seq.row(s), nz)
+                });
+                next_input(&mut xb[..n], &yb[..n], n_io, r, observed);
             }
         }
         std::mem::swap(&mut ws.u_prev, &mut ws.u_cur);
     }
     sse
+}
+
+/// X(0) of every sequence: its first observation (plus noise, when given)
+/// and the context outputs Y_ctx(0).
+fn first_inputs<T: Float>(
+    model: &Mtrnn<T>,
+    ws: &mut Workspace<T>,
+    seqs: &[&Sequence<T>],
+    noise: Option<&[Vec<T>]>,
+) {
+    let (n, n_io, np) = (model.n, model.n_io, model.dense.np);
+    for (b, seq) in seqs.iter().enumerate() {
+        let xb = &mut ws.x[b * np..(b + 1) * np];
+        let o = seq.row(0);
+        xb[..n_io].copy_from_slice(o);
+        if let Some(nz) = noise {
+            for k in 0..n_io {
+                xb[k] += nz[b][k];
+            }
+        }
+        xb[n_io..n].copy_from_slice(&ws.y[b * np + n_io..b * np + n]);
+    }
+}
+
+/// Step `s` of the state: U(s) = leak(U(s-1), bias + X(s-1) W^T) into
+/// `u_cur` (with `u_prev` holding U(s-1)), and Y(s) = sigmoid(U(s)).
+fn advance<T: Float>(model: &Mtrnn<T>, ws: &mut Workspace<T>, s: usize, bc: usize) {
+    let (n, d) = (model.n, &model.dense);
+    let np = d.np;
+    let row = bc * np;
+    let (x_prev, _) = ws.x[(s - 1) * row..].split_at(row);
+    for b in 0..bc {
+        ws.u_cur[b * np..(b + 1) * np].copy_from_slice(&d.bias);
+    }
+    T::gemm_acc(bc, np, n, x_prev, np, 1, &d.wt, np, &mut ws.u_cur, np);
+    for b in 0..bc {
+        let (up, uc) = (
+            &ws.u_prev[b * np..(b + 1) * np],
+            &mut ws.u_cur[b * np..(b + 1) * np],
+        );
+        T::leak_row(&d.a, up, &d.beta, uc);
+    }
+    let ys = &mut ws.y[s * row..(s + 1) * row];
+    ys.copy_from_slice(&ws.u_cur);
+    T::sigmoid_inplace(ys);
+}
+
+/// Adds the weighted squared error of the IO outputs `y` at step `s` of
+/// `seq` to `sse`, channel by channel in order.
+fn add_error<T: Float>(sse: &mut f64, seq: &Sequence<T>, s: usize, y: &[T], loss_w: Option<&[T]>) {
+    let o = seq.row(s);
+    let ws_t = seq.step_weight(s).to_f64();
+    for (k, (&yk, &ok)) in y.iter().zip(o).enumerate() {
+        let e = (yk - ok).to_f64();
+        let w = loss_w.map_or(1.0, |w| w[k].to_f64()) * ws_t;
+        *sse += w * e * e;
+    }
+}
+
+/// The next input `x` (its first `n` values) from the outputs `y`: on the
+/// IO part `r y + (1 - r) o`, `o` the observation (plus its noise) where
+/// the sequence has one (`observed`), else the output itself; the context
+/// part as output.
+fn next_input<T: Float>(
+    x: &mut [T],
+    y: &[T],
+    n_io: usize,
+    r: &[T],
+    observed: Option<(&[T], Option<&[T]>)>,
+) {
+    let (xo, yo) = (&mut x[..n_io], &y[..n_io]);
+    match observed {
+        Some((o, Some(nz))) => {
+            for k in 0..n_io {
+                let obs = o[k] + nz[k];
+                xo[k] = r[k] * yo[k] + (T::ONE - r[k]) * obs;
+            }
+        }
+        Some((o, None)) => {
+            for k in 0..n_io {
+                xo[k] = r[k] * yo[k] + (T::ONE - r[k]) * o[k];
+            }
+        }
+        None => xo.copy_from_slice(yo),
+    }
+    x[n_io..].copy_from_slice(&y[n_io..]);
 }
 
 /// The adjoint recursion over a trajectory stored by [`forward`] with the
