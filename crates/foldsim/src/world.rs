@@ -622,16 +622,48 @@ impl World {
     }
 
     fn try_grasp(&mut self, arm: Arm) {
-        let i = arm.index();
         let p = self.tool_xy(arm);
-        let z = self.tools[i].translation.vector.z;
+        let Some(nearest) = self.within_reach(arm, p) else {
+            return;
+        };
+        let Some(drop_after) = self.slip_plan(arm, p) else {
+            return;
+        };
+        let held: Vec<u32> = self
+            .cloth
+            .within(p, self.config.cell.grasp.radius)
+            .into_iter()
+            .map(|k| k as u32)
+            .collect();
+        let start = self.grasp_start(nearest, p);
+        if self.base.is_none() {
+            self.base = Some(self.cloth.clone());
+        }
+        self.events.push(GraspEvent {
+            step: self.step,
+            arm,
+            kind: GraspEventKind::Grasped {
+                particles: held.len(),
+            },
+            tool: p,
+        });
+        self.grasps[arm.index()] = Some(Grasp {
+            start,
+            held,
+            steps: 0,
+            drop_after,
+        });
+    }
+
+    /// The cloth particle nearest the tool of `arm` at `p`, when the
+    /// gripper closes near enough to the cloth and low enough over it;
+    /// otherwise `None`, the miss recorded.
+    fn within_reach(&mut self, arm: Arm, p: [f64; 2]) -> Option<usize> {
+        let z = self.tools[arm.index()].translation.vector.z;
         let cfg = self.config.cell.grasp;
         let thickness = self.config.cell.cloth_thickness;
         let table = self.config.cell.table_top_z;
-        let step = self.step;
-        let Some((nearest, distance)) = self.cloth.nearest(p) else {
-            return;
-        };
+        let (nearest, distance) = self.cloth.nearest(p)?;
         let surface = self
             .cloth
             .surface_height(p, cfg.radius, thickness)
@@ -639,14 +671,21 @@ impl World {
         let height = z - (table + surface);
         if distance > cfg.radius || height > cfg.height_tolerance {
             self.events.push(GraspEvent {
-                step,
+                step: self.step,
                 arm,
                 kind: GraspEventKind::Missed { distance, height },
                 tool: p,
             });
-            return;
+            return None;
         }
-        let mut drop_after = None;
+        Some(nearest)
+    }
+
+    /// The slip planned for this grasp of `arm` (taken from the plan):
+    /// `Some(drop_after)`, the steps after which the cloth slips out if it
+    /// does, or `None` when the gripper closes on nothing (recorded).
+    fn slip_plan(&mut self, arm: Arm, p: [f64; 2]) -> Option<Option<u32>> {
+        let step = self.step;
         match self.take_slip(arm) {
             Some(SlipMode::HoldNothing) => {
                 self.events.push(GraspEvent {
@@ -657,9 +696,9 @@ impl World {
                     },
                     tool: p,
                 });
-                return;
+                None
             }
-            Some(SlipMode::ReleaseAfter { steps }) => drop_after = Some(steps),
+            Some(SlipMode::ReleaseAfter { steps }) => Some(Some(steps)),
             Some(SlipMode::ReleaseWithin { max_steps }) => {
                 let n = match self.chance.as_mut() {
                     Some((_, rng)) => rng.random_range(0..=max_steps),
@@ -670,46 +709,24 @@ impl World {
                         r.random_range(0..=max_steps)
                     }
                 };
-                drop_after = Some(n);
+                Some(Some(n))
             }
-            None => {}
+            None => Some(None),
         }
-        let held: Vec<u32> = self
-            .cloth
-            .within(p, cfg.radius)
-            .into_iter()
-            .map(|k| k as u32)
-            .collect();
-        let start = match (&self.base, self.current_line()) {
-            (Some(base), Some((line, _))) => {
-                // The cloth is already being folded: express the grasp in
-                // the cloth at the first grasp, unfolding it if the nearest
-                // particle lies on the flap.
-                if line.signed_distance(base.positions()[nearest]) < -crate::cloth::ON_LINE {
-                    line.reflect(p)
-                } else {
-                    p
-                }
+    }
+
+    /// Where a grasp at `p` starts in the cloth: once the cloth is being
+    /// folded, in the cloth at the first grasp, unfolded if the nearest
+    /// particle lies on the flap.
+    fn grasp_start(&self, nearest: usize, p: [f64; 2]) -> [f64; 2] {
+        match (&self.base, self.current_line()) {
+            (Some(base), Some((line, _)))
+                if line.signed_distance(base.positions()[nearest]) < -crate::cloth::ON_LINE =>
+            {
+                line.reflect(p)
             }
             _ => p,
-        };
-        if self.base.is_none() {
-            self.base = Some(self.cloth.clone());
         }
-        self.events.push(GraspEvent {
-            step,
-            arm,
-            kind: GraspEventKind::Grasped {
-                particles: held.len(),
-            },
-            tool: p,
-        });
-        self.grasps[i] = Some(Grasp {
-            start,
-            held,
-            steps: 0,
-            drop_after,
-        });
     }
 
     fn release(&mut self, arm: Arm, kind: GraspEventKind) {
