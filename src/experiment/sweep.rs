@@ -798,20 +798,12 @@ fn success_panel(
     get: Count,
 ) -> Result<()> {
     let n = plan.mtrnn_seeds.len();
-    let m = plan.cae_seeds.len();
     let seed_label = |x: &f64| {
         let i = x.round();
         if (x - i).abs() < 1e-6 && i >= 0.0 {
             plan.mtrnn_seeds
                 .get(i as usize)
                 .map_or_else(String::new, u64::to_string)
-        } else {
-            String::new()
-        }
-    };
-    let count_label = |y: &f64| {
-        if (y - y.round()).abs() < 1e-6 && *y >= 0.0 {
-            format!("{y:.0}")
         } else {
             String::new()
         }
@@ -839,37 +831,7 @@ fn success_panel(
         .draw()
         .map_err(err)?;
     for (k, &cae) in plan.cae_seeds.iter().enumerate() {
-        let off = if m > 1 {
-            (k as f64 / (m - 1) as f64 - 0.5) * 0.3
-        } else {
-            0.0
-        };
-        let pts: Vec<(f64, f64)> = rows
-            .iter()
-            .filter(|r| r.cae_seed == cae)
-            .filter_map(|r| {
-                let i = plan.mtrnn_seeds.iter().position(|&s| s == r.mtrnn_seed)?;
-                Some((i as f64 + off, get(r).0 as f64))
-            })
-            .collect();
-        if pts.is_empty() {
-            continue;
-        }
-        let c = color(k);
-        chart
-            .draw_series(pts.iter().map(|&p| Circle::new(p, 7, c.filled())))
-            .map_err(err)?
-            .label(format!("CAE seed {cae}"))
-            .legend(move |(x, y)| Circle::new((x, y), 6, c.filled()));
-        let mean = pts.iter().map(|p| p.1).sum::<f64>() / pts.len() as f64;
-        chart
-            .draw_series(DashedLineSeries::new(
-                vec![(-0.5, mean), (n as f64 - 0.5, mean)],
-                8,
-                5,
-                c.stroke_width(2),
-            ))
-            .map_err(err)?;
+        draw_cae_runs(&mut chart, plan, rows, get, k, cae)?;
     }
     // The legend in the half the dots leave free (most runs succeed
     // often, so usually the lower one).
@@ -886,6 +848,68 @@ fn success_panel(
         .border_style(BLACK)
         .label_font((FONT, 14))
         .draw()
+        .map_err(err)?;
+    Ok(())
+}
+
+/// A success count's axis label: whole counts only.
+fn count_label(y: &f64) -> String {
+    if (y - y.round()).abs() < 1e-6 && *y >= 0.0 {
+        format!("{y:.0}")
+    } else {
+        String::new()
+    }
+}
+
+/// The chart of [`success_panel`].
+type SuccessChart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+/// The runs of CAE seed `cae` (the `k`-th) on `chart`: a dot per run,
+/// shifted sideways by the CAE's place among the sweep's, and their mean
+/// dashed; nothing when none of its runs has finished.
+fn draw_cae_runs(
+    chart: &mut SuccessChart<'_, '_>,
+    plan: &SweepPlan,
+    rows: &[SweepRow],
+    get: Count,
+    k: usize,
+    cae: u64,
+) -> Result<()> {
+    let (n, m) = (plan.mtrnn_seeds.len(), plan.cae_seeds.len());
+    let off = if m > 1 {
+        (k as f64 / (m - 1) as f64 - 0.5) * 0.3
+    } else {
+        0.0
+    };
+    let pts: Vec<(f64, f64)> = rows
+        .iter()
+        .filter(|r| r.cae_seed == cae)
+        .filter_map(|r| {
+            let i = plan.mtrnn_seeds.iter().position(|&s| s == r.mtrnn_seed)?;
+            Some((i as f64 + off, get(r).0 as f64))
+        })
+        .collect();
+    if pts.is_empty() {
+        return Ok(());
+    }
+    let c = color(k);
+    chart
+        .draw_series(pts.iter().map(|&p| Circle::new(p, 7, c.filled())))
+        .map_err(err)?
+        .label(format!("CAE seed {cae}"))
+        .legend(move |(x, y)| Circle::new((x, y), 6, c.filled()));
+    let mean = pts.iter().map(|p| p.1).sum::<f64>() / pts.len() as f64;
+    chart
+        .draw_series(DashedLineSeries::new(
+            vec![(-0.5, mean), (n as f64 - 0.5, mean)],
+            8,
+            5,
+            c.stroke_width(2),
+        ))
         .map_err(err)?;
     Ok(())
 }
