@@ -691,77 +691,9 @@ pub fn figures(i: &Inputs<'_>, out: &Path) -> Result<()> {
     else {
         return Ok(());
     };
-    let names = super::joint_names(i.normaliser.layout())?;
-    let norm = |q: &[f64; 12]| super::trial::normalised_joints(i.normaliser, q);
-    let n = trial
-        .joints
-        .len()
-        .min(trial.reference.len().saturating_sub(1));
-    let generated: Vec<Vec<f32>> = trial.joints[..n].iter().map(norm).collect::<Result<_>>()?;
-    let reference: Vec<Vec<f32>> = trial.reference[1..=n]
-        .iter()
-        .map(norm)
-        .collect::<Result<_>>()?;
-    figures::channels(
-        &out.join("fig4_joints.png"),
-        &format!(
-            "{}: generated (thin) vs demonstrator reference (thick), normalised joints",
-            trial.spec.label
-        ),
-        &names,
-        &generated,
-        &reference,
-        &trial.segments,
-    )?;
-    let cf: Vec<&Vec<f32>> = trial.cf.iter().collect();
-    let pca = dynamics::group_pca(&cf, 3)?;
-    let traj: Vec<Vec<f64>> = trial
-        .cf
-        .iter()
-        .map(|r| pca.transform(&r.iter().map(|&v| v as f64).collect::<Vec<_>>()))
-        .collect();
-    figures::pca_trajectory(
-        &out.join("fig5_cf_pca.png"),
-        "Cf",
-        &traj,
-        &pca.explained_variance_ratio,
-        &trial.segments,
-    )?;
-    let s: Vec<TrialStates> = i.results.test.iter().map(states).collect();
-    if let Ok(m) = dynamics::subtask_means(&s) {
-        if m.cf.len() >= 3 {
-            let pf = mtrnn::Pca::fit(&m.cf, 2)?;
-            let ps = mtrnn::Pca::fit(&m.cs, 2)?;
-            let cfp = pf.transform_all(&m.cf);
-            let csp = ps.transform_all(&m.cs);
-            let inames: Vec<String> = ["Right", "Left", "Up"].map(String::from).to_vec();
-            let r2 = |p: &mtrnn::Pca| {
-                [
-                    p.explained_variance_ratio.first().copied().unwrap_or(0.0),
-                    p.explained_variance_ratio.get(1).copied().unwrap_or(0.0),
-                ]
-            };
-            figures::scatters(
-                &out.join("fig6_subtask_means.png"),
-                &[
-                    Scatter {
-                        title: "mean Cf per subtask, by instruction".into(),
-                        points: &cfp,
-                        labels: &m.instruction,
-                        names: &inames,
-                        ratio: r2(&pf),
-                    },
-                    Scatter {
-                        title: "mean Cs per subtask, by subtask".into(),
-                        points: &csp,
-                        labels: &m.subtask,
-                        names: &m.names,
-                        ratio: r2(&ps),
-                    },
-                ],
-            )?;
-        }
-    }
+    joints_figure(i, trial, &out.join("fig4_joints.png"))?;
+    cf_figure(trial, &out.join("fig5_cf_pca.png"))?;
+    subtask_means_figure(i, &out.join("fig6_subtask_means.png"))?;
     if !trial.frames.is_empty() {
         let (h, w) = (
             i.config.data.world.camera.height,
@@ -776,6 +708,95 @@ pub fn figures(i: &Inputs<'_>, out: &Path) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// Fig. 4: `trial`'s generated joints against the demonstrator's
+/// reference, normalised, into `path`.
+fn joints_figure(i: &Inputs<'_>, trial: &TrialRun, path: &Path) -> Result<()> {
+    let names = super::joint_names(i.normaliser.layout())?;
+    let norm = |q: &[f64; 12]| super::trial::normalised_joints(i.normaliser, q);
+    let n = trial
+        .joints
+        .len()
+        .min(trial.reference.len().saturating_sub(1));
+    let generated: Vec<Vec<f32>> = trial.joints[..n].iter().map(norm).collect::<Result<_>>()?;
+    let reference: Vec<Vec<f32>> = trial.reference[1..=n]
+        .iter()
+        .map(norm)
+        .collect::<Result<_>>()?;
+    figures::channels(
+        path,
+        &format!(
+            "{}: generated (thin) vs demonstrator reference (thick), normalised joints",
+            trial.spec.label
+        ),
+        &names,
+        &generated,
+        &reference,
+        &trial.segments,
+    )
+}
+
+/// Fig. 5: `trial`'s Cf trajectory on its first three principal
+/// components, into `path`.
+fn cf_figure(trial: &TrialRun, path: &Path) -> Result<()> {
+    let cf: Vec<&Vec<f32>> = trial.cf.iter().collect();
+    let pca = dynamics::group_pca(&cf, 3)?;
+    let traj: Vec<Vec<f64>> = trial
+        .cf
+        .iter()
+        .map(|r| pca.transform(&r.iter().map(|&v| v as f64).collect::<Vec<_>>()))
+        .collect();
+    figures::pca_trajectory(
+        path,
+        "Cf",
+        &traj,
+        &pca.explained_variance_ratio,
+        &trial.segments,
+    )
+}
+
+/// Fig. 6: the test trials' mean Cf per subtask by instruction and mean
+/// Cs by subtask, each on two principal components, into `path`; nothing
+/// with fewer than three subtask means.
+fn subtask_means_figure(i: &Inputs<'_>, path: &Path) -> Result<()> {
+    let s: Vec<TrialStates> = i.results.test.iter().map(states).collect();
+    let Ok(m) = dynamics::subtask_means(&s) else {
+        return Ok(());
+    };
+    if m.cf.len() < 3 {
+        return Ok(());
+    }
+    let pf = mtrnn::Pca::fit(&m.cf, 2)?;
+    let ps = mtrnn::Pca::fit(&m.cs, 2)?;
+    let cfp = pf.transform_all(&m.cf);
+    let csp = ps.transform_all(&m.cs);
+    let inames: Vec<String> = ["Right", "Left", "Up"].map(String::from).to_vec();
+    let r2 = |p: &mtrnn::Pca| {
+        [
+            p.explained_variance_ratio.first().copied().unwrap_or(0.0),
+            p.explained_variance_ratio.get(1).copied().unwrap_or(0.0),
+        ]
+    };
+    figures::scatters(
+        path,
+        &[
+            Scatter {
+                title: "mean Cf per subtask, by instruction".into(),
+                points: &cfp,
+                labels: &m.instruction,
+                names: &inames,
+                ratio: r2(&pf),
+            },
+            Scatter {
+                title: "mean Cs per subtask, by subtask".into(),
+                points: &csp,
+                labels: &m.subtask,
+                names: &m.names,
+                ratio: r2(&ps),
+            },
+        ],
+    )
 }
 
 /// The head camera's view of a run (`frames[t]` after step `t`), every
