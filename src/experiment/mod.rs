@@ -612,16 +612,7 @@ impl Experiment {
     ) -> Result<(Vec<Mtrnn<f32>>, models::MtrnnOutcome)> {
         let c = &self.config;
         let members = c.mtrnn.ensemble;
-        let contact = (c.mtrnn.contact_weight != 1.0)
-            .then_some((c.mtrnn.contact_weight, c.mtrnn.contact_window));
-        let seqs =
-            models::training_sequences_weighted(train, normaliser, &c.mtrnn.suffixes, contact)?;
-        let k = c.mtrnn.kinematic_weight;
-        let channel_weights = if k == 0.0 {
-            None
-        } else {
-            models::kinematic_loss_weights(train, normaliser, &nextage::Nextage::bundled()?, k)?
-        };
+        let (seqs, channel_weights) = self.member_data(train, normaliser)?;
         let started = Instant::now();
         let stages: Vec<MtrnnStage> = (0..members)
             .map(|k| MtrnnStage {
@@ -632,23 +623,7 @@ impl Experiment {
         let workers = std::thread::available_parallelism()
             .map_or(1, |n| n.get())
             .min(members);
-        println!(
-            "mtrnn: training {}/{}/{} on {} sequences for {} epochs{}",
-            train.width(),
-            c.mtrnn.cf,
-            c.mtrnn.cs,
-            seqs.len(),
-            c.mtrnn.epochs,
-            if members > 1 {
-                let seeds: Vec<String> = stages.iter().map(|s| s.seed.to_string()).collect();
-                format!(
-                    ", an ensemble of {members} (seeds {}) taking turns on {workers} threads",
-                    seeds.join(", ")
-                )
-            } else {
-                String::new()
-            }
-        );
+        self.announce_members(train, seqs.len(), &stages, workers);
         // Fresh logs (an earlier run's rows never mix with this one's).
         for log in logs {
             rd.write(log, b"")?;
@@ -690,6 +665,56 @@ impl Experiment {
         }
         let outcome = models::MtrnnOutcome::of_members(&outcomes, started.elapsed().as_secs_f64());
         Ok((trained, outcome))
+    }
+
+    /// What the members train on: the training sequences and their
+    /// suffixes, normalised, with the settings' step weights, and the
+    /// channel weights (`None`: every channel alike).
+    fn member_data(
+        &self,
+        train: &Dataset,
+        normaliser: &Normaliser,
+    ) -> Result<(Vec<mtrnn::Sequence<f32>>, Option<Vec<f64>>)> {
+        let m = &self.config.mtrnn;
+        let contact = (m.contact_weight != 1.0).then_some((m.contact_weight, m.contact_window));
+        let seqs = models::training_sequences_weighted(train, normaliser, &m.suffixes, contact)?;
+        let k = m.kinematic_weight;
+        let channel_weights = if k == 0.0 {
+            None
+        } else {
+            models::kinematic_loss_weights(train, normaliser, &nextage::Nextage::bundled()?, k)?
+        };
+        Ok((seqs, channel_weights))
+    }
+
+    /// Says what the MTRNN stage trains: sizes, sequences, epochs and the
+    /// members' seeds.
+    fn announce_members(
+        &self,
+        train: &Dataset,
+        sequences: usize,
+        stages: &[MtrnnStage],
+        workers: usize,
+    ) {
+        let c = &self.config.mtrnn;
+        let members = stages.len();
+        println!(
+            "mtrnn: training {}/{}/{} on {} sequences for {} epochs{}",
+            train.width(),
+            c.cf,
+            c.cs,
+            sequences,
+            c.epochs,
+            if members > 1 {
+                let seeds: Vec<String> = stages.iter().map(|s| s.seed.to_string()).collect();
+                format!(
+                    ", an ensemble of {members} (seeds {}) taking turns on {workers} threads",
+                    seeds.join(", ")
+                )
+            } else {
+                String::new()
+            }
+        );
     }
 
     /// Stage 3's check: the fold-stage monitor, fitted on the training
