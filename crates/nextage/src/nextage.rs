@@ -416,6 +416,65 @@ pub struct Nextage {
 /// The text of `fixtures/nextage/nextage_open.urdf`, embedded at compile time.
 pub const BUNDLED_URDF: &str = include_str!("../../../fixtures/nextage/nextage_open.urdf");
 
+/// An error unless `model` has the link `name`.
+fn need_link(model: &RobotModel, name: &str) -> Result<()> {
+    if model.has_link(name) {
+        Ok(())
+    } else {
+        Err(Error::NotNextage(format!("missing link `{name}`")))
+    }
+}
+
+/// The chain of `arm` from `base` to its tool frame, and the tool frame
+/// in the wrist's: the model's `*ARM_TOOL_Link` when it has one (fixed to
+/// the wrist), else [`TOOL_OFFSET`] appended to the wrist.
+fn arm_chain(model: &RobotModel, arm: Arm, base: &str) -> Result<(Chain, Isometry3<f64>)> {
+    need_link(model, arm.wrist_link())?;
+    let to_wrist = model.chain(base, arm.wrist_link())?;
+    if !model.has_link(arm.tool_link()) {
+        let tool_offset = iso(TOOL_OFFSET, TOOL_RPY);
+        return Ok((
+            to_wrist.with_tip_offset(&tool_offset, arm.tool_link()),
+            tool_offset,
+        ));
+    }
+    let tool_in_wrist = model.chain(arm.wrist_link(), arm.tool_link())?;
+    if tool_in_wrist.dof() != 0 {
+        return Err(Error::NotNextage(format!(
+            "`{}` must be fixed to `{}`",
+            arm.tool_link(),
+            arm.wrist_link()
+        )));
+    }
+    Ok((
+        model.chain(base, arm.tool_link())?,
+        tool_in_wrist.forward(&[])?,
+    ))
+}
+
+/// The chain from the waist to the head camera's optical frame: the
+/// model's [`HEAD_CAMERA_LINK`] when it has one, else the documented
+/// offset from the head link; it must move with the chest and both head
+/// joints, in that order.
+fn head_camera_chain(model: &RobotModel) -> Result<Chain> {
+    let head_camera = if model.has_link(HEAD_CAMERA_LINK) {
+        model.chain(WAIST, HEAD_CAMERA_LINK)?
+    } else {
+        let cam = iso(HEAD_CAMERA_OFFSET, [0.0; 3]) * iso([0.0; 3], HEAD_CAMERA_OPTICAL_RPY);
+        model
+            .chain(WAIST, HEAD_LINK)?
+            .with_tip_offset(&cam, HEAD_CAMERA_LINK)
+    };
+    if head_camera.joint_names() != [CHEST_JOINT, HEAD_JOINTS[0], HEAD_JOINTS[1]] {
+        return Err(Error::NotNextage(format!(
+            "chain {WAIST} -> {} has joints {:?}",
+            head_camera.tip(),
+            head_camera.joint_names()
+        )));
+    }
+    Ok(head_camera)
+}
+
 impl Nextage {
     /// The project fixture, `fixtures/nextage/nextage_open.urdf`, at its
     /// place in this source tree (found from this crate's manifest
@@ -444,44 +503,13 @@ impl Nextage {
     /// the documented offsets ([`TOOL_OFFSET`], [`HEAD_CAMERA_OFFSET`]) are
     /// appended.
     pub fn new(model: RobotModel) -> Result<Nextage> {
-        let need = |name: &str| -> Result<()> {
-            if model.has_link(name) {
-                Ok(())
-            } else {
-                Err(Error::NotNextage(format!("missing link `{name}`")))
-            }
-        };
-        need(WAIST)?;
-        need(CHEST_LINK)?;
-        need(HEAD_LINK)?;
-        let tool_offset = iso(TOOL_OFFSET, TOOL_RPY);
-        let arm_chain = |arm: Arm, base: &str| -> Result<(Chain, Isometry3<f64>)> {
-            need(arm.wrist_link())?;
-            let to_wrist = model.chain(base, arm.wrist_link())?;
-            if model.has_link(arm.tool_link()) {
-                let tool_in_wrist = model.chain(arm.wrist_link(), arm.tool_link())?;
-                if tool_in_wrist.dof() != 0 {
-                    return Err(Error::NotNextage(format!(
-                        "`{}` must be fixed to `{}`",
-                        arm.tool_link(),
-                        arm.wrist_link()
-                    )));
-                }
-                Ok((
-                    model.chain(base, arm.tool_link())?,
-                    tool_in_wrist.forward(&[])?,
-                ))
-            } else {
-                Ok((
-                    to_wrist.with_tip_offset(&tool_offset, arm.tool_link()),
-                    tool_offset,
-                ))
-            }
-        };
-        let (r, r_tool) = arm_chain(Arm::Right, CHEST_LINK)?;
-        let (l, l_tool) = arm_chain(Arm::Left, CHEST_LINK)?;
-        let (rc, _) = arm_chain(Arm::Right, WAIST)?;
-        let (lc, _) = arm_chain(Arm::Left, WAIST)?;
+        for link in [WAIST, CHEST_LINK, HEAD_LINK] {
+            need_link(&model, link)?;
+        }
+        let (r, r_tool) = arm_chain(&model, Arm::Right, CHEST_LINK)?;
+        let (l, l_tool) = arm_chain(&model, Arm::Left, CHEST_LINK)?;
+        let (rc, _) = arm_chain(&model, Arm::Right, WAIST)?;
+        let (lc, _) = arm_chain(&model, Arm::Left, WAIST)?;
         for (arm, c) in [(Arm::Right, &r), (Arm::Left, &l)] {
             if c.joint_names()
                 .iter()
@@ -502,21 +530,7 @@ impl Nextage {
                 chest.joint_names()
             )));
         }
-        let head_camera = if model.has_link(HEAD_CAMERA_LINK) {
-            model.chain(WAIST, HEAD_CAMERA_LINK)?
-        } else {
-            let cam = iso(HEAD_CAMERA_OFFSET, [0.0; 3]) * iso([0.0; 3], HEAD_CAMERA_OPTICAL_RPY);
-            model
-                .chain(WAIST, HEAD_LINK)?
-                .with_tip_offset(&cam, HEAD_CAMERA_LINK)
-        };
-        if head_camera.joint_names() != [CHEST_JOINT, HEAD_JOINTS[0], HEAD_JOINTS[1]] {
-            return Err(Error::NotNextage(format!(
-                "chain {WAIST} -> {} has joints {:?}",
-                head_camera.tip(),
-                head_camera.joint_names()
-            )));
-        }
+        let head_camera = head_camera_chain(&model)?;
         let mut model_index = [0usize; 15];
         for (slot, (name, _)) in model_index.iter_mut().zip(NextageJoints::default().named()) {
             *slot = model.dof_index(name)?;
