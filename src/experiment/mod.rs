@@ -670,11 +670,7 @@ impl Experiment {
     /// What the members train on: the training sequences and their
     /// suffixes, normalised, with the settings' step weights, and the
     /// channel weights (`None`: every channel alike).
-    fn member_data(
-        &self,
-        train: &Dataset,
-        normaliser: &Normaliser,
-    ) -> Result<(Vec<mtrnn::Sequence<f32>>, Option<Vec<f64>>)> {
+    fn member_data(&self, train: &Dataset, normaliser: &Normaliser) -> Result<MemberData> {
         let m = &self.config.mtrnn;
         let contact = (m.contact_weight != 1.0).then_some((m.contact_weight, m.contact_window));
         let seqs = models::training_sequences_weighted(train, normaliser, &m.suffixes, contact)?;
@@ -1123,6 +1119,10 @@ fn trial_line(spec: &TrialSpec, run: &TrialRun) -> String {
             .unwrap_or_default()
     )
 }
+
+/// What the MTRNN stage's members train on: the sequences (with their
+/// suffixes) and the channel loss weights (`None`: all alike).
+type MemberData = (Vec<mtrnn::Sequence<f32>>, Option<Vec<f64>>);
 
 /// The weights file of MTRNN ensemble member `k` (member 0: the single
 /// MTRNN's `mtrnn.safetensors`).
