@@ -640,6 +640,14 @@ impl ExperimentConfig {
     /// # Errors
     /// A message naming the setting, its value and the range it must be in.
     pub fn validate(&self) -> anyhow::Result<()> {
+        self.validate_data()?;
+        self.cae.validate()?;
+        self.mtrnn.validate()?;
+        self.trials.validate()
+    }
+
+    /// The data settings' part of [`ExperimentConfig::validate`].
+    fn validate_data(&self) -> anyhow::Result<()> {
         use anyhow::bail;
         let d = &self.data;
         d.world.validate()?;
@@ -665,7 +673,14 @@ impl ExperimentConfig {
         if let Some(m) = &d.arm_mask {
             check_real("data.arm_mask.margin_px", m.margin_px, 0.0, 50.0, true)?;
         }
-        let c = &self.cae;
+        Ok(())
+    }
+}
+
+impl CaeStage {
+    /// The CAE settings' part of [`ExperimentConfig::validate`].
+    fn validate(&self) -> anyhow::Result<()> {
+        let c = self;
         check_count("cae.epochs", c.epochs, 0, 100_000)?;
         check_count("cae.steps_per_epoch", c.steps_per_epoch, 1, 1_000_000)?;
         check_count("cae.batch_size", c.batch_size, 1, 4096)?;
@@ -673,7 +688,15 @@ impl ExperimentConfig {
         check_count("cae.patience", c.patience, 1, 100_000)?;
         check_count("cae.features", c.features, 1, 4096)?;
         check_count("cae.extra_positions", c.extra_positions, 0, MAX_TRIALS)?;
-        let m = &self.mtrnn;
+        Ok(())
+    }
+}
+
+impl MtrnnStage {
+    /// The MTRNN settings' part of [`ExperimentConfig::validate`].
+    fn validate(&self) -> anyhow::Result<()> {
+        use anyhow::bail;
+        let m = self;
         check_count("mtrnn.cf", m.cf, 1, 4096)?;
         check_count("mtrnn.cs", m.cs, 1, 4096)?;
         for (k, &tau) in m.tau.iter().enumerate() {
@@ -710,7 +733,14 @@ impl ExperimentConfig {
             check_real("mtrnn.lr_schedule.start", start, 0.0, 1.0, true)?;
             check_real("mtrnn.lr_schedule.min_factor", min_factor, 0.0, 1.0, true)?;
         }
-        let t = &self.trials;
+        Ok(())
+    }
+}
+
+impl TrialConfig {
+    /// The trial settings' part of [`ExperimentConfig::validate`].
+    fn validate(&self) -> anyhow::Result<()> {
+        let t = self;
         check_count("trials.test_trials", t.test_trials, 1, MAX_TRIALS)?;
         check_count(
             "trials.train_trials_per_sequence",
