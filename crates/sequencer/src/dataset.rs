@@ -209,6 +209,70 @@ pub struct Dataset {
     images: Option<Frames>,
 }
 
+/// The dataset metadata of safetensors `bytes` (from `path`): the format
+/// tag and version checked, the `meta` JSON parsed.
+fn parse_meta(bytes: &[u8], path: &Path) -> Result<DatasetMeta> {
+    let (_, header) =
+        SafeTensors::read_metadata(bytes).map_err(|e| corrupt(path, e.to_string()))?;
+    let kv = header.metadata().clone().unwrap_or_default();
+    match kv.get("format") {
+        Some(f) if f == DATASET_FORMAT => {}
+        other => {
+            return Err(corrupt(
+                path,
+                format!("format tag is {other:?}, expected '{DATASET_FORMAT}'"),
+            ))
+        }
+    }
+    match kv.get("version") {
+        Some(v) if v == DATASET_VERSION => {}
+        other => return Err(corrupt(path, format!("unsupported version {other:?}"))),
+    }
+    serde_json::from_str(
+        kv.get("meta")
+            .ok_or_else(|| corrupt(path, "metadata lacks 'meta'"))?,
+    )
+    .map_err(|e| corrupt(path, format!("bad metadata JSON: {e}")))
+}
+
+/// The `values` tensor of `st` (from `path`), of the shape `meta` asks
+/// for and every value finite (the first that is not named by sequence,
+/// step and channel).
+fn parse_values(st: &SafeTensors<'_>, meta: &DatasetMeta, path: &Path) -> Result<Vec<f32>> {
+    let n = meta.sequences.len();
+    let t = meta.sequences.first().map_or(0, |s| s.schedule.len());
+    let d = meta.layout.width();
+    let v = st
+        .tensor("values")
+        .map_err(|e| corrupt(path, format!("tensor 'values': {e}")))?;
+    if v.dtype() != Dtype::F32 || v.shape() != [n, t, d] {
+        return Err(corrupt(
+            path,
+            format!(
+                "tensor 'values' is {:?} {:?}; the metadata asks for F32 [{n}, {t}, {d}]",
+                v.dtype(),
+                v.shape()
+            ),
+        ));
+    }
+    let values = f32_from_le(v.data());
+    if let Some(k) = values.iter().position(|x| !x.is_finite()) {
+        let (row, c) = (k / d.max(1), k % d.max(1));
+        return Err(corrupt(
+            path,
+            format!(
+                "tensor 'values' holds a non-finite value {} at sequence {}, step {}, \
+                 channel {c} ({})",
+                values[k],
+                row / t.max(1),
+                row % t.max(1),
+                meta.layout.label(c).unwrap_or_default()
+            ),
+        ));
+    }
+    Ok(values)
+}
+
 fn corrupt(path: &Path, reason: impl Into<String>) -> Error {
     Error::Corrupt {
         what: "dataset",
@@ -620,58 +684,10 @@ impl Dataset {
                 ),
             )
         })?;
-        let (_, header) =
-            SafeTensors::read_metadata(bytes).map_err(|e| corrupt(path, e.to_string()))?;
-        let kv = header.metadata().clone().unwrap_or_default();
-        match kv.get("format") {
-            Some(f) if f == DATASET_FORMAT => {}
-            other => {
-                return Err(corrupt(
-                    path,
-                    format!("format tag is {other:?}, expected '{DATASET_FORMAT}'"),
-                ))
-            }
-        }
-        match kv.get("version") {
-            Some(v) if v == DATASET_VERSION => {}
-            other => return Err(corrupt(path, format!("unsupported version {other:?}"))),
-        }
-        let meta: DatasetMeta = serde_json::from_str(
-            kv.get("meta")
-                .ok_or_else(|| corrupt(path, "metadata lacks 'meta'"))?,
-        )
-        .map_err(|e| corrupt(path, format!("bad metadata JSON: {e}")))?;
+        let meta = parse_meta(bytes, path)?;
         let n = meta.sequences.len();
         let t = meta.sequences.first().map_or(0, |s| s.schedule.len());
-        let d = meta.layout.width();
-        let v = st
-            .tensor("values")
-            .map_err(|e| corrupt(path, format!("tensor 'values': {e}")))?;
-        if v.dtype() != Dtype::F32 || v.shape() != [n, t, d] {
-            return Err(corrupt(
-                path,
-                format!(
-                    "tensor 'values' is {:?} {:?}; the metadata asks for F32 [{n}, {t}, {d}]",
-                    v.dtype(),
-                    v.shape()
-                ),
-            ));
-        }
-        let values = f32_from_le(v.data());
-        if let Some(k) = values.iter().position(|x| !x.is_finite()) {
-            let (row, c) = (k / d.max(1), k % d.max(1));
-            return Err(corrupt(
-                path,
-                format!(
-                    "tensor 'values' holds a non-finite value {} at sequence {}, step {}, \
-                     channel {c} ({})",
-                    values[k],
-                    row / t.max(1),
-                    row % t.max(1),
-                    meta.layout.label(c).unwrap_or_default()
-                ),
-            ));
-        }
+        let values = parse_values(&st, &meta, path)?;
         let images = match st.tensor("images") {
             Ok(img) => {
                 let s = img.shape();
