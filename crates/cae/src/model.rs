@@ -286,8 +286,12 @@ impl Lookup<'_> {
         Ok(self.var(name)?.as_tensor().clone())
     }
 
-    fn batch_norm(&self, prefix: &str) -> Result<BatchNorm2d> {
-        Ok(BatchNorm2d::new(
+    /// The batch norm `prefix` (and its ReLU) when `on`, else none.
+    fn batch_norm(&self, on: bool, prefix: &str) -> Result<Option<BatchNorm2d>> {
+        if !on {
+            return Ok(None);
+        }
+        Ok(Some(BatchNorm2d::new(
             self.tensor(&format!("{prefix}.weight"))?,
             self.tensor(&format!("{prefix}.bias"))?,
             self.var(&format!("{prefix}.running_mean"))?,
@@ -295,7 +299,7 @@ impl Lookup<'_> {
             self.config.bn_eps,
             self.config.bn_momentum,
             Activation::Relu,
-        ))
+        )))
     }
 
     fn linear(&self, prefix: &str, act: Activation) -> Result<Linear> {
@@ -324,11 +328,7 @@ impl Lookup<'_> {
                     PADDING,
                     act,
                 );
-                let bn = if with_bn {
-                    Some(self.batch_norm(&format!("encoder.bn{i}"))?)
-                } else {
-                    None
-                };
+                let bn = self.batch_norm(with_bn, &format!("encoder.bn{i}"))?;
                 Ok(Block { layer, bn })
             })
             .collect()
@@ -357,11 +357,7 @@ impl Lookup<'_> {
                     0,
                     act,
                 );
-                let bn = if with_bn {
-                    Some(self.batch_norm(&format!("decoder.bn{i}"))?)
-                } else {
-                    None
-                };
+                let bn = self.batch_norm(with_bn, &format!("decoder.bn{i}"))?;
                 Ok(Block { layer, bn })
             })
             .collect()
