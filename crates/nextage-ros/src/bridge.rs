@@ -410,13 +410,21 @@ impl Inner {
         Ok(())
     }
 
+    /// Subscribes `topic` (queue `queue`), naming it in the error.
+    fn subscribe<T: roslibrust::RosMessageType>(
+        &self,
+        topic: &str,
+        queue: usize,
+    ) -> Result<roslibrust::ros1::Subscriber<T>> {
+        self.runtime
+            .block_on(self.node.subscribe::<T>(topic, queue))
+            .map_err(|e| Error::Ros(format!("cannot subscribe {topic}: {e}")))
+    }
+
     /// Keeps the latest joint state message, by joint name.
     fn watch_joint_states(inner: &Arc<Inner>) -> Result<Task> {
-        let topic = &inner.config.joint_states_topic;
-        let mut joints = inner
-            .runtime
-            .block_on(inner.node.subscribe::<sensor_msgs::JointState>(topic, 10))
-            .map_err(|e| Error::Ros(format!("cannot subscribe {topic}: {e}")))?;
+        let mut joints =
+            inner.subscribe::<sensor_msgs::JointState>(&inner.config.joint_states_topic, 10)?;
         let w = Arc::downgrade(inner);
         Ok(inner.runtime.spawn(async move {
             while let Some(m) = joints.next().await {
@@ -444,11 +452,7 @@ impl Inner {
     /// Keeps the latest camera frame, converted (or the fault that kept
     /// it from converting).
     fn watch_images(inner: &Arc<Inner>) -> Result<Task> {
-        let topic = &inner.config.camera.topic;
-        let mut images = inner
-            .runtime
-            .block_on(inner.node.subscribe::<sensor_msgs::Image>(topic, 2))
-            .map_err(|e| Error::Ros(format!("cannot subscribe {topic}: {e}")))?;
+        let mut images = inner.subscribe::<sensor_msgs::Image>(&inner.config.camera.topic, 2)?;
         let w = Arc::downgrade(inner);
         Ok(inner.runtime.spawn(async move {
             while let Some(m) = images.next().await {
