@@ -195,6 +195,15 @@ pub struct MtrnnStage {
     /// paper's mask.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub io_to_io: bool,
+    /// Give the MTRNN the image features through their logit
+    /// (`sequencer::NormaliserConfig::logit`): the CAE's sigmoid features
+    /// saturate (most span 0.000 to 0.999 over the demonstrations, and the
+    /// shirt's place switches them between the ends), and the logit
+    /// spreads a saturated code out again, closer to linear in what the
+    /// encoder saw. False (the default, left out of `config.json`): the
+    /// features min-max scaled as they are.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub image_logit: bool,
 }
 
 /// The default [`MtrnnStage::contact_window`].
@@ -332,6 +341,7 @@ impl ExperimentConfig {
                 contact_window: default_contact_window(),
                 kinematic_weight: 0.0,
                 io_to_io: false,
+                image_logit: false,
             },
             trials: TrialConfig {
                 test_trials: 24,
@@ -915,6 +925,17 @@ mod tests {
         assert!(!paper
             .connections
             .contains(&mtrnn::Connection::new("IO", "IO")));
+    }
+
+    #[test]
+    fn image_logit_is_kept_out_of_the_default_settings_and_reaches_the_normaliser() {
+        let c = ExperimentConfig::default();
+        assert!(!serde_json::to_string(&c).unwrap().contains("image_logit"));
+        let mut with = c.clone();
+        with.mtrnn.image_logit = true;
+        let back: ExperimentConfig =
+            serde_json::from_str(&serde_json::to_string(&with).unwrap()).unwrap();
+        assert!(back.mtrnn.image_logit);
     }
 
     #[test]

@@ -367,7 +367,7 @@ impl Experiment {
         );
         models::add_features(&mut train, dim, &f_train)?;
         models::add_features(&mut test, dim, &f_test)?;
-        let normaliser = models::fit_normaliser(&train)?;
+        let normaliser = models::fit_normaliser(&train, self.config.mtrnn.image_logit)?;
         normaliser.save(rd.path("normaliser.safetensors"))?;
         rd.wrote("normaliser.safetensors");
         let (mut mtrnns, mtrnn_outcome) = self.mtrnn_stage(&rd, &train, &normaliser, &mut times)?;

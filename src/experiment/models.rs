@@ -144,14 +144,19 @@ pub fn add_features(dataset: &mut Dataset, dim: usize, values: &[f32]) -> Result
 }
 
 /// The normaliser of the MTRNN's inputs: joints and image features fitted
-/// to the training data, grippers and instructions fixed to `[0, 1]`.
+/// to the training data, grippers and instructions fixed to `[0, 1]`; the
+/// image features through their logit first when `image_logit`
+/// ([`crate::experiment::MtrnnStage::image_logit`]).
 ///
 /// # Errors
 /// As [`Dataset::fit_normaliser`].
-pub fn fit_normaliser(train: &Dataset) -> Result<Normaliser> {
-    let config = NormaliserConfig::default()
+pub fn fit_normaliser(train: &Dataset, image_logit: bool) -> Result<Normaliser> {
+    let mut config = NormaliserConfig::default()
         .with_fixed(ChannelLayout::GRIPPERS, 0.0, 1.0)
         .with_fixed(ChannelLayout::INSTRUCTION, 0.0, 1.0);
+    if image_logit {
+        config = config.with_logit(ChannelLayout::IMAGE);
+    }
     Ok(train.fit_normaliser(&config)?)
 }
 
@@ -569,7 +574,7 @@ mod tests {
     #[test]
     fn kinematic_loss_weights_follow_each_joints_reach_on_the_tool_point() {
         let train = swinging_joints();
-        let norm = fit_normaliser(&train).unwrap();
+        let norm = fit_normaliser(&train, false).unwrap();
         let robot = nextage::Nextage::bundled().unwrap();
         let weights = |k| kinematic_loss_weights(&train, &norm, &robot, k).unwrap();
         assert_eq!(weights(0.0), None, "0: no channel weights");

@@ -1,6 +1,7 @@
-//! Per-channel min-max normalisation into `[0.1, 0.9]`, with its inverse.
+//! Per-channel min-max normalisation into `[0.1, 0.9]`, with its inverse,
+//! optionally through a logit first for groups of values in `(0, 1)`.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 
 use safetensors::tensor::TensorView;
@@ -42,6 +43,15 @@ pub struct NormaliserConfig {
     /// the group.
     #[serde(default)]
     pub fixed: BTreeMap<String, [f32; 2]>,
+    /// Groups of values in `(0, 1)` (sigmoid image features, say) that are
+    /// first mapped through the logit `ln(v / (1 - v))`, `v` clamped to
+    /// `[LOGIT_EPS, 1 - LOGIT_EPS]` ([`Normaliser::LOGIT_EPS`]), and then
+    /// min-max scaled like every channel; the inverse ends in the sigmoid.
+    /// A sigmoid code that saturates toward 0 or 1 is then spread out
+    /// again: equal steps of the unit's input are equal steps of the
+    /// normalised value. Fixed bounds of such a group are in logit units.
+    #[serde(default)]
+    pub logit: BTreeSet<String>,
 }
 
 impl NormaliserConfig {
@@ -51,6 +61,13 @@ impl NormaliserConfig {
     /// The same configuration with a group's bounds fixed.
     pub fn with_fixed(mut self, group: impl Into<String>, min: f32, max: f32) -> Self {
         self.fixed.insert(group.into(), [min, max]);
+        self
+    }
+
+    /// The same configuration with a group mapped through the logit first
+    /// ([`NormaliserConfig::logit`]).
+    pub fn with_logit(mut self, group: impl Into<String>) -> Self {
+        self.logit.insert(group.into());
         self
     }
 
@@ -94,18 +111,22 @@ impl Default for NormaliserConfig {
             target: default_target(),
             min_span: default_min_span(),
             fixed: BTreeMap::new(),
+            logit: BTreeSet::new(),
         }
     }
 }
 
 /// Maps each channel linearly from its `[min, max]` to the target range
 /// (default `[0.1, 0.9]`) and back. Values outside the fitted range map
-/// outside the target range; nothing is clamped.
+/// outside the target range; nothing is clamped, except the values of a
+/// logit group ([`NormaliserConfig::logit`]), which are clamped into
+/// `(0, 1)` before their logit (the bounds of such a channel are then in
+/// logit units, and the inverse ends in the sigmoid).
 ///
 /// The bounds travel with a trained model: serialise with serde (JSON), or
 /// as a safetensors file (tensors `min` and `max`, F32 `[D]`, with the
-/// layout and target range in the metadata) via [`Normaliser::save`] /
-/// [`Normaliser::to_bytes`].
+/// layout, the target range and any logit groups in the metadata) via
+/// [`Normaliser::save`] / [`Normaliser::to_bytes`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "NormaliserSpec", into = "NormaliserSpec")]
 pub struct Normaliser {
@@ -113,6 +134,8 @@ pub struct Normaliser {
     min: Vec<f32>,
     max: Vec<f32>,
     target: [f32; 2],
+    logit_groups: Vec<String>,
+    logit: Vec<bool>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -121,12 +144,14 @@ struct NormaliserSpec {
     min: Vec<f32>,
     max: Vec<f32>,
     target: [f32; 2],
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    logit: Vec<String>,
 }
 
 impl TryFrom<NormaliserSpec> for Normaliser {
     type Error = Error;
     fn try_from(s: NormaliserSpec) -> Result<Self> {
-        Normaliser::from_bounds(s.layout, s.min, s.max, s.target)
+        Normaliser::from_bounds(s.layout, s.min, s.max, s.target)?.with_logit(&s.logit)
     }
 }
 
@@ -137,11 +162,42 @@ impl From<Normaliser> for NormaliserSpec {
             min: n.min,
             max: n.max,
             target: n.target,
+            logit: n.logit_groups,
         }
     }
 }
 
+/// `ln(v / (1 - v))` of `v` clamped to `[eps, 1 - eps]`, in `f64`.
+fn logit(v: f32) -> f64 {
+    let eps = f64::from(Normaliser::LOGIT_EPS);
+    let v = f64::from(v).clamp(eps, 1.0 - eps);
+    (v / (1.0 - v)).ln()
+}
+
+/// Which channels of `layout` belong to `groups`.
+fn logit_mask(layout: &ChannelLayout, groups: &[String]) -> Result<Vec<bool>> {
+    let mut mask = vec![false; layout.width()];
+    for g in groups {
+        let range = layout.range(g).map_err(|_| {
+            Error::invalid(
+                "normaliser configuration",
+                format!(
+                    "logit group '{g}' is not in the layout {:?}",
+                    layout.group_names()
+                ),
+            )
+        })?;
+        mask[range].iter_mut().for_each(|m| *m = true);
+    }
+    Ok(mask)
+}
+
 impl Normaliser {
+    /// How near 0 or 1 a logit group's value may come: values are clamped
+    /// to `[LOGIT_EPS, 1 - LOGIT_EPS]` before the logit, so the logit
+    /// stays within about +-6.9.
+    pub const LOGIT_EPS: f32 = 1e-3;
+
     /// Fits bounds to row-major data `[rows, layout.width()]`.
     ///
     /// # Errors
@@ -181,6 +237,8 @@ impl Normaliser {
                 "there are no rows to fit",
             ));
         }
+        let groups: Vec<String> = config.logit.iter().cloned().collect();
+        let is_logit = logit_mask(layout, &groups)?;
         let mut min = vec![f32::INFINITY; d];
         let mut max = vec![f32::NEG_INFINITY; d];
         for (r, row) in values.chunks_exact(d).enumerate() {
@@ -198,6 +256,7 @@ impl Normaliser {
                         value: v,
                     });
                 }
+                let v = if is_logit[c] { logit(v) as f32 } else { v };
                 min[c] = min[c].min(v);
                 max[c] = max[c].max(v);
             }
@@ -230,7 +289,28 @@ impl Normaliser {
                 }
             }
         }
-        Normaliser::from_bounds(layout.clone(), min, max, config.target)
+        Normaliser::from_bounds(layout.clone(), min, max, config.target)?.with_logit(&groups)
+    }
+
+    /// The same normaliser with the channels of `groups` mapped through the
+    /// logit before their bounds ([`NormaliserConfig::logit`]); the bounds
+    /// are taken to be in logit units already.
+    ///
+    /// # Errors
+    /// [`Error::Invalid`] naming a group the layout lacks.
+    pub fn with_logit<S: AsRef<str>>(mut self, groups: &[S]) -> Result<Self> {
+        let mut names: Vec<String> = groups.iter().map(|g| g.as_ref().to_string()).collect();
+        names.sort();
+        names.dedup();
+        self.logit = logit_mask(&self.layout, &names)?;
+        self.logit_groups = names;
+        Ok(self)
+    }
+
+    /// The groups mapped through the logit first (sorted; empty for a
+    /// plain min-max normaliser).
+    pub fn logit_groups(&self) -> &[String] {
+        &self.logit_groups
     }
 
     /// A normaliser with given bounds.
@@ -276,6 +356,8 @@ impl Normaliser {
             }
         }
         Ok(Normaliser {
+            logit: vec![false; d],
+            logit_groups: Vec::new(),
             layout,
             min,
             max,
@@ -347,7 +429,8 @@ impl Normaliser {
         let [a, b] = self.target;
         for (c, v) in row.iter_mut().enumerate() {
             let (lo, hi) = (self.min[c] as f64, self.max[c] as f64);
-            *v = (a as f64 + (*v as f64 - lo) * (b as f64 - a as f64) / (hi - lo)) as f32;
+            let x = if self.logit[c] { logit(*v) } else { *v as f64 };
+            *v = (a as f64 + (x - lo) * (b as f64 - a as f64) / (hi - lo)) as f32;
         }
         Ok(())
     }
@@ -364,7 +447,12 @@ impl Normaliser {
         let [a, b] = self.target;
         for (c, v) in row.iter_mut().enumerate() {
             let (lo, hi) = (self.min[c] as f64, self.max[c] as f64);
-            *v = (lo + (*v as f64 - a as f64) * (hi - lo) / (b as f64 - a as f64)) as f32;
+            let x = lo + (*v as f64 - a as f64) * (hi - lo) / (b as f64 - a as f64);
+            *v = if self.logit[c] {
+                (1.0 / (1.0 + (-x).exp())) as f32
+            } else {
+                x as f32
+            };
         }
         Ok(())
     }
@@ -475,6 +563,12 @@ impl Normaliser {
             "target".to_string(),
             serde_json::to_string(&self.target).expect("an array always serialises"),
         );
+        if !self.logit_groups.is_empty() {
+            meta.insert(
+                "logit".to_string(),
+                serde_json::to_string(&self.logit_groups).expect("names always serialise"),
+            );
+        }
         let mut bytes = safetensors::serialize(tensors, Some(meta))
             .expect("small F32 tensors always serialise");
         canonical_header(&mut std::io::Cursor::new(&mut bytes[..]))
@@ -540,7 +634,15 @@ impl Normaliser {
             }
         };
         let (min, max) = (read("min")?, read("max")?);
-        Normaliser::from_bounds(layout, min, max, target).map_err(|e| corrupt(e.to_string()))
+        let groups: Vec<String> = match meta.get("logit") {
+            Some(text) => {
+                serde_json::from_str(text).map_err(|e| corrupt(format!("bad logit groups: {e}")))?
+            }
+            None => Vec::new(),
+        };
+        Normaliser::from_bounds(layout, min, max, target)
+            .and_then(|n| n.with_logit(&groups))
+            .map_err(|e| corrupt(e.to_string()))
     }
 
     /// Writes the normaliser as a safetensors file (the bytes of
@@ -653,5 +755,52 @@ mod tests {
         assert!(Normaliser::from_bytes(b"garbage").is_err());
         let bad = n.to_json().replace("\"max\":[2.0", "\"max\":[-9.0");
         assert!(Normaliser::from_json(&bad).is_err());
+    }
+
+    #[test]
+    fn logit_groups_spread_a_saturated_code_and_invert() {
+        let l = ChannelLayout::new(vec![
+            crate::layout::ChannelGroup::new("a", 1),
+            crate::layout::ChannelGroup::new("f", 1),
+        ])
+        .unwrap();
+        // The second channel is a sigmoid code: its extremes land on the
+        // target's ends in logit units, its middle in the middle.
+        let data = [0.0, 0.01, 1.0, 0.5, 2.0, 0.99];
+        let cfg = NormaliserConfig::default().with_logit("f");
+        let n = Normaliser::fit(&data, &l, &cfg).unwrap();
+        assert_eq!(n.logit_groups(), ["f".to_string()]);
+        let y = n.normalise(&data).unwrap();
+        for (a, b) in y.iter().zip([0.1, 0.1, 0.5, 0.5, 0.9, 0.9]) {
+            assert!((a - b).abs() < 1e-5, "{y:?}");
+        }
+        // Plain min-max would put 0.9 at 0.8 of the span; the logit puts it
+        // at ln 9 / ln 99 of the half span above the middle.
+        let mut row = [1.0, 0.9];
+        n.normalise_row(0, &mut row).unwrap();
+        let want = 0.5 + 0.4 * (9f64.ln() / 99f64.ln());
+        assert!((f64::from(row[1]) - want).abs() < 1e-5, "{row:?}");
+        n.denormalise_row(0, &mut row).unwrap();
+        assert!((row[1] - 0.9).abs() < 1e-5 && (row[0] - 1.0).abs() < 1e-6);
+        // 0 and 1 are clamped, not infinite.
+        let mut row = [0.0, 0.0];
+        n.normalise_row(0, &mut row).unwrap();
+        assert!(row[1].is_finite() && row[1] < 0.1);
+        // Carried by JSON and by the file, and named when wrong.
+        assert_eq!(Normaliser::from_json(&n.to_json()).unwrap(), n);
+        assert_eq!(Normaliser::from_bytes(&n.to_bytes()).unwrap(), n);
+        let bad = NormaliserConfig::default().with_logit("image");
+        let e = Normaliser::fit(&data, &l, &bad).unwrap_err().to_string();
+        assert!(e.contains("logit group 'image'"), "{e}");
+    }
+
+    #[test]
+    fn no_logit_group_writes_the_same_bytes_as_before() {
+        let n =
+            Normaliser::fit(&[0.0, 1.0, 2.0, -3.0], &two(), &NormaliserConfig::default()).unwrap();
+        let (_, meta) = SafeTensors::read_metadata(&n.to_bytes()).unwrap();
+        let meta = meta.metadata().clone().unwrap_or_default();
+        assert!(!meta.contains_key("logit"));
+        assert!(!n.to_json().contains("logit"));
     }
 }
