@@ -106,32 +106,7 @@ fn main() -> Result<()> {
     let test_order = [(1, 14), (0, 8), (2, 20)];
     let (test, test_spans) = pattern(&test_order)?;
 
-    let config =
-        MtrnnConfig::three_level(5, args.cf, args.cs, 1.0, 4.0, 30.0).with_io_channels(vec![
-            ChannelGroup::new("xy", 2),
-            ChannelGroup::new("instruction", 3),
-        ]);
-    let model = Mtrnn::<f64>::new(config, args.seed)?;
-    let train_cfg = TrainConfig {
-        epochs: args.epochs,
-        optimizer: Optimizer::adam(0.01),
-        clip_grad_norm: Some(1.0),
-        input_noise_std: 0.01,
-        noise_groups: vec!["xy".into()],
-        // Instructions are external: predicting when they come would make
-        // the network keep time instead of resting in the instruction phase.
-        loss_weights: vec![("instruction".into(), 0.0)],
-        mix: MixSchedule::constant(0.9, &[]).with_external(&["instruction"]),
-        seed: args.seed,
-        progress: !args.quiet,
-        log_csv: Some(args.out.join("loss.csv")),
-        ..Default::default()
-    };
-    // A fresh log for a fresh run.
-    let _ = std::fs::remove_file(args.out.join("loss.csv"));
-    let mut trainer = Trainer::new(model, train_cfg)?;
-    let report = trainer.fit(&train, None)?;
-    let model = trainer.into_model();
+    let (model, report) = train_model(&args, &train)?;
     let final_loss = report.history.last().map_or(f64::NAN, |s| s.train_loss);
     println!(
         "trained {} epochs in {:.1} s, final loss {final_loss:.2e}",
@@ -175,6 +150,37 @@ fn main() -> Result<()> {
         started.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// The MTRNN (5 IO: x, y and three instruction channels) trained on the
+/// three training orders, logging its loss to `loss.csv`.
+fn train_model(args: &Args, train: &[Sequence<f64>]) -> Result<(Mtrnn<f64>, mtrnn::TrainReport)> {
+    let config =
+        MtrnnConfig::three_level(5, args.cf, args.cs, 1.0, 4.0, 30.0).with_io_channels(vec![
+            ChannelGroup::new("xy", 2),
+            ChannelGroup::new("instruction", 3),
+        ]);
+    let model = Mtrnn::<f64>::new(config, args.seed)?;
+    let train_cfg = TrainConfig {
+        epochs: args.epochs,
+        optimizer: Optimizer::adam(0.01),
+        clip_grad_norm: Some(1.0),
+        input_noise_std: 0.01,
+        noise_groups: vec!["xy".into()],
+        // Instructions are external: predicting when they come would make
+        // the network keep time instead of resting in the instruction phase.
+        loss_weights: vec![("instruction".into(), 0.0)],
+        mix: MixSchedule::constant(0.9, &[]).with_external(&["instruction"]),
+        seed: args.seed,
+        progress: !args.quiet,
+        log_csv: Some(args.out.join("loss.csv")),
+        ..Default::default()
+    };
+    // A fresh log for a fresh run.
+    let _ = std::fs::remove_file(args.out.join("loss.csv"));
+    let mut trainer = Trainer::new(model, train_cfg)?;
+    let report = trainer.fit(train, None)?;
+    Ok((trainer.into_model(), report))
 }
 
 fn draw(

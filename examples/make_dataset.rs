@@ -36,7 +36,9 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 use foldsim::record::SequenceRecord;
 use foldsim::{test_positions, training_positions, ShirtPosition, World, WorldConfig};
-use motion_switching::experiment::data::{build_dataset, record_sets, FrameRecording, RecordedSet};
+use motion_switching::experiment::data::{
+    build_dataset, record_sets, FrameRecording, Judged, RecordedSet,
+};
 use motion_switching::plot;
 use plotters::prelude::*;
 use sequencer::{Role, TaskSet};
@@ -106,20 +108,7 @@ fn main() -> Result<()> {
         &test_positions,
         args.seed,
         FrameRecording::AsSeen,
-        |role, rec| {
-            println!(
-                "{:?} {} ({}) at {}: {} steps",
-                role,
-                rec.name,
-                rec.order()
-                    .iter()
-                    .map(|s| s.name())
-                    .collect::<Vec<_>>()
-                    .join("-"),
-                rec.position.label,
-                rec.steps(),
-            )
-        },
+        print_recording,
     )?;
 
     std::fs::create_dir_all(&args.out)
@@ -132,23 +121,15 @@ fn main() -> Result<()> {
         serde_json::to_string_pretty(&config)?.as_bytes(),
     )?;
     files.push(config_path);
-    let summary = json!({
-        "seed": args.seed,
-        "train_positions": train_positions,
-        "test_positions": test_positions,
-        "sequences": sets.iter().flat_map(|s| s.records.iter().map(move |r| json!({
-            "role": format!("{:?}", s.role).to_lowercase(),
-            "pattern": r.name,
-            "order": r.order().iter().map(|s| s.name()).collect::<Vec<_>>(),
-            "position": r.position.label,
-            "seed": r.seed,
-            "steps": r.steps(),
-        }))).collect::<Vec<_>>(),
-        "demonstrations_judged_successful": judged.successful,
-        "demonstrations_judged": judged.total,
-        "files": files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
-        "wall_s": t_all.elapsed().as_secs_f64(),
-    });
+    let summary = summary_json(
+        &args,
+        &train_positions,
+        &test_positions,
+        &sets,
+        judged,
+        &files,
+        &t_all,
+    );
     let summary_path = args.out.join("summary.json");
     plot::atomic_write(
         &summary_path,
@@ -165,6 +146,52 @@ fn main() -> Result<()> {
         bail!("some demonstrations do not match the nominal fold (see the warnings)");
     }
     Ok(())
+}
+
+/// One line per recorded demonstration.
+fn print_recording(role: Role, rec: &SequenceRecord) {
+    println!(
+        "{:?} {} ({}) at {}: {} steps",
+        role,
+        rec.name,
+        rec.order()
+            .iter()
+            .map(|s| s.name())
+            .collect::<Vec<_>>()
+            .join("-"),
+        rec.position.label,
+        rec.steps(),
+    )
+}
+
+/// `summary.json`: positions, seeds, what was judged, the files written
+/// and the time taken.
+fn summary_json(
+    args: &Args,
+    train_positions: &[ShirtPosition],
+    test_positions: &[ShirtPosition],
+    sets: &[RecordedSet],
+    judged: Judged,
+    files: &[PathBuf],
+    t_all: &Instant,
+) -> serde_json::Value {
+    json!({
+        "seed": args.seed,
+        "train_positions": train_positions,
+        "test_positions": test_positions,
+        "sequences": sets.iter().flat_map(|s| s.records.iter().map(move |r| json!({
+            "role": format!("{:?}", s.role).to_lowercase(),
+            "pattern": r.name,
+            "order": r.order().iter().map(|s| s.name()).collect::<Vec<_>>(),
+            "position": r.position.label,
+            "seed": r.seed,
+            "steps": r.steps(),
+        }))).collect::<Vec<_>>(),
+        "demonstrations_judged_successful": judged.successful,
+        "demonstrations_judged": judged.total,
+        "files": files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+        "wall_s": t_all.elapsed().as_secs_f64(),
+    })
 }
 
 /// The cell's settings: `--config` or the defaults, with `--image-size`.

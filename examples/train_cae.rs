@@ -174,18 +174,21 @@ fn stage_after(done: &[&str]) -> Option<usize> {
     })
 }
 
+/// The safetensors files under `path` (sorted), or `path` itself.
+fn dataset_files(path: &Path) -> Result<Vec<PathBuf>> {
+    if !path.is_dir() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let mut v: Vec<PathBuf> = std::fs::read_dir(path)
+        .with_context(|| format!("reading {}", path.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "safetensors"))
+        .collect();
+    v.sort();
+    Ok(v)
+}
+
 fn load(args: &Args, path: &Path) -> Result<Data> {
-    let files: Vec<PathBuf> = if path.is_dir() {
-        let mut v: Vec<PathBuf> = std::fs::read_dir(path)
-            .with_context(|| format!("reading {}", path.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|e| e == "safetensors"))
-            .collect();
-        v.sort();
-        v
-    } else {
-        vec![path.to_path_buf()]
-    };
     let mut data = Data {
         pixels: Vec::new(),
         height: 0,
@@ -197,61 +200,17 @@ fn load(args: &Args, path: &Path) -> Result<Data> {
     };
     let mut roles = Vec::new();
     let mut names = Vec::new();
-    for file in &files {
-        let ds = match sequencer::Dataset::load(file) {
+    for file in dataset_files(path)? {
+        let ds = match sequencer::Dataset::load(&file) {
             Ok(ds) => ds,
             Err(e) => {
                 eprintln!("skipping {}: {e}", file.display());
                 continue;
             }
         };
-        let Some(images) = ds.images() else {
-            eprintln!("skipping {}: no images", file.display());
-            continue;
-        };
-        if data.height == 0 {
-            (data.height, data.width) = (images.height(), images.width());
-        } else if (images.height(), images.width()) != (data.height, data.width) {
-            bail!(
-                "{} has {}x{} frames, earlier files {}x{}",
-                file.display(),
-                images.height(),
-                images.width(),
-                data.height,
-                data.width
-            );
+        if add_dataset(&mut data, &ds, &file, &mut roles)? {
+            names.push(file.display().to_string());
         }
-        let steps = ds.steps();
-        for n in 0..ds.len() {
-            let start = data.pixels.len() / (data.height * data.width * 3);
-            for t in 0..steps {
-                let frame = ds.frame(n, t).context("frame index")?;
-                data.pixels.extend_from_slice(frame);
-            }
-            data.sequences.push((start, steps));
-            let meta = ds.sequence_meta(n)?;
-            roles.push(meta.role);
-            // Frames of the instruction phase (the robot at home) show the
-            // fold stage reached before each subtask; the last frames the
-            // final one.
-            let segments = meta.schedule.segments();
-            let starts = meta.schedule.subtask_starts();
-            for (k, (seg, &s0)) in segments.iter().zip(starts).enumerate() {
-                let done: Vec<&str> = segments[..k].iter().map(|s| s.subtask.as_str()).collect();
-                if let Some(stage) = stage_after(&done) {
-                    for t in s0..(s0 + seg.instruction_steps).min(steps) {
-                        data.labelled.push((start + t, stage));
-                    }
-                }
-            }
-            let all: Vec<&str> = segments.iter().map(|s| s.subtask.as_str()).collect();
-            if let Some(stage) = stage_after(&all) {
-                for t in steps.saturating_sub(10)..steps {
-                    data.labelled.push((start + t, stage));
-                }
-            }
-        }
-        names.push(file.display().to_string());
     }
     if data.sequences.is_empty() {
         bail!("no sequencer dataset with images under {}", path.display());
@@ -268,6 +227,74 @@ fn load(args: &Args, path: &Path) -> Result<Data> {
     };
     data.source = format!("{} sequences from {}", n, names.join(", "));
     Ok(data)
+}
+
+/// Appends the frames of every sequence of `ds` (read from `file`) to
+/// `data`, with their stage labels, and each sequence's role to `roles`.
+/// `Ok(false)`: the file has no frames and was skipped.
+fn add_dataset(
+    data: &mut Data,
+    ds: &sequencer::Dataset,
+    file: &Path,
+    roles: &mut Vec<Option<sequencer::Role>>,
+) -> Result<bool> {
+    let Some(images) = ds.images() else {
+        eprintln!("skipping {}: no images", file.display());
+        return Ok(false);
+    };
+    if data.height == 0 {
+        (data.height, data.width) = (images.height(), images.width());
+    } else if (images.height(), images.width()) != (data.height, data.width) {
+        bail!(
+            "{} has {}x{} frames, earlier files {}x{}",
+            file.display(),
+            images.height(),
+            images.width(),
+            data.height,
+            data.width
+        );
+    }
+    let steps = ds.steps();
+    for n in 0..ds.len() {
+        let start = data.pixels.len() / (data.height * data.width * 3);
+        for t in 0..steps {
+            let frame = ds.frame(n, t).context("frame index")?;
+            data.pixels.extend_from_slice(frame);
+        }
+        data.sequences.push((start, steps));
+        let meta = ds.sequence_meta(n)?;
+        roles.push(meta.role);
+        label_stages(&mut data.labelled, &meta.schedule, start, steps);
+    }
+    Ok(true)
+}
+
+/// The stage labels of one sequence's frames (it starts at frame
+/// `start`): the frames of each instruction phase (the robot at home)
+/// show the fold stage reached before that subtask, the last 10 frames the
+/// final one.
+fn label_stages(
+    labelled: &mut Vec<(usize, usize)>,
+    schedule: &sequencer::Schedule,
+    start: usize,
+    steps: usize,
+) {
+    let segments = schedule.segments();
+    let starts = schedule.subtask_starts();
+    for (k, (seg, &s0)) in segments.iter().zip(starts).enumerate() {
+        let done: Vec<&str> = segments[..k].iter().map(|s| s.subtask.as_str()).collect();
+        if let Some(stage) = stage_after(&done) {
+            for t in s0..(s0 + seg.instruction_steps).min(steps) {
+                labelled.push((start + t, stage));
+            }
+        }
+    }
+    let all: Vec<&str> = segments.iter().map(|s| s.subtask.as_str()).collect();
+    if let Some(stage) = stage_after(&all) {
+        for t in steps.saturating_sub(10)..steps {
+            labelled.push((start + t, stage));
+        }
+    }
 }
 
 fn main() -> Result<()> {
