@@ -11,7 +11,11 @@
 //! default one (`MOTION_SWITCHING_ISA`, else detected) last:
 //! `hand_ms=<median> candle_ms=<median> ratio=<candle/hand> isa=<set>
 //! peak_gflops=<all cores> peak_frac=<hand, all cores / all-core peak>
-//! peak1_gflops=<1 core>`.
+//! peak1_gflops=<1 core> over_default=<time / the default set's>
+//! over_default1=<the same, 1 thread>`. The kernel sets take turns epoch
+//! by epoch, and `over_default` is the median over those pairs of
+//! epochs, so that a shared host's slow spells, which last seconds, hit
+//! both sides of each ratio alike.
 
 #[path = "../tests/oracle/mod.rs"]
 mod oracle;
@@ -43,7 +47,9 @@ fn data() -> Vec<Sequence<f32>> {
         .collect()
 }
 
-fn time_hand(data: &[Sequence<f32>], threads: usize, reps: usize) -> Vec<f64> {
+/// A trainer of the paper-sized model on `threads` threads (0: all),
+/// warmed up by five epochs under the kernel set in use.
+fn trainer(data: &[Sequence<f32>], threads: usize) -> Trainer<f32> {
     let model = Mtrnn::<f32>::new(MtrnnConfig::default(), 1).unwrap();
     let cfg = TrainConfig {
         epochs: usize::MAX,
@@ -55,13 +61,36 @@ fn time_hand(data: &[Sequence<f32>], threads: usize, reps: usize) -> Vec<f64> {
     for _ in 0..5 {
         t.train_epoch(data).unwrap();
     }
-    (0..reps)
-        .map(|_| {
+    t
+}
+
+/// `reps` epochs of one trainer per kernel set, the sets taking turns
+/// epoch by epoch (so that the host's ups and downs hit them alike):
+/// `times[level][rep]` in ms.
+fn time_hand(data: &[Sequence<f32>], levels: &[Isa], threads: usize, reps: usize) -> Vec<Vec<f64>> {
+    let mut trainers: Vec<Trainer<f32>> = levels
+        .iter()
+        .map(|&l| {
+            mtrnn::set_isa(Some(l));
+            trainer(data, threads)
+        })
+        .collect();
+    let mut times = vec![Vec::with_capacity(reps); levels.len()];
+    for _ in 0..reps {
+        for ((t, &level), out) in trainers.iter_mut().zip(levels).zip(&mut times) {
+            mtrnn::set_isa(Some(level));
             let s = Instant::now();
             std::hint::black_box(t.train_epoch(data).unwrap());
-            s.elapsed().as_secs_f64() * 1e3
-        })
-        .collect()
+            out.push(s.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    mtrnn::set_isa(None);
+    times
+}
+
+/// The median over the paired epochs of `times[i] / times[j]`.
+fn paired_ratio(times: &[f64], base: &[f64]) -> f64 {
+    median(times.iter().zip(base).map(|(a, b)| a / b).collect())
 }
 
 fn time_candle(data: &[Sequence<f32>], reps: usize) -> Vec<f64> {
@@ -131,12 +160,12 @@ fn main() {
     // Interleave the variants so that machine noise hits them alike.
     let prev = std::env::var("RAYON_NUM_THREADS").ok();
     for _ in 0..rounds {
-        for (i, &level) in levels.iter().enumerate() {
-            mtrnn::set_isa(Some(level));
-            hand[i].extend(time_hand(&data, 0, 30));
-            hand1[i].extend(time_hand(&data, 1, 10));
+        for (all, t) in hand.iter_mut().zip(time_hand(&data, &levels, 0, 30)) {
+            all.extend(t);
         }
-        mtrnn::set_isa(None);
+        for (one, t) in hand1.iter_mut().zip(time_hand(&data, &levels, 1, 10)) {
+            one.extend(t);
+        }
         std::env::set_var("RAYON_NUM_THREADS", "1");
         c1.extend(time_candle(&data, 3));
         match &prev {
@@ -151,10 +180,15 @@ fn main() {
     let candle = m1.min(md);
     let rate = |ms: f64| peak::gflops(flops, ms / 1e3);
     let ((all, all_name), (one, one_name)) = (peak.for_threads(cores), peak.for_threads(1));
+    let (base, base1) = (
+        hand[levels.len() - 1].clone(),
+        hand1[levels.len() - 1].clone(),
+    );
     let lines: Vec<String> = levels
         .iter()
         .zip(hand.into_iter().zip(hand1))
         .map(|(level, (h, h1))| {
+            let (over, over1) = (paired_ratio(&h, &base), paired_ratio(&h1, &base1));
             let (h, h1) = (median(h), median(h1));
             println!(
                 "hand-written, {level:<8} all cores : median {h:.2} ms, {:.1} GFLOP/s = {:.3} of the {all_name} peak",
@@ -166,8 +200,11 @@ fn main() {
                 rate(h1),
                 rate(h1) / one
             );
+            println!(
+                "hand-written, {level:<8} / {default}: {over:.3} all cores, {over1:.3} 1 thread (median of the paired epochs)"
+            );
             format!(
-                "hand_ms={h:.2} candle_ms={candle:.1} ratio={:.1} isa={level} peak_gflops={:.1} peak_frac={:.3} peak1_gflops={:.1}",
+                "hand_ms={h:.2} candle_ms={candle:.1} ratio={:.1} isa={level} peak_gflops={:.1} peak_frac={:.3} peak1_gflops={:.1} over_default={over:.3} over_default1={over1:.3}",
                 candle / h,
                 all,
                 rate(h) / all,

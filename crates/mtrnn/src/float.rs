@@ -192,12 +192,14 @@ fn gemm_portable<T: Float>(
     }
 }
 
-/// Columns of a block of [`gemm_blocked_f32`]: 16 (four 4-lane SSE2 or
-/// NEON registers, two AVX2 ones).
-const PLAIN_NC: usize = 16;
-/// Rows of a block: 2 rows x 16 columns are 8 accumulators of 4 lanes,
-/// with the row of B and the broadcast A 13 of SSE2's 16 registers.
-const PLAIN_MR: usize = 2;
+/// Columns of a block of [`gemm_blocked_f32`]: 8 (two 4-lane SSE2 or
+/// NEON registers, one AVX2 one).
+const PLAIN_NC: usize = 8;
+/// Rows of a block: 4 rows x 8 columns are 8 accumulators of 4 lanes,
+/// with the row of B, the broadcast A and its copy (SSE2's two-operand
+/// multiply) 12 of SSE2's 16 registers. Taller blocks read each row of B
+/// for more rows of C; 5 and 6 rows spill on SSE2 (measured, session 22).
+const PLAIN_MR: usize = 4;
 /// Rows of B per panel (a panel stays in L2 while the blocks of C sweep
 /// over it), as in the AVX kernels.
 const PLAIN_KC: usize = 256;
@@ -207,9 +209,12 @@ const PLAIN_KC: usize = 256;
 /// panels of [`PLAIN_KC`] values of `p` (constant-bound loops the compiler
 /// unrolls and vectorises for the build's target, the accumulators in
 /// registers), each panel's sum then added to C; columns past the last
-/// whole block accumulate into C directly, `p` in order. Every product and
-/// sum is rounded apart (no FMA), so the same code compiled for another
-/// target gives the same bits.
+/// whole block accumulate into C directly, `p` in order. Each block's rows
+/// of A are first copied, `[p][row]`, into a small buffer that every
+/// block of columns then reads in order (A is read transposed in the
+/// weight gradient, a cache line per value of `p` otherwise). Every
+/// product and sum is rounded apart (no FMA), and the copy moves values
+/// only, so the same code compiled for another target gives the same bits.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn gemm_blocked_f32(
@@ -225,20 +230,29 @@ fn gemm_blocked_f32(
     ldc: usize,
 ) {
     let whole = n - n % PLAIN_NC;
+    let mut apack = [0f32; PLAIN_KC * PLAIN_MR];
     let mut p0 = 0;
     while p0 < k {
         let kc = (k - p0).min(PLAIN_KC);
         let mut i = 0;
         while i < m {
-            let mr = (m - i).min(PLAIN_MR);
+            let mr = plain_rows(m - i);
+            if whole > 0 {
+                for (p, dst) in apack.chunks_exact_mut(mr).take(kc).enumerate() {
+                    for (r, d) in dst.iter_mut().enumerate() {
+                        *d = a[(i + r) * rsa + (p0 + p) * csa];
+                    }
+                }
+            }
+            let ap = &apack[..kc * mr];
             let mut j = 0;
             while j < whole {
-                let at = (i * rsa + p0 * csa, rsa, csa);
                 let (bt, ct) = ((p0 * ldb + j, ldb), (i * ldc + j, ldc));
-                if mr == PLAIN_MR {
-                    plain_block::<PLAIN_MR>(kc, a, at, b, bt, c, ct);
-                } else {
-                    plain_block::<1>(kc, a, at, b, bt, c, ct);
+                match mr {
+                    PLAIN_MR => plain_block::<PLAIN_MR>(ap, b, bt, c, ct),
+                    3 => plain_block::<3>(ap, b, bt, c, ct),
+                    2 => plain_block::<2>(ap, b, bt, c, ct),
+                    _ => plain_block::<1>(ap, b, bt, c, ct),
                 }
                 j += PLAIN_NC;
             }
@@ -258,29 +272,41 @@ fn gemm_blocked_f32(
     }
 }
 
+/// The rows of the next block of [`gemm_blocked_f32`] when `left` rows of
+/// C remain: [`PLAIN_MR`], except that 5 to 7 rows are split into two
+/// nearly equal blocks (6 as 3 + 3, not 4 + 2), since a block of 2 rows
+/// has 4 accumulators, too few to hide the adds' latency (the MTRNN's
+/// batch chunks are 6 rows).
+#[inline(always)]
+fn plain_rows(left: usize) -> usize {
+    if left > PLAIN_MR && left < 2 * PLAIN_MR {
+        left.div_ceil(2)
+    } else {
+        left.min(PLAIN_MR)
+    }
+}
+
 /// One block of [`gemm_blocked_f32`]: `R` rows x [`PLAIN_NC`] columns of
-/// C += the product over `kc` values of `p`. `at` is `(offset, rsa, csa)`
-/// of A's first element, `bt` and `ct` `(offset, leading dimension)`.
+/// C += the product over the packed rows of A, `ap[p * R + r]` for the
+/// `ap.len() / R` values of `p`; `bt` and `ct` are `(offset, leading
+/// dimension)` of B's and C's first element.
 #[inline(always)]
 fn plain_block<const R: usize>(
-    kc: usize,
-    a: &[f32],
-    at: (usize, usize, usize),
+    ap: &[f32],
     b: &[f32],
     bt: (usize, usize),
     c: &mut [f32],
     ct: (usize, usize),
 ) {
-    let ((a0, rsa, csa), (b0, ldb), (c0, ldc)) = (at, bt, ct);
+    let ((b0, ldb), (c0, ldc)) = (bt, ct);
     let mut acc = [[0f32; PLAIN_NC]; R];
-    for p in 0..kc {
+    for (p, av) in ap.chunks_exact(R).enumerate() {
         let brow: &[f32; PLAIN_NC] = b[b0 + p * ldb..][..PLAIN_NC]
             .try_into()
             .expect("a whole block");
-        for (r, accr) in acc.iter_mut().enumerate() {
-            let av = a[a0 + r * rsa + p * csa];
+        for (accr, &a) in acc.iter_mut().zip(av) {
             for (o, &bv) in accr.iter_mut().zip(brow) {
-                *o += av * bv;
+                *o += a * bv;
             }
         }
     }
@@ -1079,6 +1105,41 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The plain blocked loop's row blocks (4 rows, 6 as 3 + 3, ...) do
+    /// not change a bit: each element's panels are summed in the same
+    /// order whatever block it falls in, so the whole product equals the
+    /// product taken one row at a time.
+    #[test]
+    fn plain_blocks_give_the_bits_of_one_row_at_a_time() {
+        for m in 1..=9 {
+            for (n, k) in [(24, 37), (19, 300), (8, 5)] {
+                let a: Vec<f32> = (0..m * k)
+                    .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
+                    .collect();
+                let b: Vec<f32> = (0..k * n)
+                    .map(|i| ((i * 53 % 97) as f32) / 48.0 - 1.0)
+                    .collect();
+                let mut whole = vec![0.25f32; m * n];
+                gemm_blocked_f32(m, n, k, &a, k, 1, &b, n, &mut whole, n);
+                let mut rows = vec![0.25f32; m * n];
+                for i in 0..m {
+                    let c = &mut rows[i * n..(i + 1) * n];
+                    gemm_blocked_f32(1, n, k, &a[i * k..], k, 1, &b, n, c, n);
+                }
+                assert_eq!(whole, rows, "{m}x{n}x{k}");
+                let a64: Vec<f64> = a.iter().map(|&x| x as f64).collect();
+                let b64: Vec<f64> = b.iter().map(|&x| x as f64).collect();
+                for (got, want) in whole.iter().zip(naive(m, n, k, &a64, &b64)) {
+                    assert!((*got as f64 - 0.25 - want).abs() < 1e-4, "{m}x{n}x{k}");
+                }
+            }
+        }
+        assert_eq!(
+            (1..=9).map(plain_rows).collect::<Vec<_>>(),
+            [1, 2, 3, 4, 3, 3, 4, 4, 4]
+        );
     }
 
     #[test]
