@@ -133,6 +133,48 @@ fn epoch_flops(model: &Mtrnn<f32>, data: &[Sequence<f32>]) -> f64 {
     6.0 * steps as f64 * n * n
 }
 
+/// Epoch times (ms): `hand[level]` on all cores, `hand1[level]` on one
+/// thread, candle on one (`c1`) and on the default threads (`cd`).
+struct Times {
+    hand: Vec<Vec<f64>>,
+    hand1: Vec<Vec<f64>>,
+    c1: Vec<f64>,
+    cd: Vec<f64>,
+}
+
+/// Five rounds, each of 30 all-core and 10 one-thread epochs per kernel
+/// set (taking turns) and 3 + 3 candle epochs on one and on the default
+/// threads.
+fn measure(data: &[Sequence<f32>], levels: &[Isa]) -> Times {
+    let rounds = 5;
+    let mut hand = vec![Vec::new(); levels.len()];
+    let mut hand1 = vec![Vec::new(); levels.len()];
+    let (mut c1, mut cd) = (Vec::new(), Vec::new());
+    // Interleave the variants so that machine noise hits them alike.
+    let prev = std::env::var("RAYON_NUM_THREADS").ok();
+    for _ in 0..rounds {
+        for (all, t) in hand.iter_mut().zip(time_hand(data, levels, 0, 30)) {
+            all.extend(t);
+        }
+        for (one, t) in hand1.iter_mut().zip(time_hand(data, levels, 1, 10)) {
+            one.extend(t);
+        }
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+        c1.extend(time_candle(data, 3));
+        match &prev {
+            Some(v) => std::env::set_var("RAYON_NUM_THREADS", v),
+            None => std::env::remove_var("RAYON_NUM_THREADS"),
+        }
+        cd.extend(time_candle(data, 3));
+    }
+    Times {
+        hand,
+        hand1,
+        c1,
+        cd,
+    }
+}
+
 fn main() {
     let data = data();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -153,27 +195,12 @@ fn main() {
         levels.iter().map(|l| l.to_string()).collect::<Vec<_>>().join(", "),
         flops / 1e9
     );
-    let rounds = 5;
-    let mut hand = vec![Vec::new(); levels.len()];
-    let mut hand1 = vec![Vec::new(); levels.len()];
-    let (mut c1, mut cd) = (Vec::new(), Vec::new());
-    // Interleave the variants so that machine noise hits them alike.
-    let prev = std::env::var("RAYON_NUM_THREADS").ok();
-    for _ in 0..rounds {
-        for (all, t) in hand.iter_mut().zip(time_hand(&data, &levels, 0, 30)) {
-            all.extend(t);
-        }
-        for (one, t) in hand1.iter_mut().zip(time_hand(&data, &levels, 1, 10)) {
-            one.extend(t);
-        }
-        std::env::set_var("RAYON_NUM_THREADS", "1");
-        c1.extend(time_candle(&data, 3));
-        match &prev {
-            Some(v) => std::env::set_var("RAYON_NUM_THREADS", v),
-            None => std::env::remove_var("RAYON_NUM_THREADS"),
-        }
-        cd.extend(time_candle(&data, 3));
-    }
+    let Times {
+        hand,
+        hand1,
+        c1,
+        cd,
+    } = measure(&data, &levels);
     let (m1, md) = (median(c1), median(cd));
     println!("candle autograd, 1 thread       : median {m1:.1} ms");
     println!("candle autograd, default threads: median {md:.1} ms");

@@ -174,6 +174,57 @@ fn logit(v: f32) -> f64 {
     (v / (1.0 - v)).ln()
 }
 
+/// Each channel's smallest and largest value over the rows of `values`
+/// (whole rows, checked by the caller), through the logit where
+/// `is_logit`; an error names the first NaN or infinity.
+fn observed_bounds(
+    values: &[f32],
+    steps_per_sequence: Option<usize>,
+    layout: &ChannelLayout,
+    is_logit: &[bool],
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let d = layout.width();
+    let mut min = vec![f32::INFINITY; d];
+    let mut max = vec![f32::NEG_INFINITY; d];
+    for (r, row) in values.chunks_exact(d).enumerate() {
+        for (c, &v) in row.iter().enumerate() {
+            if !v.is_finite() {
+                let (sequence, step) = match steps_per_sequence {
+                    Some(t) if t > 0 => (Some(r / t), r % t),
+                    _ => (None, r),
+                };
+                return Err(Error::NonFinite {
+                    sequence,
+                    step,
+                    channel: c,
+                    label: layout.label(c).unwrap_or_default(),
+                    value: v,
+                });
+            }
+            let v = if is_logit[c] { logit(v) as f32 } else { v };
+            min[c] = min[c].min(v);
+            max[c] = max[c].max(v);
+        }
+    }
+    Ok((min, max))
+}
+
+/// Widens `[lo, hi]` symmetrically to `min_span` when it is narrower
+/// ([`NormaliserConfig::min_span`]), keeping a strictly positive span
+/// after rounding.
+fn widen(lo: &mut f32, hi: &mut f32, min_span: f32) {
+    let span = *hi as f64 - *lo as f64;
+    if span < min_span as f64 {
+        let mid = (*hi as f64 + *lo as f64) / 2.0;
+        let half = min_span as f64 / 2.0;
+        *lo = (mid - half) as f32;
+        *hi = (mid + half) as f32;
+        if *hi <= *lo {
+            *hi = lo.next_up();
+        }
+    }
+}
+
 /// Which channels of `layout` belong to `groups`.
 fn logit_mask(layout: &ChannelLayout, groups: &[String]) -> Result<Vec<bool>> {
     let mut mask = vec![false; layout.width()];
@@ -239,28 +290,7 @@ impl Normaliser {
         }
         let groups: Vec<String> = config.logit.iter().cloned().collect();
         let is_logit = logit_mask(layout, &groups)?;
-        let mut min = vec![f32::INFINITY; d];
-        let mut max = vec![f32::NEG_INFINITY; d];
-        for (r, row) in values.chunks_exact(d).enumerate() {
-            for (c, &v) in row.iter().enumerate() {
-                if !v.is_finite() {
-                    let (sequence, step) = match steps_per_sequence {
-                        Some(t) if t > 0 => (Some(r / t), r % t),
-                        _ => (None, r),
-                    };
-                    return Err(Error::NonFinite {
-                        sequence,
-                        step,
-                        channel: c,
-                        label: layout.label(c).unwrap_or_default(),
-                        value: v,
-                    });
-                }
-                let v = if is_logit[c] { logit(v) as f32 } else { v };
-                min[c] = min[c].min(v);
-                max[c] = max[c].max(v);
-            }
-        }
+        let (mut min, mut max) = observed_bounds(values, steps_per_sequence, layout, &is_logit)?;
         for (g, &[lo, hi]) in &config.fixed {
             let range = layout.range(g).map_err(|_| {
                 Error::invalid(
@@ -276,18 +306,8 @@ impl Normaliser {
                 max[c] = hi;
             }
         }
-        for c in 0..d {
-            let span = max[c] as f64 - min[c] as f64;
-            if span < config.min_span as f64 {
-                let mid = (max[c] as f64 + min[c] as f64) / 2.0;
-                let half = config.min_span as f64 / 2.0;
-                min[c] = (mid - half) as f32;
-                max[c] = (mid + half) as f32;
-                // Keep a strictly positive span even after rounding.
-                if max[c] <= min[c] {
-                    max[c] = min[c].next_up();
-                }
-            }
+        for (lo, hi) in min.iter_mut().zip(&mut max) {
+            widen(lo, hi, config.min_span);
         }
         Normaliser::from_bounds(layout.clone(), min, max, config.target)?.with_logit(&groups)
     }
