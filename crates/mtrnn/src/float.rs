@@ -1076,6 +1076,17 @@ mod tests {
         c
     }
 
+    /// Deterministic `m x k` and `k x n` operands in [-1, 1].
+    fn operands(m: usize, n: usize, k: usize) -> (Vec<f32>, Vec<f32>) {
+        let a = (0..m * k)
+            .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
+            .collect();
+        let b = (0..k * n)
+            .map(|i| ((i * 53 % 97) as f32) / 48.0 - 1.0)
+            .collect();
+        (a, b)
+    }
+
     #[test]
     fn gemm_f32_matches_naive_on_awkward_shapes() {
         for &(m, n, k) in &[
@@ -1087,12 +1098,7 @@ mod tests {
             (13, 128, 1000),
             (7, 24, 777),
         ] {
-            let a: Vec<f32> = (0..m * k)
-                .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
-                .collect();
-            let b: Vec<f32> = (0..k * n)
-                .map(|i| ((i * 53 % 97) as f32) / 48.0 - 1.0)
-                .collect();
+            let (a, b) = operands(m, n, k);
             let mut c = vec![0.5f32; m * n];
             f32::gemm_acc(m, n, k, &a, k, 1, &b, n, &mut c, n);
             let a64: Vec<f64> = a.iter().map(|&x| x as f64).collect();
@@ -1115,12 +1121,7 @@ mod tests {
     fn plain_blocks_give_the_bits_of_one_row_at_a_time() {
         for m in 1..=9 {
             for (n, k) in [(24, 37), (19, 300), (8, 5)] {
-                let a: Vec<f32> = (0..m * k)
-                    .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
-                    .collect();
-                let b: Vec<f32> = (0..k * n)
-                    .map(|i| ((i * 53 % 97) as f32) / 48.0 - 1.0)
-                    .collect();
+                let (a, b) = operands(m, n, k);
                 let mut whole = vec![0.25f32; m * n];
                 gemm_blocked_f32(m, n, k, &a, k, 1, &b, n, &mut whole, n);
                 let mut rows = vec![0.25f32; m * n];
@@ -1170,12 +1171,7 @@ mod tests {
             return;
         }
         for (m, n, k, transposed) in [(13, 40, 700, false), (127, 128, 1300, true)] {
-            let a: Vec<f32> = (0..m * k)
-                .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
-                .collect();
-            let b: Vec<f32> = (0..k * n)
-                .map(|i| ((i * 53 % 97) as f32) / 48.0 - 1.0)
-                .collect();
+            let (a, b) = operands(m, n, k);
             let (rsa, csa) = if transposed { (1, m) } else { (k, 1) };
             let mut direct = vec![0.25f32; m * n];
             let mut packed = direct.clone();
