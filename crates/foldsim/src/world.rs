@@ -139,6 +139,15 @@ pub struct Snapshot {
     pub step: u64,
 }
 
+/// What a grasp's slip plan makes of it ([`World::slip_plan`]).
+enum Hold {
+    /// The gripper closes on nothing.
+    Nothing,
+    /// The gripper holds the cloth, which slips out after `drop_after`
+    /// steps, if ever.
+    Cloth { drop_after: Option<u32> },
+}
+
 #[derive(Debug, Clone)]
 struct Grasp {
     start: [f64; 2],
@@ -626,7 +635,7 @@ impl World {
         let Some(nearest) = self.within_reach(arm, p) else {
             return;
         };
-        let Some(drop_after) = self.slip_plan(arm, p) else {
+        let Hold::Cloth { drop_after } = self.slip_plan(arm, p) else {
             return;
         };
         let held: Vec<u32> = self
@@ -681,10 +690,9 @@ impl World {
         Some(nearest)
     }
 
-    /// The slip planned for this grasp of `arm` (taken from the plan):
-    /// `Some(drop_after)`, the steps after which the cloth slips out if it
-    /// does, or `None` when the gripper closes on nothing (recorded).
-    fn slip_plan(&mut self, arm: Arm, p: [f64; 2]) -> Option<Option<u32>> {
+    /// What the slip planned for this grasp of `arm` (taken from the plan)
+    /// makes of it; a grasp on nothing is recorded as a slip.
+    fn slip_plan(&mut self, arm: Arm, p: [f64; 2]) -> Hold {
         let step = self.step;
         match self.take_slip(arm) {
             Some(SlipMode::HoldNothing) => {
@@ -696,9 +704,11 @@ impl World {
                     },
                     tool: p,
                 });
-                None
+                Hold::Nothing
             }
-            Some(SlipMode::ReleaseAfter { steps }) => Some(Some(steps)),
+            Some(SlipMode::ReleaseAfter { steps }) => Hold::Cloth {
+                drop_after: Some(steps),
+            },
             Some(SlipMode::ReleaseWithin { max_steps }) => {
                 let n = match self.chance.as_mut() {
                     Some((_, rng)) => rng.random_range(0..=max_steps),
@@ -709,9 +719,11 @@ impl World {
                         r.random_range(0..=max_steps)
                     }
                 };
-                Some(Some(n))
+                Hold::Cloth {
+                    drop_after: Some(n),
+                }
             }
-            None => Some(None),
+            None => Hold::Cloth { drop_after: None },
         }
     }
 
