@@ -198,7 +198,8 @@ const PLAIN_NC: usize = 8;
 /// Rows of a block: 4 rows x 8 columns are 8 accumulators of 4 lanes,
 /// with the row of B, the broadcast A and its copy (SSE2's two-operand
 /// multiply) 12 of SSE2's 16 registers. Taller blocks read each row of B
-/// for more rows of C; 5 and 6 rows spill on SSE2 (measured, session 22).
+/// for more rows of C; 5 and 6 rows (6 need all 16 registers) were
+/// slower on SSE2 (measured, session 22).
 const PLAIN_MR: usize = 4;
 /// Rows of B per panel (a panel stays in L2 while the blocks of C sweep
 /// over it), as in the AVX kernels.
