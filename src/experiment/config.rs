@@ -928,7 +928,7 @@ mod tests {
     }
 
     #[test]
-    fn image_logit_is_kept_out_of_the_default_settings_and_reaches_the_normaliser() {
+    fn image_logit_is_kept_out_of_the_default_settings_and_round_trips() {
         let c = ExperimentConfig::default();
         assert!(!serde_json::to_string(&c).unwrap().contains("image_logit"));
         let mut with = c.clone();

@@ -597,6 +597,35 @@ mod tests {
     }
 
     #[test]
+    fn image_logit_puts_the_image_group_through_the_logit() {
+        let train = swinging_joints();
+        let (plain, logit) = (
+            fit_normaliser(&train, false).unwrap(),
+            fit_normaliser(&train, true).unwrap(),
+        );
+        assert!(plain.logit_groups().is_empty());
+        assert_eq!(
+            logit.logit_groups(),
+            [sequencer::ChannelLayout::IMAGE.to_string()]
+        );
+        let image = train
+            .layout()
+            .range(sequencer::ChannelLayout::IMAGE)
+            .unwrap();
+        let mut row = train.sequence(0).unwrap()[..27].to_vec();
+        row[image.start] = 0.9;
+        let (mut a, mut b) = (row.clone(), row);
+        plain.normalise_row(0, &mut a).unwrap();
+        logit.normalise_row(0, &mut b).unwrap();
+        assert_eq!(
+            a[..image.start],
+            b[..image.start],
+            "joints and grippers alike"
+        );
+        assert_ne!(a[image.start], b[image.start]);
+    }
+
+    #[test]
     fn contact_weights_cover_the_window_around_each_gripper_change() {
         // Channel 1 is the gripper: it ramps at steps 5 and 6, and opens at 12.
         let g = [
