@@ -197,8 +197,9 @@ pub struct MtrnnStage {
     pub io_to_io: bool,
     /// Give the MTRNN the image features through their logit
     /// (`sequencer::NormaliserConfig::logit`): the CAE's sigmoid features
-    /// saturate (most span 0.000 to 0.999 over the demonstrations, and the
-    /// shirt's place switches them between the ends), and the logit
+    /// saturate (in the default run eight of ten come within 0.06 of both
+    /// 0 and 1 over the demonstrations, and the shirt's place switches
+    /// them between the ends), and the logit
     /// spreads a saturated code out again, closer to linear in what the
     /// encoder saw. False (the default, left out of `config.json`): the
     /// features min-max scaled as they are.
