@@ -229,18 +229,25 @@ fn widen(lo: &mut f32, hi: &mut f32, min_span: f32) {
 fn logit_mask(layout: &ChannelLayout, groups: &[String]) -> Result<Vec<bool>> {
     let mut mask = vec![false; layout.width()];
     for g in groups {
-        let range = layout.range(g).map_err(|_| {
-            Error::invalid(
-                "normaliser configuration",
-                format!(
-                    "logit group '{g}' is not in the layout {:?}",
-                    layout.group_names()
-                ),
-            )
-        })?;
-        mask[range].iter_mut().for_each(|m| *m = true);
+        mask[configured_group(layout, "logit", g)?]
+            .iter_mut()
+            .for_each(|m| *m = true);
     }
     Ok(mask)
+}
+
+/// The channels of group `g`, which the configuration names as a `kind`
+/// group (`fixed`, `logit`); an error names it when the layout lacks it.
+fn configured_group(layout: &ChannelLayout, kind: &str, g: &str) -> Result<std::ops::Range<usize>> {
+    layout.range(g).map_err(|_| {
+        Error::invalid(
+            "normaliser configuration",
+            format!(
+                "{kind} group '{g}' is not in the layout {:?}",
+                layout.group_names()
+            ),
+        )
+    })
 }
 
 impl Normaliser {
@@ -292,16 +299,7 @@ impl Normaliser {
         let is_logit = logit_mask(layout, &groups)?;
         let (mut min, mut max) = observed_bounds(values, steps_per_sequence, layout, &is_logit)?;
         for (g, &[lo, hi]) in &config.fixed {
-            let range = layout.range(g).map_err(|_| {
-                Error::invalid(
-                    "normaliser configuration",
-                    format!(
-                        "fixed group '{g}' is not in the layout {:?}",
-                        layout.group_names()
-                    ),
-                )
-            })?;
-            for c in range {
+            for c in configured_group(layout, "fixed", g)? {
                 min[c] = lo;
                 max[c] = hi;
             }
@@ -815,7 +813,7 @@ mod tests {
     }
 
     #[test]
-    fn no_logit_group_writes_the_same_bytes_as_before() {
+    fn a_normaliser_without_logit_groups_writes_no_logit_key() {
         let n =
             Normaliser::fit(&[0.0, 1.0, 2.0, -3.0], &two(), &NormaliserConfig::default()).unwrap();
         let (_, meta) = SafeTensors::read_metadata(&n.to_bytes()).unwrap();
