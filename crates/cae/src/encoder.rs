@@ -1139,7 +1139,10 @@ fn pack_conv(
         woff += per_channel * nv * LANES;
         c += nv * LANES;
     }
-    let mut packed = Aligned::zeros(woff);
+    // The last group's rows, read from a later vector's first lane by the
+    // plain kernel as whole rows of the group's width, may run past the
+    // weights by up to the widest group: zeros, never read as weights.
+    let mut packed = Aligned::zeros(woff + PLAIN_SLACK);
     let pw = packed.as_mut_slice();
     for g in &groups {
         let width = g.nv * LANES;
@@ -1429,6 +1432,11 @@ unsafe fn dense_avx2(d: &Dense, x: &[f32], relu: bool, blocks: Range<usize>, y: 
 /// and the input 13 of the 16.
 const PLAIN_NB: usize = 2;
 
+/// Zeros after a convolution's packed weights, so that [`plain_tile`] can
+/// read every vector's rows as whole rows of its group's width: the widest
+/// group (four vectors).
+const PLAIN_SLACK: usize = 4 * LANES;
+
 /// The convolution in plain loops: for each 16-channel output vector, tiles
 /// of [`PLAIN_NB`] output positions whose accumulators the compiler keeps
 /// in registers (constant-bound loops, unrolled and vectorised for the
@@ -1447,6 +1455,7 @@ unsafe fn conv_plain(l: &ConvLayer, src: &[f32], dst: *mut f32, range: Range<usi
         for v in 0..g.nv {
             let c = g.c0 + v * LANES;
             let w = &l.weights.as_slice()[g.woff + v * LANES..];
+            assert!(w.len() >= KERNEL * l.run * stride, "the packing's slack");
             let bias: &[f32; LANES] = l.bias[c..c + LANES].try_into().expect("a whole vector");
             let mut t = range.start;
             while t < range.end {
@@ -1469,7 +1478,8 @@ unsafe fn conv_plain(l: &ConvLayer, src: &[f32], dst: *mut f32, range: Range<usi
 /// One tile of [`conv_plain`]: the pre-activations of `PLAIN_NB` positions
 /// (input offsets `ins`) x one 16-channel vector whose weights start at
 /// `w[0]`, rows `stride` floats apart. `geometry` is `(row_step, run,
-/// stride)`.
+/// stride)`. The loops are zips over exact chunks, so that the compiler
+/// checks the lengths once per kernel row, not once per input value.
 #[inline(always)]
 fn plain_tile(
     src: &[f32],
@@ -1480,21 +1490,19 @@ fn plain_tile(
 ) -> [[f32; LANES]; PLAIN_NB] {
     let (row_step, run, stride) = geometry;
     let mut acc = [*bias; PLAIN_NB];
-    // Row r of the kernel row ki is w[(ki * run + r) * stride..][..LANES];
-    // the last row need not be whole.
-    let mut wrows = w.chunks(stride);
-    for ki in 0..KERNEL {
-        let rows: [&[f32]; PLAIN_NB] = std::array::from_fn(|j| {
+    // Kernel row ki's weights are the `run` rows of `w[ki * run * stride..]`,
+    // each whole (the packing's slack pads the last).
+    for (ki, wk) in w.chunks_exact(run * stride).take(KERNEL).enumerate() {
+        let [r0, r1]: [&[f32]; PLAIN_NB] = std::array::from_fn(|j| {
             let s = ins[j] + ki * row_step;
             &src[s..s + run]
         });
-        for (r, wrow) in (0..run).zip(&mut wrows) {
+        for ((&x0, &x1), wrow) in r0.iter().zip(r1).zip(wk.chunks_exact(stride)) {
             let wv: &[f32; LANES] = wrow[..LANES].try_into().expect("a whole vector");
-            for (a, row) in acc.iter_mut().zip(&rows) {
-                let x = row[r];
-                for (o, &wk) in a.iter_mut().zip(wv) {
-                    *o += x * wk;
-                }
+            let [a0, a1] = &mut acc;
+            for ((o0, o1), &wk) in a0.iter_mut().zip(a1.iter_mut()).zip(wv) {
+                *o0 += x0 * wk;
+                *o1 += x1 * wk;
             }
         }
     }
