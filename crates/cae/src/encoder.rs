@@ -1139,9 +1139,10 @@ fn pack_conv(
         woff += per_channel * nv * LANES;
         c += nv * LANES;
     }
-    // The last group's rows, read from a later vector's first lane by the
-    // plain kernel as whole rows of the group's width, may run past the
-    // weights by up to the widest group: zeros, never read as weights.
+    // The plain kernel reads vector v's rows as whole rows of its group's
+    // width starting at lane 16 v, so in the last group the last row runs
+    // past the packed weights by up to 16 (nv - 1) floats: the slack's
+    // zeros, never multiplied into an output.
     let mut packed = Aligned::zeros(woff + PLAIN_SLACK);
     let pw = packed.as_mut_slice();
     for g in &groups {
