@@ -88,7 +88,7 @@ fn time_hand(data: &[Sequence<f32>], levels: &[Isa], threads: usize, reps: usize
     times
 }
 
-/// The median over the paired epochs of `times[i] / times[j]`.
+/// The median over the paired epochs of `times[i] / base[i]`.
 fn paired_ratio(times: &[f64], base: &[f64]) -> f64 {
     median(times.iter().zip(base).map(|(a, b)| a / b).collect())
 }
@@ -207,15 +207,18 @@ fn main() {
     let candle = m1.min(md);
     let rate = |ms: f64| peak::gflops(flops, ms / 1e3);
     let ((all, all_name), (one, one_name)) = (peak.for_threads(cores), peak.for_threads(1));
-    let (base, base1) = (
-        hand[levels.len() - 1].clone(),
-        hand1[levels.len() - 1].clone(),
-    );
+    // Each set against the default (the last), before the times are moved.
+    let (base, base1) = (&hand[levels.len() - 1], &hand1[levels.len() - 1]);
+    let overs: Vec<(f64, f64)> = hand
+        .iter()
+        .zip(&hand1)
+        .map(|(h, h1)| (paired_ratio(h, base), paired_ratio(h1, base1)))
+        .collect();
     let lines: Vec<String> = levels
         .iter()
         .zip(hand.into_iter().zip(hand1))
-        .map(|(level, (h, h1))| {
-            let (over, over1) = (paired_ratio(&h, &base), paired_ratio(&h1, &base1));
+        .zip(overs)
+        .map(|((level, (h, h1)), (over, over1))| {
             let (h, h1) = (median(h), median(h1));
             println!(
                 "hand-written, {level:<8} all cores : median {h:.2} ms, {:.1} GFLOP/s = {:.3} of the {all_name} peak",
