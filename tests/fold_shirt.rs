@@ -431,3 +431,133 @@ fn the_arm_mask_reaches_the_frames_and_the_stage_keys() {
     assert_eq!(config().data.arm_mask, mask(1.0, false));
     assert_ne!(frames(), masked);
 }
+
+/// `--aggregate N` (`mtrnn.aggregate`): the first round's ensemble rolls
+/// out every training sequence, the rollouts are relabelled and recorded,
+/// the members train a second round of N epochs on both (their own loss
+/// logs), and the key names all of it; a rerun reuses the stage.
+#[test]
+fn the_aggregate_round_rolls_out_relabels_trains_and_is_keyed() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let mut args = vec![
+            "fold_shirt".to_string(),
+            "--quick".into(),
+            "--ensemble".into(),
+            "2".into(),
+            "--recovery-trials".into(),
+            "0".into(),
+            "--quiet".into(),
+            "--no-figures".into(),
+            "--out".into(),
+            out.to_str().unwrap().into(),
+        ];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        (main_with_args(args).unwrap().unwrap(), out)
+    };
+    let (report, out) = run("agg", &["--aggregate", "3"]);
+    let round = report.mtrnn.aggregate.as_ref().expect("a second round");
+    assert_eq!(round.epochs, 3);
+    let train = motion_switching::sequencer::Dataset::load(out.join("train.safetensors")).unwrap();
+    assert_eq!(round.rollouts, train.len());
+    // The recorded sequences and the relabelled ones, each with its suffix.
+    assert_eq!(round.sequences, 4 * train.len());
+    let rollouts: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(out.join("aggregate.json")).unwrap())
+            .unwrap();
+    assert_eq!(rollouts.len(), train.len());
+    assert!(rollouts[0]["label"]
+        .as_str()
+        .unwrap()
+        .starts_with("rollout pattern1 at "));
+    let key: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("mtrnn.key.json")).unwrap())
+            .unwrap();
+    assert_eq!(key["settings"]["aggregate"]["epochs"], 3);
+    for f in [
+        "aggregate.json",
+        "mtrnn_aggregate_loss.csv",
+        "mtrnn_m1_aggregate_loss.csv",
+    ] {
+        assert!(key["files"].get(f).is_some(), "the key lacks {f}");
+    }
+    let log = std::fs::read_to_string(out.join("mtrnn_m1_aggregate_loss.csv")).unwrap();
+    assert_eq!(log.lines().count(), 1 + 3, "a header and 3 epochs: {log}");
+    // The second round moved the weights off the first round's.
+    let (plain, plain_out) = run("plain", &[]);
+    assert!(plain.mtrnn.aggregate.is_none());
+    let load = |d: &std::path::Path| {
+        motion_switching::mtrnn::Mtrnn::<f32>::load(d.join("mtrnn_m1.safetensors")).unwrap()
+    };
+    assert_ne!(load(&out).weights(), load(&plain_out).weights());
+    assert!(!plain_out.join("aggregate.json").exists());
+    let (again, _) = run("agg", &["--aggregate", "3"]);
+    assert_eq!(again.stage_times.mtrnn_s, 0.0);
+    assert_eq!(again.mse_per_joint_step, report.mse_per_joint_step);
+}
+
+/// A relabelled rollout: the nominal demonstration's joints and grippers,
+/// the features the network was given, the recorded instructions; a
+/// rollout of the wrong length is refused by name.
+#[test]
+fn a_relabelled_rollout_holds_the_demonstration_and_what_the_camera_gave() {
+    use motion_switching::experiment::{aggregate, models, trial};
+    use motion_switching::sequencer::ChannelLayout;
+    let dir = tempfile::tempdir().unwrap();
+    let experiment = Experiment::new(
+        ExperimentConfig::quick(),
+        RunOptions {
+            out: dir.path().join("relabel"),
+            progress: false,
+            figures: false,
+            ..RunOptions::default()
+        },
+    );
+    let p = experiment.prepare().unwrap();
+    let tasks = motion_switching::sequencer::TaskSet::table_one();
+    let specs = aggregate::rollout_specs(&p.train, &tasks).unwrap();
+    assert_eq!(specs.len(), p.train.len());
+    let run = experiment.runner(&p).unwrap().run(&specs[1]).unwrap();
+    let recorded = &models::sequences(&p.train, &p.normaliser).unwrap()[1];
+    let world = &experiment.config().data.world;
+    let r = aggregate::relabelled(recorded, &run, world, &p.normaliser, 20).unwrap();
+    assert_eq!(r.len(), recorded.len());
+    let layout = p.normaliser.layout();
+    let (jr, gr, ir, sr) = (
+        layout.range(ChannelLayout::JOINTS).unwrap(),
+        layout.range(ChannelLayout::GRIPPERS).unwrap(),
+        layout.range(ChannelLayout::IMAGE).unwrap(),
+        layout.range(ChannelLayout::INSTRUCTION).unwrap(),
+    );
+    let (joints, grippers) =
+        trial::nominal_rows(world, &specs[1].position, &specs[1].subtasks, 20).unwrap();
+    for t in [0, 25, 300, r.len() - 1] {
+        assert_eq!(&r.row(t)[ir.clone()], &run.features[t][..], "step {t}");
+        assert_eq!(
+            &r.row(t)[sr.clone()],
+            &recorded.row(t)[sr.clone()],
+            "step {t}"
+        );
+        let mut raw = r.row(t).to_vec();
+        p.normaliser.denormalise_row(t, &mut raw).unwrap();
+        for (a, b) in raw[jr.clone()].iter().zip(&joints[t]) {
+            assert!(
+                (*a as f64 - b).abs() < 1e-4,
+                "step {t}: joint {a} against {b}"
+            );
+        }
+        for (a, b) in raw[gr.clone()].iter().zip(&grippers[t]) {
+            assert!(
+                (*a as f64 - b).abs() < 1e-5,
+                "step {t}: gripper {a} against {b}"
+            );
+        }
+    }
+    let mut short = run.clone();
+    short.features.pop();
+    let e = aggregate::relabelled(recorded, &short, world, &p.normaliser, 20)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains(&specs[1].label) && e.contains("steps"), "{e}");
+}

@@ -112,6 +112,12 @@ pub struct Args {
     /// MTRNN training epochs.
     #[arg(long)]
     pub mtrnn_epochs: Option<usize>,
+    /// A second MTRNN round on the trained ensemble's own camera features,
+    /// relabelled by the demonstrator (`mtrnn.aggregate`, DAgger-like), of
+    /// this many epochs (the other settings of the round as a settings
+    /// file gives them, else their defaults). 0: no second round.
+    #[arg(long, value_name = "EPOCHS")]
+    pub aggregate: Option<usize>,
     /// Most sequences per MTRNN optimizer step (mini-batch; 0: all of them,
     /// one step per epoch).
     #[arg(long)]
@@ -282,6 +288,16 @@ impl Args {
             c.cae.extra_positions => self.cae_positions,
             c.mtrnn.ensemble => self.ensemble,
             c.trials.mix_image => self.image_mix,
+        }
+        match self.aggregate {
+            Some(0) => c.mtrnn.aggregate = None,
+            Some(epochs) => {
+                c.mtrnn
+                    .aggregate
+                    .get_or_insert_with(Default::default)
+                    .epochs = epochs
+            }
+            None => {}
         }
         match self.arm_mask {
             Some(ArmMaskArg::Off) if self.arm_mask_margin.is_some() => {

@@ -205,6 +205,50 @@ pub struct MtrnnStage {
     /// features min-max scaled as they are.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub image_logit: bool,
+    /// A second round of training on the trained ensemble's own camera
+    /// features, relabelled by the demonstrator (in the spirit of DAgger,
+    /// [`AggregateConfig`]). Absent (the default, left out of
+    /// `config.json`): one round, as before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub aggregate: Option<AggregateConfig>,
+}
+
+/// [`MtrnnStage::aggregate`]: after the members are trained, the ensemble
+/// runs every training sequence's pattern at that sequence's shirt
+/// position in closed loop (as in the trials, no slip, the shirt exactly
+/// there); each rollout becomes a new training sequence, its image
+/// channels the features the camera gave the network, its joints and
+/// grippers the nominal demonstration of the same pattern from the same
+/// position (what the rollout should have done, step for step); the
+/// members then go on from their weights on the recorded and the
+/// relabelled sequences together (the relabelled ones with the same
+/// suffixes). Only training patterns at training positions are rolled out.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AggregateConfig {
+    /// Epochs of the second round.
+    pub epochs: usize,
+    /// Adam learning rate of the second round.
+    pub lr: f64,
+    /// The rollouts' share of the network's own prediction in the image
+    /// inputs (as [`TrialConfig::mix_image`]).
+    pub mix_image: f32,
+    /// The rollouts' largest joint change per step (rad, as
+    /// [`TrialConfig::max_joint_step`]).
+    pub max_joint_step: f64,
+}
+
+impl Default for AggregateConfig {
+    /// 500 epochs at 0.0005 (a quarter of the first round's rate), the
+    /// rollouts as the default trials run (image mix 0.5, 0.1 rad).
+    fn default() -> Self {
+        AggregateConfig {
+            epochs: 500,
+            lr: 5e-4,
+            mix_image: 0.5,
+            max_joint_step: 0.1,
+        }
+    }
 }
 
 /// The default [`MtrnnStage::contact_window`].
@@ -343,6 +387,7 @@ impl ExperimentConfig {
                 kinematic_weight: 0.0,
                 io_to_io: false,
                 image_logit: false,
+                aggregate: None,
             },
             trials: TrialConfig {
                 test_trials: 24,
@@ -735,6 +780,24 @@ impl MtrnnStage {
         check_real("mtrnn.contact_weight", m.contact_weight, 0.0, 1e3, true)?;
         check_count("mtrnn.contact_window", m.contact_window, 0, 1000)?;
         check_real("mtrnn.kinematic_weight", m.kinematic_weight, 0.0, 1.0, true)?;
+        if let Some(a) = &m.aggregate {
+            check_count("mtrnn.aggregate.epochs", a.epochs, 1, 10_000_000)?;
+            check_real("mtrnn.aggregate.lr", a.lr, 0.0, 1.0, false)?;
+            check_real(
+                "mtrnn.aggregate.mix_image",
+                a.mix_image.into(),
+                0.0,
+                1.0,
+                true,
+            )?;
+            check_real(
+                "mtrnn.aggregate.max_joint_step",
+                a.max_joint_step,
+                0.0,
+                10.0,
+                false,
+            )?;
+        }
         if let Some(start) = m.weight_average {
             if !(start.is_finite() && (0.0..1.0).contains(&start)) {
                 anyhow::bail!("mtrnn.weight_average = {start} is outside [0, 1)");

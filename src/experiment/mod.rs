@@ -14,6 +14,7 @@
 //! # Ok::<(), anyhow::Error>(())
 //! ```
 
+pub mod aggregate;
 pub mod cli;
 pub mod config;
 pub mod data;
@@ -36,7 +37,10 @@ use mtrnn::Mtrnn;
 use sequencer::{ChannelLayout, Dataset, Normaliser, Pattern, Role, TaskSet};
 use serde::Serialize;
 
-pub use config::{Budget, CaeStage, DataConfig, ExperimentConfig, Layout, MtrnnStage, TrialConfig};
+pub use config::{
+    AggregateConfig, Budget, CaeStage, DataConfig, ExperimentConfig, Layout, MtrnnStage,
+    TrialConfig,
+};
 pub use report::Report;
 use rundir::{Reuse, RunDir};
 use trial::{Models, SlipPlan, TrialRun, TrialRunner, TrialSpec};
@@ -370,7 +374,8 @@ impl Experiment {
         let normaliser = models::fit_normaliser(&train, self.config.mtrnn.image_logit)?;
         normaliser.save(rd.path("normaliser.safetensors"))?;
         rd.wrote("normaliser.safetensors");
-        let (mut mtrnns, mtrnn_outcome) = self.mtrnn_stage(&rd, &train, &normaliser, &mut times)?;
+        let (mut mtrnns, mtrnn_outcome) =
+            self.mtrnn_stage(&rd, &train, &normaliser, &cae, &mut times)?;
         let mtrnn = mtrnns.remove(0);
         Ok(Prepared {
             train,
@@ -553,22 +558,35 @@ impl Experiment {
     /// Stage 4, the MTRNN: `mtrnn.safetensors`, `mtrnn_outcome.json` and
     /// `mtrnn_loss.csv`; for an ensemble also `mtrnn_m{k}.safetensors` and
     /// `mtrnn_m{k}_loss.csv` for members k = 1, 2, ... The MTRNNs come
-    /// back member 0 first.
+    /// back member 0 first. With [`MtrnnStage::aggregate`], the members
+    /// then train a second round ([`aggregate`]), logged to
+    /// `mtrnn_aggregate_loss.csv` (`mtrnn_m{k}_aggregate_loss.csv`), the
+    /// rollouts recorded in `aggregate.json`, and the weights are the
+    /// second round's.
     fn mtrnn_stage(
         &self,
         rd: &RunDir,
         train: &Dataset,
         normaliser: &Normaliser,
+        cae: &cae::Cae,
         times: &mut StageTimes,
     ) -> Result<(Vec<Mtrnn<f32>>, models::MtrnnOutcome)> {
         let c = &self.config;
         let members = c.mtrnn.ensemble;
         let weights: Vec<String> = (0..members).map(member_weights).collect();
         let logs: Vec<String> = (0..members).map(member_log).collect();
+        let round_logs: Vec<String> = match c.mtrnn.aggregate {
+            Some(_) => (0..members).map(aggregate::member_log).collect(),
+            None => Vec::new(),
+        };
         let outcome_file = "mtrnn_outcome.json";
         let mut files: Vec<&str> = vec![&weights[0], outcome_file, &logs[0]];
         for k in 1..members {
             files.extend([weights[k].as_str(), logs[k].as_str()]);
+        }
+        if !round_logs.is_empty() {
+            files.extend(round_logs.iter().map(String::as_str));
+            files.push(aggregate::ROLLOUTS_FILE);
         }
         if self.reusable(rd, "mtrnn", &c.mtrnn, &["cae"])? {
             println!("mtrnn: reusing {}", rd.path(&weights[0]).display());
@@ -579,7 +597,21 @@ impl Experiment {
             return Ok((models, read_json(&rd.path(outcome_file))?));
         }
         rd.begin("mtrnn")?;
-        let (trained, outcome) = self.train_members(rd, train, normaliser, &weights, &logs)?;
+        let (mut trained, mut outcome) =
+            self.train_members(rd, train, normaliser, &weights, &logs)?;
+        if c.mtrnn.aggregate.is_some() {
+            let inputs = aggregate::RoundInputs {
+                rd,
+                train,
+                normaliser,
+                cae,
+                weights: &weights,
+            };
+            let (second, round) = self.aggregate_round(&inputs, trained)?;
+            trained = second;
+            outcome.seconds += round.seconds;
+            outcome.aggregate = Some(round);
+        }
         rd.write(
             outcome_file,
             serde_json::to_string_pretty(&outcome)?.as_bytes(),
@@ -771,20 +803,38 @@ impl Experiment {
     /// When the robot model cannot be loaded.
     pub fn runner<'a>(&'a self, p: &'a Prepared) -> Result<TrialRunner<'a>> {
         let c = &self.config;
+        let models = Models {
+            cae: &p.cae,
+            mtrnn: &p.mtrnn,
+            members: &p.mtrnn_members,
+            normaliser: &p.normaliser,
+            monitor: Some(&p.monitor),
+        };
+        let t = &c.trials;
+        self.runner_of(models, t.mix_motor, t.mix_image, t.max_joint_step)
+    }
+
+    /// A trial runner of `models` in the settings' cell, with these mixes
+    /// and joint step cap.
+    ///
+    /// # Errors
+    /// When the robot model cannot be loaded.
+    fn runner_of<'a>(
+        &'a self,
+        models: Models<'a>,
+        mix_motor: f32,
+        mix_image: f32,
+        max_joint_step: f64,
+    ) -> Result<TrialRunner<'a>> {
+        let c = &self.config;
         Ok(TrialRunner {
-            models: Models {
-                cae: &p.cae,
-                mtrnn: &p.mtrnn,
-                members: &p.mtrnn_members,
-                normaliser: &p.normaliser,
-                monitor: Some(&p.monitor),
-            },
+            models,
             tasks: &self.tasks,
             world: &c.data.world,
             robot: nextage::Nextage::bundled()?,
-            mix_motor: c.trials.mix_motor,
-            mix_image: c.trials.mix_image,
-            max_joint_step: c.trials.max_joint_step,
+            mix_motor,
+            mix_image,
+            max_joint_step,
             max_repeats: 2,
             single_threaded: false,
             arm_mask: c
@@ -1004,6 +1054,23 @@ impl Experiment {
             return self.trials_over_ros(runner, config);
         }
         let specs = self.trial_specs()?;
+        let runs = self.run_specs(runner, &specs, "trials")?;
+        let mut r = Results::default();
+        for ((kind, _), run) in specs.iter().zip(runs) {
+            r.push(*kind, run);
+        }
+        Ok(r)
+    }
+
+    /// Runs `specs` (with their kinds: [`BLIND`] cuts the camera off),
+    /// [`RunOptions::trial_threads`] side by side; the runs in the specs'
+    /// order.
+    fn run_specs(
+        &self,
+        runner: &TrialRunner<'_>,
+        specs: &[(usize, TrialSpec)],
+        what: &str,
+    ) -> Result<Vec<TrialRun>> {
         let show = self.options.progress;
         let threads = self.options.trial_threads.clamp(1, specs.len().max(1));
         let runner = TrialRunner {
@@ -1012,7 +1079,7 @@ impl Experiment {
             ..*runner
         };
         let blind_runner = runner.blind();
-        let b = bar(specs.len() as u64, "trials", show);
+        let b = bar(specs.len() as u64, what, show);
         let next = std::sync::atomic::AtomicUsize::new(0);
         let done: std::sync::Mutex<Vec<Option<Result<TrialRun>>>> =
             std::sync::Mutex::new((0..specs.len()).map(|_| None).collect());
@@ -1043,19 +1110,20 @@ impl Experiment {
                 });
             }
         });
-        let mut r = Results::default();
         let done = done
             .into_inner()
             .expect("no trial thread panics holding the lock");
         // In order: every trial handed out before a failing one has
         // finished, so the first error comes before any trial not run.
-        for ((kind, spec), run) in specs.iter().zip(done) {
-            let run =
-                run.ok_or_else(|| anyhow::anyhow!("trial '{}' was not run", spec.label))??;
-            r.push(*kind, run);
-        }
+        let runs = specs
+            .iter()
+            .zip(done)
+            .map(|((_, spec), run)| {
+                run.ok_or_else(|| anyhow::anyhow!("trial '{}' was not run", spec.label))?
+            })
+            .collect::<Result<Vec<_>>>()?;
         b.finish();
-        Ok(r)
+        Ok(runs)
     }
 }
 

@@ -203,7 +203,29 @@ pub fn training_sequences_weighted(
     from: &[usize],
     contact: Option<(f64, usize)>,
 ) -> Result<Vec<Sequence<f32>>> {
-    let mut full = sequences(dataset, normaliser)?;
+    with_suffixes(dataset, sequences(dataset, normaliser)?, from, contact)
+}
+
+/// [`training_sequences_weighted`] of `full`, normalised sequences laid out
+/// like `dataset`'s, sequence `n` on the schedule of `dataset`'s `n`-th
+/// (the recorded ones, or [`MtrnnStage::aggregate`]'s relabelled copies of
+/// them).
+///
+/// # Errors
+/// As [`training_sequences_weighted`], or when `full` and `dataset` hold
+/// different numbers of sequences.
+pub fn with_suffixes(
+    dataset: &Dataset,
+    mut full: Vec<Sequence<f32>>,
+    from: &[usize],
+    contact: Option<(f64, usize)>,
+) -> Result<Vec<Sequence<f32>>> {
+    anyhow::ensure!(
+        full.len() == dataset.len(),
+        "{} sequences on the schedules of a dataset of {}",
+        full.len(),
+        dataset.len()
+    );
     if let Some((weight, window)) = contact {
         let grippers = dataset.layout().range(ChannelLayout::GRIPPERS)?;
         full = full
@@ -359,6 +381,10 @@ pub struct MtrnnOutcome {
     /// MTRNN, whose loss is `final_loss`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub member_final_losses: Vec<Option<f64>>,
+    /// The second round's, with [`MtrnnStage::aggregate`] (`seconds`
+    /// then includes it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub aggregate: Option<super::aggregate::AggregateOutcome>,
 }
 
 impl MtrnnOutcome {
@@ -381,6 +407,7 @@ impl MtrnnOutcome {
             final_loss,
             seconds,
             member_final_losses: losses,
+            aggregate: None,
         }
     }
 }
@@ -408,8 +435,49 @@ pub fn mtrnn_trainer(
 ) -> Result<Trainer<f32>> {
     let config = mtrnn_config(stage, layout);
     let model = Mtrnn::<f32>::new(config, stage.seed)?;
+    let tc = train_config(stage, channel_loss_weights, log_csv, progress, threads);
+    Ok(Trainer::new(model, tc)?)
+}
+
+/// The trainer of the second round of [`MtrnnStage::aggregate`]: `model`
+/// (a member after the first round) goes on for `aggregate.epochs` at
+/// `aggregate.lr`, with the stage's other settings and a seed of its own
+/// (the stage's seed mixed with 1, so its batches and noise are not the
+/// first round's again).
+///
+/// # Errors
+/// When the configuration is invalid or the stage has no `aggregate`.
+pub fn aggregate_trainer(
+    model: Mtrnn<f32>,
+    stage: &MtrnnStage,
+    channel_loss_weights: Option<Vec<f64>>,
+    log_csv: Option<std::path::PathBuf>,
+    threads: usize,
+) -> Result<Trainer<f32>> {
+    let a = stage
+        .aggregate
+        .as_ref()
+        .context("mtrnn.aggregate is not set")?;
+    let round = MtrnnStage {
+        epochs: a.epochs,
+        lr: a.lr,
+        seed: foldsim::record::mix_seed(stage.seed, 1),
+        ..stage.clone()
+    };
+    let tc = train_config(&round, channel_loss_weights, log_csv, false, threads);
+    Ok(Trainer::new(model, tc)?)
+}
+
+/// The training settings of [`mtrnn_trainer`].
+fn train_config(
+    stage: &MtrnnStage,
+    channel_loss_weights: Option<Vec<f64>>,
+    log_csv: Option<std::path::PathBuf>,
+    progress: bool,
+    threads: usize,
+) -> mtrnn::TrainConfig {
     let motor = [ChannelLayout::JOINTS, ChannelLayout::GRIPPERS];
-    let tc = mtrnn::TrainConfig {
+    mtrnn::TrainConfig {
         epochs: stage.epochs,
         batch_size: stage.batch_size,
         optimizer: Optimizer::adam(stage.lr),
@@ -440,8 +508,7 @@ pub fn mtrnn_trainer(
         log_csv,
         threads,
         ..Default::default()
-    };
-    Ok(Trainer::new(model, tc)?)
+    }
 }
 
 /// What a trainer's run did, as the MTRNN stage reports it.
@@ -451,6 +518,7 @@ pub fn mtrnn_outcome(report: &mtrnn::TrainReport) -> MtrnnOutcome {
         final_loss: report.history.last().map(|s| s.train_loss),
         seconds: report.seconds,
         member_final_losses: Vec::new(),
+        aggregate: None,
     }
 }
 

@@ -273,21 +273,36 @@ pub fn nominal_reference(
     subtasks: &[Subtask],
     instruction_steps: usize,
 ) -> Result<Vec<DualArmAngles>> {
+    Ok(nominal_rows(world, position, subtasks, instruction_steps)?.0)
+}
+
+/// [`nominal_reference`] with the gripper commands: joints and grippers
+/// per step.
+///
+/// # Errors
+/// As [`nominal_reference`].
+pub fn nominal_rows(
+    world: &WorldConfig,
+    position: &ShirtPosition,
+    subtasks: &[Subtask],
+    instruction_steps: usize,
+) -> Result<(Vec<DualArmAngles>, Vec<[f64; 2]>)> {
     let mut w = World::new(world.clone(), position)?;
     let options = RecordOptions {
         instruction_steps,
         frames: false,
     };
-    let mut rows = Vec::new();
+    let (mut joints, mut grippers) = (Vec::new(), Vec::new());
     for &s in subtasks {
         let r = record_subtask(&mut w, s, None, &options)?;
         for q in r.joints.chunks_exact(DUAL_ARM_DOF) {
             let mut a = [0.0; DUAL_ARM_DOF];
             a.copy_from_slice(q);
-            rows.push(a);
+            joints.push(a);
         }
+        grippers.extend(r.grippers.chunks_exact(2).map(|g| [g[0], g[1]]));
     }
-    Ok(rows)
+    Ok((joints, grippers))
 }
 
 /// An interactive run: the instructions a person gave, cycle by cycle.
