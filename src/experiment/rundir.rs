@@ -53,7 +53,7 @@ pub struct FileHash {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StageKey {
-    /// [`KEY_FORMAT`].
+    /// The key format, `motion-switching/stage-key/2`.
     pub format: String,
     /// The stage's settings.
     pub settings: serde_json::Value,
