@@ -120,7 +120,7 @@ impl<'a> Frames<'a> {
     }
     /// The whole buffer, when the frames lie in one ([`Frames::new`], or
     /// a [`Frames::range`] within one part); `None` otherwise
-    /// ([`Frames::chunks`] goes over every part).
+    /// ([`Frames::runs`] gives every part).
     pub fn data(&self) -> Option<&'a [u8]> {
         match self.parts {
             Parts::One(d) => Some(d),
