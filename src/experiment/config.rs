@@ -503,7 +503,8 @@ impl Budget {
     /// from the other budget on mini-batches (`mtrnn.batch_size`) also
     /// scales `mtrnn.epochs` by the ratio of demonstrations, so that the
     /// MTRNN takes as many optimizer steps, and does as much work, on
-    /// either budget (the double budget's epochs hold twice the batches).
+    /// either budget (the double budget's epochs hold twice the batches);
+    /// the same for the epochs of [`MtrnnStage::aggregate`]'s second round.
     /// A full batch takes one step per epoch whatever the budget, and its
     /// epochs stay.
     pub fn apply(self, layout: Layout, c: &mut ExperimentConfig) {
@@ -511,6 +512,9 @@ impl Budget {
             if from != self && c.mtrnn.batch_size.is_some() {
                 let (num, den) = (from.per_position(), self.per_position());
                 c.mtrnn.epochs = (c.mtrnn.epochs * num).div_ceil(den);
+                if let Some(a) = c.mtrnn.aggregate.as_mut() {
+                    a.epochs = (a.epochs * num).div_ceil(den);
+                }
             }
         }
         c.data.train_positions = self.positions(layout);
@@ -1052,12 +1056,46 @@ mod tests {
             Budget::Double.apply(layout, &mut c);
             assert_eq!(c.mtrnn.epochs, 2500);
         }
+        // The second round's epochs scale alike.
+        let mut agg = ExperimentConfig::default();
+        agg.mtrnn.aggregate = Some(AggregateConfig::default());
+        Budget::Paper.apply(Layout::Default, &mut agg);
+        assert_eq!(agg.mtrnn.aggregate.as_ref().map(|a| a.epochs), Some(1000));
         // A full batch keeps its epochs: one step each on either budget.
         let mut full = ExperimentConfig::default();
         full.mtrnn.batch_size = None;
         full.mtrnn.epochs = 8000;
         Budget::Paper.apply(Layout::Default, &mut full);
         assert_eq!(full.mtrnn.epochs, 8000);
+    }
+
+    #[test]
+    fn the_second_round_is_left_out_when_off_and_its_bad_values_are_named() {
+        let c = ExperimentConfig::default();
+        let json = serde_json::to_string(&c.mtrnn).unwrap();
+        if c.mtrnn.aggregate.is_none() {
+            assert!(!json.contains("aggregate"), "{json}");
+        }
+        let mut agg = c.clone();
+        agg.mtrnn.aggregate = Some(AggregateConfig::default());
+        agg.validate().unwrap();
+        let back: MtrnnStage =
+            serde_json::from_str(&serde_json::to_string(&agg.mtrnn).unwrap()).unwrap();
+        assert_eq!(back, agg.mtrnn);
+        let bad: [(&str, fn(&mut AggregateConfig)); 4] = [
+            ("mtrnn.aggregate.epochs = 0", |a| a.epochs = 0),
+            ("mtrnn.aggregate.lr = 0", |a| a.lr = 0.0),
+            ("mtrnn.aggregate.mix_image = 1.5", |a| a.mix_image = 1.5),
+            ("mtrnn.aggregate.max_joint_step = NaN", |a| {
+                a.max_joint_step = f64::NAN
+            }),
+        ];
+        for (says, spoil) in bad {
+            let mut b = agg.clone();
+            spoil(b.mtrnn.aggregate.as_mut().unwrap());
+            let e = b.validate().unwrap_err().to_string();
+            assert!(e.contains(says), "{e}");
+        }
     }
 
     #[test]
