@@ -1082,7 +1082,8 @@ mod tests {
         let back: MtrnnStage =
             serde_json::from_str(&serde_json::to_string(&agg.mtrnn).unwrap()).unwrap();
         assert_eq!(back, agg.mtrnn);
-        let bad: [(&str, fn(&mut AggregateConfig)); 4] = [
+        type Spoil = fn(&mut AggregateConfig);
+        let bad: [(&str, Spoil); 4] = [
             ("mtrnn.aggregate.epochs = 0", |a| a.epochs = 0),
             ("mtrnn.aggregate.lr = 0", |a| a.lr = 0.0),
             ("mtrnn.aggregate.mix_image = 1.5", |a| a.mix_image = 1.5),
