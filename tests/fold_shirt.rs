@@ -482,10 +482,12 @@ fn the_aggregate_round_rolls_out_relabels_trains_and_is_keyed() {
     ] {
         assert!(key["files"].get(f).is_some(), "the key lacks {f}");
     }
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("Second round (`mtrnn.aggregate`)"), "{md}");
     let log = std::fs::read_to_string(out.join("mtrnn_m1_aggregate_loss.csv")).unwrap();
     assert_eq!(log.lines().count(), 1 + 3, "a header and 3 epochs: {log}");
     // The second round moved the weights off the first round's.
-    let (plain, plain_out) = run("plain", &[]);
+    let (plain, plain_out) = run("plain", &["--aggregate", "0"]);
     assert!(plain.mtrnn.aggregate.is_none());
     let load = |d: &std::path::Path| {
         motion_switching::mtrnn::Mtrnn::<f32>::load(d.join("mtrnn_m1.safetensors")).unwrap()

@@ -207,8 +207,8 @@ pub struct MtrnnStage {
     pub image_logit: bool,
     /// A second round of training on the trained ensemble's own camera
     /// features, relabelled by the demonstrator (in the spirit of DAgger,
-    /// [`AggregateConfig`]). Absent (the default, left out of
-    /// `config.json`): one round, as before it existed.
+    /// [`AggregateConfig`]). Default: [`AggregateConfig::default`]. Absent
+    /// from a settings file: one round, as before it existed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub aggregate: Option<AggregateConfig>,
 }
@@ -387,7 +387,10 @@ impl ExperimentConfig {
                 kinematic_weight: 0.0,
                 io_to_io: false,
                 image_logit: false,
-                aggregate: None,
+                // A second round on the ensemble's own camera features
+                // (docs/experiment.md, *The policy's own frames in the
+                // data*).
+                aggregate: Some(AggregateConfig::default()),
             },
             trials: TrialConfig {
                 test_trials: 24,
@@ -681,6 +684,9 @@ impl ExperimentConfig {
         c.mtrnn.cf = 20;
         c.mtrnn.cs = 6;
         c.mtrnn.epochs = 20;
+        if let Some(a) = c.mtrnn.aggregate.as_mut() {
+            a.epochs = 5;
+        }
         c.trials.test_trials = 1;
         c.trials.train_trials_per_sequence = 1;
         c.trials.recovery_trials = 1;

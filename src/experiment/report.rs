@@ -634,6 +634,19 @@ fn mtrnn_trials_and_time(s: &mut String, r: &Report, i: &Inputs<'_>) {
             .final_loss
             .map_or_else(|| "- (no epoch ran)".into(), |l| format!("{l:.3e}"))
     );
+    if let Some(a) = &r.mtrnn.aggregate {
+        let _ = writeln!(
+            s,
+            "\nSecond round (`mtrnn.aggregate`): the first round folded {} of the {} training sequences in closed loop; their rollouts, relabelled, joined the data for {} more epochs on {} sequences ({:.0} s with the rollouts), final training loss {}. The time above includes it.",
+            a.rollout_successes,
+            a.rollouts,
+            a.epochs,
+            a.sequences,
+            a.seconds,
+            a.final_loss
+                .map_or_else(|| "-".into(), |l| format!("{l:.3e}"))
+        );
+    }
     let _ = writeln!(s, "\n## Trials\n");
     let _ = writeln!(s, "| trial | result | MSE | tip (cm) | note |");
     let _ = writeln!(s, "|---|---|---|---|---|");
