@@ -389,8 +389,13 @@ impl ExperimentConfig {
                 image_logit: false,
                 // A second round on the ensemble's own camera features
                 // (docs/experiment.md, *The policy's own frames in the
-                // data*).
-                aggregate: Some(AggregateConfig::default()),
+                // data*): 1000 epochs at the paper's budget, which the
+                // double budget (the default) halves to 500 like the
+                // first round's.
+                aggregate: Some(AggregateConfig {
+                    epochs: 1000,
+                    ..AggregateConfig::default()
+                }),
             },
             trials: TrialConfig {
                 test_trials: 24,
@@ -1046,6 +1051,10 @@ mod tests {
     fn on_mini_batches_a_budget_switch_keeps_the_optimizer_steps() {
         let double = ExperimentConfig::default();
         assert_eq!(double.mtrnn.epochs, 2500);
+        // The second round: 500 epochs on the default double budget, as
+        // docs/experiment.md's look ran it.
+        assert_eq!(double.mtrnn.aggregate, Some(AggregateConfig::default()));
+        assert_eq!(AggregateConfig::default().epochs, 500);
         for layout in [Layout::Default, Layout::Wide] {
             let mut c = ExperimentConfig::with_layout(layout);
             assert_eq!(c.mtrnn.epochs, 2500);
@@ -1064,7 +1073,6 @@ mod tests {
         }
         // The second round's epochs scale alike.
         let mut agg = ExperimentConfig::default();
-        agg.mtrnn.aggregate = Some(AggregateConfig::default());
         Budget::Paper.apply(Layout::Default, &mut agg);
         assert_eq!(agg.mtrnn.aggregate.as_ref().map(|a| a.epochs), Some(1000));
         // A full batch keeps its epochs: one step each on either budget.
