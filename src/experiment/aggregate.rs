@@ -26,7 +26,7 @@ use mtrnn::Mtrnn;
 
 use super::rundir::RunDir;
 use super::trial::{self, Models, TrialRun, TrialSpec};
-use super::{data, models, AggregateConfig, Experiment, MtrnnStage, MEMBER_TURN_EPOCHS};
+use super::{data, models, AggregateConfig, Experiment, MemberData, MtrnnStage};
 
 /// One trial per training sequence: its pattern at its shirt position (the
 /// shirt exactly there), no slip, no recovery.
@@ -233,9 +233,9 @@ impl Experiment {
             ROLLOUTS_FILE,
             serde_json::to_string_pretty(&rollouts)?.as_bytes(),
         )?;
-        let seqs = self.round_sequences(i, &runs)?;
+        let (seqs, channel_weights) = self.round_sequences(i, &runs)?;
         drop(runs);
-        let (trained, reports) = self.train_round(i, round0, &seqs)?;
+        let (trained, reports) = self.train_round(i, round0, &seqs, channel_weights)?;
         let outcomes: Vec<models::MtrnnOutcome> =
             reports.iter().map(models::mtrnn_outcome).collect();
         let of = models::MtrnnOutcome::of_members(&outcomes, 0.0);
@@ -285,12 +285,9 @@ impl Experiment {
     }
 
     /// The second round's sequences: the first round's (recorded, with
-    /// their suffixes) and the relabelled rollouts with theirs.
-    fn round_sequences(
-        &self,
-        i: &RoundInputs<'_>,
-        runs: &[TrialRun],
-    ) -> Result<Vec<Sequence<f32>>> {
+    /// their suffixes) and the relabelled rollouts with theirs; with the
+    /// first round's channel weights.
+    fn round_sequences(&self, i: &RoundInputs<'_>, runs: &[TrialRun]) -> Result<MemberData> {
         let m = &self.config.mtrnn;
         let recorded = models::sequences(i.train, i.normaliser)?;
         let relabelled = recorded
@@ -308,14 +305,14 @@ impl Experiment {
             })
             .collect::<Result<Vec<_>>>()?;
         let contact = (m.contact_weight != 1.0).then_some((m.contact_weight, m.contact_window));
-        let (mut seqs, _) = self.member_data(i.train, i.normaliser)?;
+        let (mut seqs, channel_weights) = self.member_data(i.train, i.normaliser)?;
         seqs.extend(models::with_suffixes(
             i.train,
             relabelled,
             &m.suffixes,
             contact,
         )?);
-        Ok(seqs)
+        Ok((seqs, channel_weights))
     }
 
     /// Trains every member on from `round0` on `seqs`, in turns as the
@@ -325,14 +322,11 @@ impl Experiment {
         i: &RoundInputs<'_>,
         round0: Vec<Mtrnn<f32>>,
         seqs: &[Sequence<f32>],
+        channel_weights: Option<Vec<f64>>,
     ) -> Result<(Vec<Mtrnn<f32>>, Vec<mtrnn::TrainReport>)> {
         let m = &self.config.mtrnn;
         let members = round0.len();
-        let workers = std::thread::available_parallelism()
-            .map_or(1, |n| n.get())
-            .min(members);
         let threads = usize::from(members > 1);
-        let (_, channel_weights) = self.member_data(i.train, i.normaliser)?;
         let mut trainers = Vec::with_capacity(members);
         for (k, model) in round0.into_iter().enumerate() {
             let log = member_log(k);
@@ -349,15 +343,7 @@ impl Experiment {
                 threads,
             )?);
         }
-        let reports = models::fit_in_turns(&mut trainers, seqs, workers, MEMBER_TURN_EPOCHS)?;
-        let mut trained = Vec::with_capacity(members);
-        for (t, w) in trainers.into_iter().zip(i.weights) {
-            let model = t.into_model();
-            model.save(i.rd.path(w))?;
-            i.rd.wrote(w);
-            trained.push(model);
-        }
-        Ok((trained, reports))
+        super::fit_and_save(i.rd, &mut trainers, seqs, i.weights)
     }
 }
 

@@ -652,9 +652,7 @@ impl Experiment {
                 ..c.mtrnn.clone()
             })
             .collect();
-        let workers = std::thread::available_parallelism()
-            .map_or(1, |n| n.get())
-            .min(members);
+        let workers = member_workers(members);
         self.announce_members(train, seqs.len(), &stages, workers);
         // Fresh logs (an earlier run's rows never mix with this one's).
         for log in logs {
@@ -685,16 +683,9 @@ impl Experiment {
                 )
             })
             .collect::<Result<Vec<_>>>()?;
-        let reports = models::fit_in_turns(&mut trainers, &seqs, workers, MEMBER_TURN_EPOCHS)?;
-        let mut trained = Vec::with_capacity(members);
-        let mut outcomes = Vec::with_capacity(members);
-        for (k, (t, report)) in trainers.into_iter().zip(&reports).enumerate() {
-            let m = t.into_model();
-            m.save(rd.path(&weights[k]))?;
-            rd.wrote(&weights[k]);
-            trained.push(m);
-            outcomes.push(models::mtrnn_outcome(report));
-        }
+        let (trained, reports) = fit_and_save(rd, &mut trainers, &seqs, weights)?;
+        let outcomes: Vec<models::MtrnnOutcome> =
+            reports.iter().map(models::mtrnn_outcome).collect();
         let outcome = models::MtrnnOutcome::of_members(&outcomes, started.elapsed().as_secs_f64());
         Ok((trained, outcome))
     }
@@ -1191,6 +1182,39 @@ fn trial_line(spec: &TrialSpec, run: &TrialRun) -> String {
 /// What the MTRNN stage's members train on: the sequences (with their
 /// suffixes) and the channel loss weights (`None`: all alike).
 type MemberData = (Vec<mtrnn::Sequence<f32>>, Option<Vec<f64>>);
+
+/// How many ensemble members train at once: one per core, and no more than
+/// there are members.
+fn member_workers(members: usize) -> usize {
+    std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(members)
+}
+
+/// Fits `trainers` on `seqs`, taking turns of [`MEMBER_TURN_EPOCHS`] on
+/// [`member_workers`] threads, then saves trainer `k`'s model as
+/// `weights[k]` in `rd`; returns the models and their reports. Both MTRNN
+/// rounds end here.
+///
+/// # Errors
+/// When training fails or a weights file cannot be written.
+fn fit_and_save(
+    rd: &RunDir,
+    trainers: &mut Vec<mtrnn::Trainer<f32>>,
+    seqs: &[mtrnn::Sequence<f32>],
+    weights: &[String],
+) -> Result<(Vec<Mtrnn<f32>>, Vec<mtrnn::TrainReport>)> {
+    let workers = member_workers(trainers.len());
+    let reports = models::fit_in_turns(trainers, seqs, workers, MEMBER_TURN_EPOCHS)?;
+    let mut trained = Vec::with_capacity(trainers.len());
+    for (t, w) in trainers.drain(..).zip(weights) {
+        let model = t.into_model();
+        model.save(rd.path(w))?;
+        rd.wrote(w);
+        trained.push(model);
+    }
+    Ok((trained, reports))
+}
 
 /// The weights file of MTRNN ensemble member `k` (member 0: the single
 /// MTRNN's `mtrnn.safetensors`).
