@@ -11,11 +11,12 @@ use serde::Serialize;
 
 use super::config::ExperimentConfig;
 use super::models::{CaeOutcome, MtrnnOutcome};
-use super::trial::TrialRun;
+use super::trial::{Placement, TrialRun};
 use super::{Results, StageTimes};
 use crate::dynamics::{self, DynamicsReport, TrialStates};
 use crate::figures::{self, Scatter};
 use crate::plot::{self, atomic_write};
+use foldsim::ShirtPosition;
 
 /// The paper's figures for the same experiment (Suzuki, Mori and Ogata).
 #[derive(Clone, Debug, Serialize)]
@@ -83,20 +84,37 @@ pub struct PlacementSummary {
     pub release_error_cm: f64,
     /// The mean of both, over every grasp and release (cm).
     pub mean_error_cm: f64,
+    /// How far the folds follow the shirt where a trial shifted it
+    /// (`trials.position_jitter`), in x and y: the least-squares slope of
+    /// every grasp and release error (which is measured from the plan at
+    /// the shifted place) on the shift, over the shifted trials. 0: the
+    /// folds follow the shirt; -1: they ignore it and fold where it lay
+    /// unshifted. `None` without shifted trials (or with no spread of the
+    /// shift along an axis).
+    pub follow_slope: Option<[f64; 2]>,
 }
 
+/// Where each trial position's shirt lies unshifted, by label (`p1`, `p12`,
+/// `p1b`, ...): a trial at `p1#2` lies at `p1` plus its shift.
+pub type NominalPositions = BTreeMap<String, [f64; 2]>;
+
 impl PlacementSummary {
-    /// The summary of `trials`' placements.
-    pub fn of<'a>(trials: impl IntoIterator<Item = &'a TrialRun>) -> PlacementSummary {
+    /// The summary of `trials`' placements; `nominal` gives each trial's
+    /// unshifted position for [`PlacementSummary::follow_slope`].
+    pub fn of<'a>(
+        trials: impl IntoIterator<Item = &'a TrialRun> + Clone,
+        nominal: &NominalPositions,
+    ) -> PlacementSummary {
         let dist = |e: &[f64; 2]| e[0].hypot(e[1]);
         let (mut planned, mut g, mut r) = (0, Vec::new(), Vec::new());
-        for p in trials.into_iter().flat_map(|t| &t.placements) {
+        for p in trials.clone().into_iter().flat_map(|t| &t.placements) {
             planned += 1;
             g.extend(p.grasp_error_cm.as_ref().map(dist));
             r.extend(p.release_error_cm.as_ref().map(dist));
         }
         let n = (g.len() + r.len()) as f64;
         PlacementSummary {
+            follow_slope: follow_slope(trials, nominal),
             planned,
             grasped: g.len(),
             grasp_error_cm: mean(g.iter().copied()),
@@ -108,6 +126,65 @@ impl PlacementSummary {
             },
         }
     }
+}
+
+/// [`PlacementSummary::follow_slope`] of `trials`: for each axis, the
+/// (shift, error) pairs of every grasp and release of the trials whose
+/// shirt lay off its nominal place, in centimetres, fitted by a line.
+fn follow_slope<'a>(
+    trials: impl IntoIterator<Item = &'a TrialRun>,
+    nominal: &NominalPositions,
+) -> Option<[f64; 2]> {
+    follow_slope_of(
+        trials
+            .into_iter()
+            .map(|t| (&t.spec.position, t.placements.as_slice())),
+        nominal,
+    )
+}
+
+/// [`follow_slope`] over (where the shirt lay, the placements there).
+fn follow_slope_of<'a>(
+    trials: impl IntoIterator<Item = (&'a ShirtPosition, &'a [Placement])>,
+    nominal: &NominalPositions,
+) -> Option<[f64; 2]> {
+    let mut pairs: [Vec<(f64, f64)>; 2] = [Vec::new(), Vec::new()];
+    for (at, placements) in trials {
+        let base = at.label.split('#').next().unwrap_or(&at.label);
+        let Some(n) = nominal.get(base) else {
+            continue;
+        };
+        let shift = [(at.x - n[0]) * 100.0, (at.y - n[1]) * 100.0];
+        if shift == [0.0, 0.0] {
+            continue;
+        }
+        let errors = placements
+            .iter()
+            .flat_map(|p| [p.grasp_error_cm, p.release_error_cm])
+            .flatten();
+        for e in errors {
+            for (axis, v) in pairs.iter_mut().enumerate() {
+                v.push((shift[axis], e[axis]));
+            }
+        }
+    }
+    Some([slope(&pairs[0])?, slope(&pairs[1])?])
+}
+
+/// The least-squares slope of `y` on `x` over `(x, y)` pairs; `None` for
+/// fewer than two pairs or no spread in `x`.
+fn slope(pairs: &[(f64, f64)]) -> Option<f64> {
+    let n = pairs.len() as f64;
+    if pairs.len() < 2 {
+        return None;
+    }
+    let (mx, my) = pairs
+        .iter()
+        .fold((0.0, 0.0), |(a, b), &(x, y)| (a + x / n, b + y / n));
+    let (sxy, sxx) = pairs.iter().fold((0.0, 0.0), |(a, b), &(x, y)| {
+        (a + (x - mx) * (y - my), b + (x - mx) * (x - mx))
+    });
+    (sxx > 0.0).then(|| sxy / sxx)
 }
 
 /// [`PlacementSummary`] of each kind of trial.
@@ -310,10 +387,16 @@ pub fn build(i: &Inputs<'_>) -> Result<Report> {
         train_mse_per_joint_step: mean(r.train.iter().map(|t| t.mse_per_joint_step)),
         blind_trials: r.blind.len(),
         blind_successes: r.blind.iter().filter(|t| t.success).count(),
-        placement: PlacementReport {
-            test: PlacementSummary::of(test),
-            train: PlacementSummary::of(&r.train),
-            blind: PlacementSummary::of(&r.blind),
+        placement: {
+            let nominal: NominalPositions = (i.config.data.train_positions.iter())
+                .chain(&i.config.data.test_positions)
+                .map(|p| (p.label.clone(), [p.x, p.y]))
+                .collect();
+            PlacementReport {
+                test: PlacementSummary::of(test, &nominal),
+                train: PlacementSummary::of(&r.train, &nominal),
+                blind: PlacementSummary::of(&r.blind, &nominal),
+            }
         },
         cf_instruction_accuracy: dynamics
             .as_ref()
@@ -503,6 +586,14 @@ fn summary_table(s: &mut String, r: &Report) {
         f(pl.train.grasp_error_cm, 2),
         f(pl.train.release_error_cm, 2)
     );
+    if let Some([x, y]) = pl.train.follow_slope {
+        let _ = writeln!(
+            s,
+            "| follow slope x / y, training patterns (0: the folds follow the shirt's shift, -1: they ignore it) | {} / {} | - |",
+            f(x, 2),
+            f(y, 2)
+        );
+    }
     let _ = writeln!(
         s,
         "| control step p50 / p99 (ms) | {} / {} | 150 ms cycle |",
@@ -844,4 +935,83 @@ pub fn gif_frames(
     // The paper's control period is 0.15 s per step.
     let scale = (224 / fw.max(1)).max(1);
     plot::write_gif(path, fw, fh, scale, (150 * stride) as u32, captioned)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use foldsim::Subtask;
+
+    fn at(label: &str, x: f64, y: f64) -> ShirtPosition {
+        ShirtPosition::new(label, x, y)
+    }
+
+    fn placed(grasp: [f64; 2], release: [f64; 2]) -> Placement {
+        Placement {
+            attempt: 0,
+            subtask: Subtask::E,
+            arm: 0,
+            grasp_error_cm: Some(grasp),
+            release_error_cm: Some(release),
+            grasp_step: Some(60),
+            release_step: Some(114),
+        }
+    }
+
+    #[test]
+    fn the_follow_slope_is_0_for_folds_that_follow_and_minus_1_for_folds_that_do_not() {
+        let nominal: NominalPositions = [("p2".to_string(), [0.285, 0.02])].into();
+        let shifts = [[0.3, -0.1], [-0.2, 0.4], [0.1, 0.25], [-0.35, -0.3]];
+        let places: Vec<ShirtPosition> = shifts
+            .iter()
+            .enumerate()
+            .map(|(i, d)| {
+                at(
+                    &format!("p2#{}", i + 1),
+                    0.285 + d[0] / 100.0,
+                    0.02 + d[1] / 100.0,
+                )
+            })
+            .collect();
+        // Folds placed where the shirt lay unshifted: the error is minus the shift.
+        let ignore: Vec<Vec<Placement>> = shifts
+            .iter()
+            .map(|d| vec![placed([0.5 - d[0], -1.0 - d[1]], [0.2 - d[0], -d[1]])])
+            .collect();
+        let s = follow_slope_of(
+            places.iter().zip(ignore.iter().map(Vec::as_slice)),
+            &nominal,
+        )
+        .unwrap();
+        assert!(
+            (s[0] + 1.0).abs() < 1e-9 && (s[1] + 1.0).abs() < 1e-9,
+            "{s:?}"
+        );
+        // Folds that move with the shirt: the error does not depend on it.
+        let follow: Vec<Vec<Placement>> = shifts
+            .iter()
+            .map(|_| vec![placed([0.5, -1.0], [0.5, -1.0])])
+            .collect();
+        let s = follow_slope_of(
+            places.iter().zip(follow.iter().map(Vec::as_slice)),
+            &nominal,
+        )
+        .unwrap();
+        assert!(s[0].abs() < 1e-9 && s[1].abs() < 1e-9, "{s:?}");
+        // Unshifted trials and unknown positions are left out; with no
+        // shifted trial there is no slope.
+        let still = [at("p2#0", 0.285, 0.02), at("q9#1", 0.3, 0.0)];
+        let one = [placed([1.0, 1.0], [1.0, 1.0])];
+        assert_eq!(
+            follow_slope_of(still.iter().map(|p| (p, &one[..])), &nominal),
+            None
+        );
+    }
+
+    #[test]
+    fn a_slope_needs_two_points_and_a_spread() {
+        assert_eq!(slope(&[(1.0, 2.0)]), None);
+        assert_eq!(slope(&[(1.0, 2.0), (1.0, 3.0)]), None);
+        assert_eq!(slope(&[(0.0, 1.0), (2.0, 0.0)]), Some(-0.5));
+    }
 }
