@@ -518,7 +518,7 @@ fn a_relabelled_rollout_holds_the_demonstration_and_what_the_camera_gave() {
     );
     let p = experiment.prepare().unwrap();
     let tasks = motion_switching::sequencer::TaskSet::table_one();
-    let specs = aggregate::rollout_specs(&p.train, &tasks).unwrap();
+    let specs = aggregate::rollout_specs(&p.train, &tasks, None).unwrap();
     assert_eq!(specs.len(), p.train.len());
     let run = experiment.runner(&p).unwrap().run(&specs[1]).unwrap();
     let recorded = &models::sequences(&p.train, &p.normaliser).unwrap()[1];

@@ -6,7 +6,8 @@
 //! which no demonstration shows; `docs/experiment.md` (*The policy's own
 //! frames in the data*) measures what that does to the last fold. Here the
 //! first round's ensemble runs every training sequence (its pattern at its
-//! shirt position), and each rollout becomes a training sequence whose
+//! shirt position, or shifted a few millimetres from it,
+//! [`AggregateConfig::shift`]), and each rollout becomes a training sequence whose
 //! image channels are what the camera gave the network at each step and
 //! whose joints and grippers are the nominal demonstration from the same
 //! start: what the rollout should have done, step for step. Only training
@@ -15,6 +16,7 @@
 //! [`MtrnnStage::aggregate`]: super::MtrnnStage::aggregate
 
 use anyhow::{ensure, Context, Result};
+use foldsim::record::mix_seed;
 use foldsim::{ShirtPosition, WorldConfig};
 use mtrnn::Sequence;
 use sequencer::{ChannelLayout, Dataset, Normaliser, TaskSet};
@@ -28,13 +30,20 @@ use super::rundir::RunDir;
 use super::trial::{self, Models, TrialRun, TrialSpec};
 use super::{data, models, AggregateConfig, Experiment, MemberData, MtrnnStage};
 
-/// One trial per training sequence: its pattern at its shirt position (the
-/// shirt exactly there), no slip, no recovery.
+/// One trial per training sequence: its pattern at its shirt position, no
+/// slip, no recovery. With `shift = Some((bound, seed))` the shirt of
+/// sequence `n` is moved by up to `bound` (m) in x and in y, uniformly,
+/// drawn from `seed` and `n` alone ([`AggregateConfig::shift`]); with
+/// `None` it lies exactly there.
 ///
 /// # Errors
 /// When a sequence has no shirt position or its pattern is not one the
 /// cell can simulate.
-pub fn rollout_specs(train: &Dataset, tasks: &TaskSet) -> Result<Vec<TrialSpec>> {
+pub fn rollout_specs(
+    train: &Dataset,
+    tasks: &TaskSet,
+    shift: Option<(f64, u64)>,
+) -> Result<Vec<TrialSpec>> {
     (0..train.len())
         .map(|n| {
             let meta = train.sequence_meta(n)?;
@@ -43,14 +52,15 @@ pub fn rollout_specs(train: &Dataset, tasks: &TaskSet) -> Result<Vec<TrialSpec>>
                 .object_position
                 .as_ref()
                 .with_context(|| format!("training sequence {n} ({name}) has no shirt position"))?;
+            let [dx, dy] = shift.map_or([0.0; 2], |(bound, seed)| shift_of(bound, seed, n));
             Ok(TrialSpec {
                 label: format!("rollout {name} at {}", p.label),
                 pattern: name.to_string(),
                 subtasks: data::subtasks_of(tasks.pattern(name)?)?,
                 position: ShirtPosition {
                     label: p.label.clone(),
-                    x: p.x,
-                    y: p.y,
+                    x: p.x + dx,
+                    y: p.y + dy,
                     yaw: p.yaw,
                 },
                 slip: None,
@@ -59,6 +69,15 @@ pub fn rollout_specs(train: &Dataset, tasks: &TaskSet) -> Result<Vec<TrialSpec>>
             })
         })
         .collect()
+}
+
+/// The shift of rollout `n`'s shirt: x and y each uniform in
+/// `[-bound, bound]` (m), from `seed` and `n` alone.
+fn shift_of(bound: f64, seed: u64, n: usize) -> [f64; 2] {
+    const SALT: u64 = 0x5a1f_7ed0;
+    let h = mix_seed(mix_seed(seed, SALT), n as u64);
+    let u = |k: u64| ((mix_seed(h, k) >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0;
+    [bound * u(1), bound * u(2)]
 }
 
 /// The relabelled copy of `recorded` (a normalised training sequence) from
@@ -277,7 +296,8 @@ impl Experiment {
             monitor: None,
         };
         let runner = self.runner_of(models, 1.0, a.mix_image, a.max_joint_step)?;
-        let specs: Vec<(usize, TrialSpec)> = rollout_specs(i.train, &self.tasks)?
+        let shift = (a.shift > 0.0).then_some((a.shift, self.config.mtrnn.seed));
+        let specs: Vec<(usize, TrialSpec)> = rollout_specs(i.train, &self.tasks, shift)?
             .into_iter()
             .map(|s| (1, s))
             .collect();
@@ -364,7 +384,7 @@ mod tests {
             attributes: Default::default(),
         };
         let ds = Dataset::new(meta, values, None).unwrap();
-        let specs = rollout_specs(&ds, &tasks).unwrap();
+        let specs = rollout_specs(&ds, &tasks, None).unwrap();
         assert_eq!(specs.len(), 1);
         let s = &specs[0];
         assert_eq!(s.pattern, "pattern2");
@@ -372,5 +392,16 @@ mod tests {
         assert_eq!((s.position.x, s.position.y), (0.287, 0.012));
         assert_eq!(s.subtasks.len(), 4);
         assert!(s.slip.is_none() && !s.recover);
+        // Shifted: within the bound on each axis, the same for the same
+        // seed, another for another seed.
+        let shifted = |seed| {
+            let p = &rollout_specs(&ds, &tasks, Some((0.004, seed))).unwrap()[0].position;
+            (p.x, p.y)
+        };
+        let (x, y) = shifted(7);
+        assert!((x - 0.287).abs() <= 0.004 && (y - 0.012).abs() <= 0.004);
+        assert!((x, y) != (0.287, 0.012));
+        assert_eq!(shifted(7), (x, y));
+        assert_ne!(shifted(8), (x, y));
     }
 }

@@ -236,6 +236,14 @@ pub struct AggregateConfig {
     /// The rollouts' largest joint change per step (rad, as
     /// [`TrialConfig::max_joint_step`]).
     pub max_joint_step: f64,
+    /// Each rollout's shirt shifted from its sequence's position by up to
+    /// this much in x and in y (m, at most 0.005), drawn per sequence
+    /// from the MTRNN seed, and the relabelled motion the demonstrator's
+    /// from the shifted place, as the trials shift the shirt
+    /// ([`TrialConfig::position_jitter`]). 0, the default and left out of
+    /// `config.json`: exactly at the sequence's position.
+    #[serde(default, skip_serializing_if = "is_zero_f64")]
+    pub shift: f64,
 }
 
 impl Default for AggregateConfig {
@@ -247,6 +255,7 @@ impl Default for AggregateConfig {
             lr: 5e-4,
             mix_image: 0.5,
             max_joint_step: 0.1,
+            shift: 0.0,
         }
     }
 }
@@ -812,6 +821,7 @@ impl MtrnnStage {
                 10.0,
                 false,
             )?;
+            check_real("mtrnn.aggregate.shift", a.shift, 0.0, 0.005, true)?;
         }
         if let Some(start) = m.weight_average {
             if !(start.is_finite() && (0.0..1.0).contains(&start)) {
@@ -1097,8 +1107,17 @@ mod tests {
             serde_json::from_str(&serde_json::to_string(&agg.mtrnn).unwrap()).unwrap();
         assert_eq!(back, agg.mtrnn);
         type Spoil = fn(&mut AggregateConfig);
-        let bad: [(&str, Spoil); 4] = [
+        let json = serde_json::to_string(&agg.mtrnn).unwrap();
+        assert!(!json.contains("shift"), "{json}");
+        let mut shifted = agg.clone();
+        shifted.mtrnn.aggregate.as_mut().unwrap().shift = 0.004;
+        shifted.validate().unwrap();
+        let back: MtrnnStage =
+            serde_json::from_str(&serde_json::to_string(&shifted.mtrnn).unwrap()).unwrap();
+        assert_eq!(back, shifted.mtrnn);
+        let bad: [(&str, Spoil); 5] = [
             ("mtrnn.aggregate.epochs = 0", |a| a.epochs = 0),
+            ("mtrnn.aggregate.shift = 0.01", |a| a.shift = 0.01),
             ("mtrnn.aggregate.lr = 0", |a| a.lr = 0.0),
             ("mtrnn.aggregate.mix_image = 1.5", |a| a.mix_image = 1.5),
             ("mtrnn.aggregate.max_joint_step = NaN", |a| {
