@@ -16,7 +16,6 @@
 //! [`MtrnnStage::aggregate`]: super::MtrnnStage::aggregate
 
 use anyhow::{ensure, Context, Result};
-use foldsim::record::mix_seed;
 use foldsim::{ShirtPosition, WorldConfig};
 use mtrnn::Sequence;
 use sequencer::{ChannelLayout, Dataset, Normaliser, TaskSet};
@@ -29,6 +28,9 @@ use mtrnn::Mtrnn;
 use super::rundir::RunDir;
 use super::trial::{self, Models, TrialRun, TrialSpec};
 use super::{data, models, AggregateConfig, Experiment, MemberData, MtrnnStage};
+
+/// The salt of the rollouts' shifts ([`super::shirt_shift`]).
+const ROLLOUT_SALT: u64 = 0x5a1f_7ed0;
 
 /// One trial per training sequence: its pattern at its shirt position, no
 /// slip, no recovery. With `shift = Some((bound, seed))` the shirt of
@@ -52,7 +54,9 @@ pub fn rollout_specs(
                 .object_position
                 .as_ref()
                 .with_context(|| format!("training sequence {n} ({name}) has no shirt position"))?;
-            let [dx, dy] = shift.map_or([0.0; 2], |(bound, seed)| shift_of(bound, seed, n));
+            let [dx, dy] = shift.map_or([0.0; 2], |(bound, seed)| {
+                super::shirt_shift(bound, seed, ROLLOUT_SALT, n)
+            });
             Ok(TrialSpec {
                 label: format!("rollout {name} at {}", p.label),
                 pattern: name.to_string(),
@@ -69,15 +73,6 @@ pub fn rollout_specs(
             })
         })
         .collect()
-}
-
-/// The shift of rollout `n`'s shirt: x and y each uniform in
-/// `[-bound, bound]` (m), from `seed` and `n` alone.
-fn shift_of(bound: f64, seed: u64, n: usize) -> [f64; 2] {
-    const SALT: u64 = 0x5a1f_7ed0;
-    let h = mix_seed(mix_seed(seed, SALT), n as u64);
-    let u = |k: u64| ((mix_seed(h, k) >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0;
-    [bound * u(1), bound * u(2)]
 }
 
 /// The relabelled copy of `recorded` (a normalised training sequence) from
@@ -363,7 +358,7 @@ impl Experiment {
                 threads,
             )?);
         }
-        super::fit_and_save(i.rd, &mut trainers, seqs, i.weights)
+        super::fit_and_save(i.rd, trainers, seqs, i.weights)
     }
 }
 

@@ -669,7 +669,7 @@ impl Experiment {
         } else {
             (1, false)
         };
-        let mut trainers = stages
+        let trainers = stages
             .iter()
             .zip(logs)
             .map(|(stage, log)| {
@@ -683,7 +683,7 @@ impl Experiment {
                 )
             })
             .collect::<Result<Vec<_>>>()?;
-        let (trained, reports) = fit_and_save(rd, &mut trainers, &seqs, weights)?;
+        let (trained, reports) = fit_and_save(rd, trainers, &seqs, weights)?;
         let outcomes: Vec<models::MtrnnOutcome> =
             reports.iter().map(models::mtrnn_outcome).collect();
         let outcome = models::MtrnnOutcome::of_members(&outcomes, started.elapsed().as_secs_f64());
@@ -904,12 +904,11 @@ impl Experiment {
     /// Jittered copies of `p`: trial `i` shifted by up to `jitter` in x and y.
     fn jittered(&self, p: &ShirtPosition, i: usize, salt: u64) -> ShirtPosition {
         let j = self.config.trials.position_jitter;
-        let h = mix_seed(mix_seed(self.config.trials.seed, salt), i as u64);
-        let u = |k: u64| ((mix_seed(h, k) >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0;
         let mut q = p.clone();
         if i > 0 && j > 0.0 {
-            q.x += j * u(1);
-            q.y += j * u(2);
+            let [dx, dy] = shirt_shift(j, self.config.trials.seed, salt, i);
+            q.x += dx;
+            q.y += dy;
         }
         q.label = format!("{}#{}", p.label, i);
         q
@@ -1183,6 +1182,16 @@ fn trial_line(spec: &TrialSpec, run: &TrialRun) -> String {
 /// suffixes) and the channel loss weights (`None`: all alike).
 type MemberData = (Vec<mtrnn::Sequence<f32>>, Option<Vec<f64>>);
 
+/// A shift of the shirt by up to `bound` (m) in x and in y, each uniform
+/// in `[-bound, bound]`, drawn from `seed`, `salt` and `i` alone: the
+/// trials' jitter ([`TrialConfig::position_jitter`]) and the second
+/// round's shifted rollouts ([`AggregateConfig::shift`]).
+pub(crate) fn shirt_shift(bound: f64, seed: u64, salt: u64, i: usize) -> [f64; 2] {
+    let h = mix_seed(mix_seed(seed, salt), i as u64);
+    let u = |k: u64| ((mix_seed(h, k) >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0;
+    [bound * u(1), bound * u(2)]
+}
+
 /// How many ensemble members train at once: one per core, and no more than
 /// there are members.
 fn member_workers(members: usize) -> usize {
@@ -1200,14 +1209,14 @@ fn member_workers(members: usize) -> usize {
 /// When training fails or a weights file cannot be written.
 fn fit_and_save(
     rd: &RunDir,
-    trainers: &mut Vec<mtrnn::Trainer<f32>>,
+    mut trainers: Vec<mtrnn::Trainer<f32>>,
     seqs: &[mtrnn::Sequence<f32>],
     weights: &[String],
 ) -> Result<(Vec<Mtrnn<f32>>, Vec<mtrnn::TrainReport>)> {
     let workers = member_workers(trainers.len());
-    let reports = models::fit_in_turns(trainers, seqs, workers, MEMBER_TURN_EPOCHS)?;
+    let reports = models::fit_in_turns(&mut trainers, seqs, workers, MEMBER_TURN_EPOCHS)?;
     let mut trained = Vec::with_capacity(trainers.len());
-    for (t, w) in trainers.drain(..).zip(weights) {
+    for (t, w) in trainers.into_iter().zip(weights) {
         let model = t.into_model();
         model.save(rd.path(w))?;
         rd.wrote(w);
