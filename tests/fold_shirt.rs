@@ -501,10 +501,12 @@ fn the_aggregate_round_rolls_out_relabels_trains_and_is_keyed() {
 
 /// A relabelled rollout: the nominal demonstration's joints and grippers,
 /// the features the network was given, the recorded instructions; a
-/// rollout of the wrong length is refused by name.
+/// rollout of the wrong length is refused by name. Relabelled from the
+/// cloth the rollout left, the first subtask is the nominal one, and a
+/// rollout whose cloth went as the demonstration's is relabelled with it.
 #[test]
 fn a_relabelled_rollout_holds_the_demonstration_and_what_the_camera_gave() {
-    use motion_switching::experiment::{aggregate, models, trial};
+    use motion_switching::experiment::{aggregate, models, trial, Relabel};
     use motion_switching::sequencer::ChannelLayout;
     let dir = tempfile::tempdir().unwrap();
     let experiment = Experiment::new(
@@ -523,7 +525,10 @@ fn a_relabelled_rollout_holds_the_demonstration_and_what_the_camera_gave() {
     let run = experiment.runner(&p).unwrap().run(&specs[1]).unwrap();
     let recorded = &models::sequences(&p.train, &p.normaliser).unwrap()[1];
     let world = &experiment.config().data.world;
-    let r = aggregate::relabelled(recorded, &run, world, &p.normaliser, 20).unwrap();
+    let nominal = aggregate::relabel_motion(&run, world, 20, Relabel::Nominal)
+        .unwrap()
+        .unwrap();
+    let r = aggregate::relabelled(recorded, &run, &nominal, &p.normaliser).unwrap();
     assert_eq!(r.len(), recorded.len());
     let layout = p.normaliser.layout();
     let (jr, gr, ir, sr) = (
@@ -558,8 +563,50 @@ fn a_relabelled_rollout_holds_the_demonstration_and_what_the_camera_gave() {
     }
     let mut short = run.clone();
     short.features.pop();
-    let e = aggregate::relabelled(recorded, &short, world, &p.normaliser, 20)
+    let e = aggregate::relabelled(recorded, &short, &nominal, &p.normaliser)
         .unwrap_err()
         .to_string();
     assert!(e.contains(&specs[1].label) && e.contains("steps"), "{e}");
+
+    // Relabelled from the cloth the rollout left: the first subtask starts
+    // from the laid shirt, as the nominal demonstration does.
+    let actual = aggregate::relabel_motion(&run, world, 20, Relabel::Actual)
+        .unwrap()
+        .unwrap();
+    assert_eq!(actual.0.len(), nominal.0.len());
+    assert_eq!(actual.1.len(), nominal.1.len());
+    let period = recorded.len() / specs[1].subtasks.len();
+    assert_eq!(&actual.0[..period], &nominal.0[..period]);
+    assert_eq!(&actual.1[..period], &nominal.1[..period]);
+    // The network's folds never leave the cloth exactly where the
+    // demonstrator's would: the later subtasks are planned from elsewhere.
+    assert!(actual.0[period..] != nominal.0[period..]);
+    // A rollout whose cloth went exactly as the demonstrator's own folds
+    // leave it is relabelled with the nominal demonstration, step for step.
+    let mut w = motion_switching::foldsim::World::new(world.clone(), &specs[1].position).unwrap();
+    let options = motion_switching::foldsim::RecordOptions {
+        instruction_steps: 20,
+        frames: false,
+    };
+    let mut followed = run.clone();
+    followed.cloth.clear();
+    for &s in &specs[1].subtasks {
+        followed.cloth.push(w.snapshot());
+        motion_switching::foldsim::record::record_subtask(&mut w, s, None, &options).unwrap();
+    }
+    followed.cloth.push(w.snapshot());
+    let same = aggregate::relabel_motion(&followed, world, 20, Relabel::Actual)
+        .unwrap()
+        .unwrap();
+    assert!(same == nominal, "the nominal chain relabelled differently");
+    // Not one attempt per subtask: refused by name.
+    let mut odd = run.clone();
+    odd.cloth.pop();
+    let e = aggregate::relabel_motion(&odd, world, 20, Relabel::Actual)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(&specs[1].label) && e.contains("one attempt each"),
+        "{e}"
+    );
 }

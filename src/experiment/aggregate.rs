@@ -9,14 +9,17 @@
 //! shirt position, or shifted a few millimetres from it,
 //! [`AggregateConfig::shift`]), and each rollout becomes a training sequence whose
 //! image channels are what the camera gave the network at each step and
-//! whose joints and grippers are the nominal demonstration from the same
-//! start: what the rollout should have done, step for step. Only training
-//! patterns at training positions are rolled out.
+//! whose joints and grippers are the demonstrator's ([`Relabel`]): the
+//! nominal demonstration from the same start, what the rollout should have
+//! done step for step, or each subtask planned from the cloth as the
+//! rollout left it. Only training patterns at training positions are
+//! rolled out.
 //!
 //! [`MtrnnStage::aggregate`]: super::MtrnnStage::aggregate
 
 use anyhow::{ensure, Context, Result};
-use foldsim::{ShirtPosition, WorldConfig};
+use foldsim::record::record_subtask;
+use foldsim::{RecordOptions, ShirtPosition, World, WorldConfig};
 use mtrnn::Sequence;
 use sequencer::{ChannelLayout, Dataset, Normaliser, TaskSet};
 use serde::{Deserialize, Serialize};
@@ -26,8 +29,8 @@ use std::time::Instant;
 use mtrnn::Mtrnn;
 
 use super::rundir::RunDir;
-use super::trial::{self, Models, TrialRun, TrialSpec};
-use super::{data, models, AggregateConfig, Experiment, MemberData, MtrnnStage};
+use super::trial::{self, Models, Motion, TrialRun, TrialSpec};
+use super::{data, models, AggregateConfig, Experiment, MemberData, MtrnnStage, Relabel};
 
 /// The salt of the rollouts' shifts ([`super::shirt_shift`]).
 const ROLLOUT_SALT: u64 = 0x5a1f_7ed0;
@@ -75,32 +78,76 @@ pub fn rollout_specs(
         .collect()
 }
 
-/// The relabelled copy of `recorded` (a normalised training sequence) from
-/// `run`, the rollout of its pattern at its position: every row's joints
-/// and grippers the nominal demonstration's from that position, its image
-/// channels the features the camera gave the network at that step (the
-/// controller's input row `t` stands beside the recorded row `t`: both are
-/// the state after the command before), the instructions as recorded.
+/// The demonstrator's motion that `run` (a rollout of `run.spec`'s
+/// subtasks, one attempt each) is relabelled with, as `relabel` says:
+/// the nominal demonstration from the rollout's start, or every subtask
+/// planned from the cloth as the rollout left it before that subtask
+/// ([`TrialRun::cloth`]). `None` when the demonstrator cannot plan one of
+/// them from there (a fold gone so far astray that the subtask's grasp is
+/// out of reach, or its landmarks coincide).
 ///
 /// # Errors
-/// When the rollout, the demonstration and the sequence differ in length,
-/// or the normaliser does not fit them.
+/// When the nominal demonstration cannot be planned, or `run` is not a
+/// one-attempt-per-subtask rollout.
+pub fn relabel_motion(
+    run: &TrialRun,
+    world: &WorldConfig,
+    instruction_steps: usize,
+    relabel: Relabel,
+) -> Result<Option<Motion>> {
+    let spec = &run.spec;
+    if relabel == Relabel::Nominal {
+        let motion = trial::nominal_rows(world, &spec.position, &spec.subtasks, instruction_steps)?;
+        return Ok(Some(motion));
+    }
+    let planned: Vec<_> = run.attempts.iter().map(|a| a.subtask).collect();
+    ensure!(
+        planned == spec.subtasks && run.cloth.len() == planned.len() + 1,
+        "{}: {} attempts and {} cloth states for {} subtasks: not a rollout of one attempt each",
+        spec.label,
+        planned.len(),
+        run.cloth.len(),
+        spec.subtasks.len()
+    );
+    let mut w = World::new(world.clone(), &spec.position)?;
+    let options = RecordOptions {
+        instruction_steps,
+        frames: false,
+    };
+    let mut motion = Motion::default();
+    for (&s, start) in planned.iter().zip(&run.cloth) {
+        w.reset_to(start)?;
+        match record_subtask(&mut w, s, None, &options) {
+            Ok(r) => trial::append_motion(&mut motion, &r),
+            Err(foldsim::Error::OutOfReach { .. } | foldsim::Error::InvalidConfig { .. }) => {
+                return Ok(None)
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
+    Ok(Some(motion))
+}
+
+/// The relabelled copy of `recorded` (a normalised training sequence) from
+/// `run`, the rollout of its pattern at its position: every row's joints
+/// and grippers `motion`'s ([`relabel_motion`]), its image channels the
+/// features the camera gave the network at that step (the controller's
+/// input row `t` stands beside the recorded row `t`: both are the state
+/// after the command before), the instructions as recorded.
+///
+/// # Errors
+/// When the rollout, the motion and the sequence differ in length, or the
+/// normaliser does not fit them.
 pub fn relabelled(
     recorded: &Sequence<f32>,
     run: &TrialRun,
-    world: &WorldConfig,
+    motion: &Motion,
     normaliser: &Normaliser,
-    instruction_steps: usize,
 ) -> Result<Sequence<f32>> {
-    let (joints, grippers) = trial::nominal_rows(
-        world,
-        &run.spec.position,
-        &run.spec.subtasks,
-        instruction_steps,
-    )?;
+    let (joints, grippers) = motion;
     let n = recorded.len();
     ensure!(
-        joints.len() == n && run.features.len() == n,
+        n > 0 && joints.len() == n && grippers.len() == n && run.features.len() == n,
         "{}: the rollout has {} steps and the demonstration {}, the recorded sequence {n}",
         run.spec.label,
         run.features.len(),
@@ -180,6 +227,11 @@ pub struct AggregateOutcome {
     /// Sequences of the second round (recorded, relabelled and their
     /// suffixes).
     pub sequences: usize,
+    /// Rollouts the demonstrator could not plan a subtask of from the
+    /// cloth they left ([`Relabel::Actual`]): their recorded sequence
+    /// stands in the round in place of the relabelled one.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub unplanned: usize,
     /// Epochs of the second round.
     pub epochs: usize,
     /// Final training loss of the second round (the members' mean).
@@ -189,6 +241,11 @@ pub struct AggregateOutcome {
     pub member_final_losses: Vec<Option<f64>>,
     /// Wall time of the rollouts and the second round (s).
     pub seconds: f64,
+}
+
+/// Whether `n` is 0 (then `mtrnn_outcome.json` leaves it out).
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// The second round's loss log of member `k` (member 0:
@@ -247,8 +304,13 @@ impl Experiment {
             ROLLOUTS_FILE,
             serde_json::to_string_pretty(&rollouts)?.as_bytes(),
         )?;
-        let (seqs, channel_weights) = self.round_sequences(i, &runs)?;
+        let ((seqs, channel_weights), unplanned) = self.round_sequences(i, &runs, a.relabel)?;
         drop(runs);
+        if unplanned > 0 {
+            println!(
+                "mtrnn: aggregate: {unplanned} rollouts left a cloth the demonstrator cannot plan from: their recorded sequences stand in for them"
+            );
+        }
         let (trained, reports) = self.train_round(i, round0, &seqs, channel_weights)?;
         let outcomes: Vec<models::MtrnnOutcome> =
             reports.iter().map(models::mtrnn_outcome).collect();
@@ -257,6 +319,7 @@ impl Experiment {
             rollouts: rollouts.len(),
             rollout_successes: successes,
             sequences: seqs.len(),
+            unplanned,
             epochs: of.epochs,
             final_loss: of.final_loss,
             member_final_losses: of.member_final_losses,
@@ -300,34 +363,47 @@ impl Experiment {
     }
 
     /// The second round's sequences: the first round's (recorded, with
-    /// their suffixes) and the relabelled rollouts with theirs; with the
-    /// first round's channel weights.
-    fn round_sequences(&self, i: &RoundInputs<'_>, runs: &[TrialRun]) -> Result<MemberData> {
+    /// their suffixes) and the rollouts relabelled as `relabel` says, with
+    /// theirs (a rollout the demonstrator cannot plan from, its recorded
+    /// sequence instead); with the first round's channel weights and the
+    /// count of rollouts not planned.
+    fn round_sequences(
+        &self,
+        i: &RoundInputs<'_>,
+        runs: &[TrialRun],
+        relabel: Relabel,
+    ) -> Result<(MemberData, usize)> {
         let m = &self.config.mtrnn;
         let recorded = models::sequences(i.train, i.normaliser)?;
-        let relabelled = recorded
-            .iter()
-            .zip(runs)
-            .enumerate()
-            .map(|(n, (seq, run))| {
-                let schedule = &i.train.sequence_meta(n)?.schedule;
-                let steps = schedule
-                    .segments()
-                    .first()
-                    .context("a training sequence without segments")?
-                    .instruction_steps;
-                relabelled(seq, run, &self.config.data.world, i.normaliser, steps)
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let mut unplanned = 0;
+        let mut relabelled_seqs = Vec::with_capacity(recorded.len());
+        for (n, (seq, run)) in recorded.iter().zip(runs).enumerate() {
+            let steps = i
+                .train
+                .sequence_meta(n)?
+                .schedule
+                .segments()
+                .first()
+                .context("a training sequence without segments")?
+                .instruction_steps;
+            let world = &self.config.data.world;
+            match relabel_motion(run, world, steps, relabel)? {
+                Some(motion) => relabelled_seqs.push(relabelled(seq, run, &motion, i.normaliser)?),
+                None => {
+                    unplanned += 1;
+                    relabelled_seqs.push(seq.clone());
+                }
+            }
+        }
         let contact = (m.contact_weight != 1.0).then_some((m.contact_weight, m.contact_window));
         let (mut seqs, channel_weights) = self.member_data(i.train, i.normaliser)?;
         seqs.extend(models::with_suffixes(
             i.train,
-            relabelled,
+            relabelled_seqs,
             &m.suffixes,
             contact,
         )?);
-        Ok((seqs, channel_weights))
+        Ok(((seqs, channel_weights), unplanned))
     }
 
     /// Trains every member on from `round0` on `seqs`, in turns as the

@@ -218,8 +218,10 @@ pub struct MtrnnStage {
 /// position in closed loop (as in the trials, no slip, the shirt exactly
 /// there); each rollout becomes a new training sequence, its image
 /// channels the features the camera gave the network, its joints and
-/// grippers the nominal demonstration of the same pattern from the same
-/// position (what the rollout should have done, step for step); the
+/// grippers the demonstrator's: by default the nominal demonstration of
+/// the same pattern from the same position (what the rollout should have
+/// done, step for step), or each subtask planned from the cloth the
+/// rollout left ([`AggregateConfig::relabel`]); the
 /// members then go on from their weights on the recorded and the
 /// relabelled sequences together (the relabelled ones with the same
 /// suffixes). Only training patterns at training positions are rolled out.
@@ -244,6 +246,37 @@ pub struct AggregateConfig {
     /// `config.json`: exactly at the sequence's position.
     #[serde(default, skip_serializing_if = "is_zero_f64")]
     pub shift: f64,
+    /// What each rollout's joints and grippers are relabelled with:
+    /// [`Relabel::Nominal`] (the default, left out of `config.json`) or
+    /// [`Relabel::Actual`].
+    #[serde(default, skip_serializing_if = "Relabel::is_nominal")]
+    pub relabel: Relabel,
+}
+
+/// The demonstrator's motion that a rollout of the second round is
+/// relabelled with ([`AggregateConfig::relabel`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Relabel {
+    /// The nominal demonstration from the rollout's start: every subtask
+    /// planned from the cloth as the demonstrator's own earlier folds
+    /// would have left it.
+    #[default]
+    Nominal,
+    /// Every subtask planned from the cloth as the rollout left it before
+    /// that subtask (the start the success judge plans its reference
+    /// from), the arms at home: once a fold goes astray, the later labels
+    /// fold the cloth the camera shows, not the one the demonstration
+    /// would have left. A rollout the demonstrator cannot plan a subtask
+    /// for is left out of the round.
+    Actual,
+}
+
+impl Relabel {
+    /// Whether it is the default, [`Relabel::Nominal`].
+    pub fn is_nominal(&self) -> bool {
+        *self == Relabel::Nominal
+    }
 }
 
 impl Default for AggregateConfig {
@@ -256,6 +289,7 @@ impl Default for AggregateConfig {
             mix_image: 0.5,
             max_joint_step: 0.1,
             shift: 0.0,
+            relabel: Relabel::Nominal,
         }
     }
 }
@@ -1109,6 +1143,13 @@ mod tests {
         type Spoil = fn(&mut AggregateConfig);
         let json = serde_json::to_string(&agg.mtrnn).unwrap();
         assert!(!json.contains("shift"), "{json}");
+        assert!(!json.contains("relabel"), "{json}");
+        let mut actual = agg.clone();
+        actual.mtrnn.aggregate.as_mut().unwrap().relabel = Relabel::Actual;
+        let json = serde_json::to_string(&actual.mtrnn).unwrap();
+        assert!(json.contains(r#""relabel":"actual""#), "{json}");
+        let back: MtrnnStage = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, actual.mtrnn);
         let mut shifted = agg.clone();
         shifted.mtrnn.aggregate.as_mut().unwrap().shift = 0.004;
         shifted.validate().unwrap();

@@ -38,7 +38,7 @@ use sequencer::{ChannelLayout, Dataset, Normaliser, Pattern, Role, TaskSet};
 use serde::Serialize;
 
 pub use config::{
-    AggregateConfig, Budget, CaeStage, DataConfig, ExperimentConfig, Layout, MtrnnStage,
+    AggregateConfig, Budget, CaeStage, DataConfig, ExperimentConfig, Layout, MtrnnStage, Relabel,
     TrialConfig,
 };
 pub use report::Report;

@@ -260,6 +260,10 @@ pub struct TrialRun {
     /// Frames, when kept.
     #[serde(skip)]
     pub frames: Vec<Vec<u8>>,
+    /// The cloth as the trial left it before each attempt (the judge's
+    /// starts; the first is the laid shirt) and after the last.
+    #[serde(skip)]
+    pub cloth: Vec<Snapshot>,
 }
 
 /// The nominal (jitter-free) demonstration of `subtasks` from a fresh shirt
@@ -276,6 +280,10 @@ pub fn nominal_reference(
     Ok(nominal_rows(world, position, subtasks, instruction_steps)?.0)
 }
 
+/// Joints and grippers per step, instruction phases included: what the
+/// demonstrator commands.
+pub type Motion = (Vec<DualArmAngles>, Vec<[f64; 2]>);
+
 /// [`nominal_reference`] with the gripper commands: joints and grippers
 /// per step.
 ///
@@ -286,23 +294,29 @@ pub fn nominal_rows(
     position: &ShirtPosition,
     subtasks: &[Subtask],
     instruction_steps: usize,
-) -> Result<(Vec<DualArmAngles>, Vec<[f64; 2]>)> {
+) -> Result<Motion> {
     let mut w = World::new(world.clone(), position)?;
     let options = RecordOptions {
         instruction_steps,
         frames: false,
     };
-    let (mut joints, mut grippers) = (Vec::new(), Vec::new());
+    let mut motion = Motion::default();
     for &s in subtasks {
-        let r = record_subtask(&mut w, s, None, &options)?;
-        for q in r.joints.chunks_exact(DUAL_ARM_DOF) {
-            let mut a = [0.0; DUAL_ARM_DOF];
-            a.copy_from_slice(q);
-            joints.push(a);
-        }
-        grippers.extend(r.grippers.chunks_exact(2).map(|g| [g[0], g[1]]));
+        append_motion(&mut motion, &record_subtask(&mut w, s, None, &options)?);
     }
-    Ok((joints, grippers))
+    Ok(motion)
+}
+
+/// Appends the commands of `record` to `motion`.
+pub(crate) fn append_motion(motion: &mut Motion, record: &foldsim::SubtaskRecord) {
+    for q in record.joints.chunks_exact(DUAL_ARM_DOF) {
+        let mut a = [0.0; DUAL_ARM_DOF];
+        a.copy_from_slice(q);
+        motion.0.push(a);
+    }
+    motion
+        .1
+        .extend(record.grippers.chunks_exact(2).map(|g| [g[0], g[1]]));
 }
 
 /// An interactive run: the instructions a person gave, cycle by cycle.
@@ -971,6 +985,7 @@ impl TrialRunner<'_> {
                 .collect(),
             segments: driven.segments,
             frames: driven.frames,
+            cloth: driven.snapshots,
         })
     }
 }
