@@ -568,14 +568,29 @@ fn a_relabelled_rollout_holds_the_demonstration_and_what_the_camera_gave() {
         .to_string();
     assert!(e.contains(&specs[1].label) && e.contains("steps"), "{e}");
 
+    let period = recorded.len() / specs[1].subtasks.len();
+    relabelled_from_the_cloth_left(&run, &specs[1], &nominal, world, period);
+}
+
+/// The checks of [`Relabel::Actual`] on `run`, a rollout of `spec`, whose
+/// nominal relabelling is `nominal`: the first subtask (`period` steps)
+/// as the nominal one, the later ones planned from elsewhere, and the
+/// nominal demonstration again when the cloth goes as the demonstrator's.
+fn relabelled_from_the_cloth_left(
+    run: &motion_switching::experiment::trial::TrialRun,
+    spec: &motion_switching::experiment::trial::TrialSpec,
+    nominal: &motion_switching::experiment::trial::Motion,
+    world: &motion_switching::foldsim::WorldConfig,
+    period: usize,
+) {
+    use motion_switching::experiment::{aggregate, Relabel};
     // Relabelled from the cloth the rollout left: the first subtask starts
     // from the laid shirt, as the nominal demonstration does.
-    let actual = aggregate::relabel_motion(&run, world, 20, Relabel::Actual)
+    let actual = aggregate::relabel_motion(run, world, 20, Relabel::Actual)
         .unwrap()
         .unwrap();
     assert_eq!(actual.0.len(), nominal.0.len());
     assert_eq!(actual.1.len(), nominal.1.len());
-    let period = recorded.len() / specs[1].subtasks.len();
     assert_eq!(&actual.0[..period], &nominal.0[..period]);
     assert_eq!(&actual.1[..period], &nominal.1[..period]);
     // The network's folds never leave the cloth exactly where the
@@ -583,14 +598,14 @@ fn a_relabelled_rollout_holds_the_demonstration_and_what_the_camera_gave() {
     assert!(actual.0[period..] != nominal.0[period..]);
     // A rollout whose cloth went exactly as the demonstrator's own folds
     // leave it is relabelled with the nominal demonstration, step for step.
-    let mut w = motion_switching::foldsim::World::new(world.clone(), &specs[1].position).unwrap();
+    let mut w = motion_switching::foldsim::World::new(world.clone(), &spec.position).unwrap();
     let options = motion_switching::foldsim::RecordOptions {
         instruction_steps: 20,
         frames: false,
     };
     let mut followed = run.clone();
     followed.cloth.clear();
-    for &s in &specs[1].subtasks {
+    for &s in &spec.subtasks {
         followed.cloth.push(w.snapshot());
         motion_switching::foldsim::record::record_subtask(&mut w, s, None, &options).unwrap();
     }
@@ -598,7 +613,7 @@ fn a_relabelled_rollout_holds_the_demonstration_and_what_the_camera_gave() {
     let same = aggregate::relabel_motion(&followed, world, 20, Relabel::Actual)
         .unwrap()
         .unwrap();
-    assert!(same == nominal, "the nominal chain relabelled differently");
+    assert!(&same == nominal, "the nominal chain relabelled differently");
     // Not one attempt per subtask: refused by name.
     let mut odd = run.clone();
     odd.cloth.pop();
@@ -606,7 +621,7 @@ fn a_relabelled_rollout_holds_the_demonstration_and_what_the_camera_gave() {
         .unwrap_err()
         .to_string();
     assert!(
-        e.contains(&specs[1].label) && e.contains("one attempt each"),
+        e.contains(&spec.label) && e.contains("one attempt each"),
         "{e}"
     );
 }
