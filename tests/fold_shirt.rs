@@ -568,6 +568,17 @@ fn a_relabelled_rollout_holds_the_demonstration_and_what_the_camera_gave() {
         .to_string();
     assert!(e.contains(&specs[1].label) && e.contains("steps"), "{e}");
 
+    // The image channels' weight in the second round's loss.
+    assert!(aggregate::image_weights(&p.normaliser, 1.0)
+        .unwrap()
+        .is_none());
+    let w = aggregate::image_weights(&p.normaliser, 0.0)
+        .unwrap()
+        .unwrap();
+    assert_eq!(w.len(), layout.width());
+    for (k, v) in w.iter().enumerate() {
+        assert_eq!(*v, if ir.contains(&k) { 0.0 } else { 1.0 }, "channel {k}");
+    }
     let period = recorded.len() / specs[1].subtasks.len();
     relabelled_from_the_cloth_left(&run, &specs[1], &nominal, world, period);
 }

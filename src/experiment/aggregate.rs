@@ -191,6 +191,31 @@ pub fn relabelled(
     Ok(Sequence::from_rows(&rows)?)
 }
 
+/// The loss weight of every channel of a relabelled rollout: `image_loss`
+/// on the image channels, 1 elsewhere; `None` for an `image_loss` of 1
+/// (no weights, every channel a target as in the recorded sequences).
+///
+/// # Errors
+/// When the normaliser's layout has no image channels.
+pub fn image_weights(normaliser: &Normaliser, image_loss: f64) -> Result<Option<Vec<f32>>> {
+    if image_loss == 1.0 {
+        return Ok(None);
+    }
+    let layout = normaliser.layout();
+    let image = layout.range(ChannelLayout::IMAGE)?;
+    Ok(Some(
+        (0..layout.width())
+            .map(|k| {
+                if image.contains(&k) {
+                    image_loss as f32
+                } else {
+                    1.0
+                }
+            })
+            .collect(),
+    ))
+}
+
 /// What the rollouts did, as `aggregate.json` records it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Rollout {
@@ -304,7 +329,7 @@ impl Experiment {
             ROLLOUTS_FILE,
             serde_json::to_string_pretty(&rollouts)?.as_bytes(),
         )?;
-        let ((seqs, channel_weights), unplanned) = self.round_sequences(i, &runs, a.relabel)?;
+        let ((seqs, channel_weights), unplanned) = self.round_sequences(i, &runs, a)?;
         drop(runs);
         if unplanned > 0 {
             println!(
@@ -365,16 +390,18 @@ impl Experiment {
     /// The second round's sequences: the first round's (recorded, with
     /// their suffixes) and the rollouts relabelled as `relabel` says, with
     /// theirs (a rollout the demonstrator cannot plan from, its recorded
-    /// sequence instead); with the first round's channel weights and the
-    /// count of rollouts not planned.
+    /// sequence instead), their image channels weighted by
+    /// [`AggregateConfig::image_loss`]; with the first round's channel
+    /// weights and the count of rollouts not planned.
     fn round_sequences(
         &self,
         i: &RoundInputs<'_>,
         runs: &[TrialRun],
-        relabel: Relabel,
+        a: &AggregateConfig,
     ) -> Result<(MemberData, usize)> {
         let m = &self.config.mtrnn;
         let recorded = models::sequences(i.train, i.normaliser)?;
+        let weights = image_weights(i.normaliser, a.image_loss)?;
         let mut unplanned = 0;
         let mut relabelled_seqs = Vec::with_capacity(recorded.len());
         for (n, (seq, run)) in recorded.iter().zip(runs).enumerate() {
@@ -387,13 +414,16 @@ impl Experiment {
                 .context("a training sequence without segments")?
                 .instruction_steps;
             let world = &self.config.data.world;
-            match relabel_motion(run, world, steps, relabel)? {
-                Some(motion) => relabelled_seqs.push(relabelled(seq, run, &motion, i.normaliser)?),
-                None => {
-                    unplanned += 1;
-                    relabelled_seqs.push(seq.clone());
-                }
-            }
+            let Some(motion) = relabel_motion(run, world, steps, a.relabel)? else {
+                unplanned += 1;
+                relabelled_seqs.push(seq.clone());
+                continue;
+            };
+            let r = relabelled(seq, run, &motion, i.normaliser)?;
+            relabelled_seqs.push(match &weights {
+                Some(w) => r.with_channel_weights(w.clone())?,
+                None => r,
+            });
         }
         let contact = (m.contact_weight != 1.0).then_some((m.contact_weight, m.contact_window));
         let (mut seqs, channel_weights) = self.member_data(i.train, i.normaliser)?;

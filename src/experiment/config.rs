@@ -251,6 +251,17 @@ pub struct AggregateConfig {
     /// [`Relabel::Actual`].
     #[serde(default, skip_serializing_if = "Relabel::is_nominal")]
     pub relabel: Relabel,
+    /// The weight of the relabelled rollouts' image channels in the
+    /// second round's loss (in [0, 1]). The rollout's features are what
+    /// the camera gave while the network moved, so they are the inputs a
+    /// DAgger expert is asked about; as targets they say what the
+    /// network's own motion made the camera see next, which the relabelled
+    /// motion does not make. 0: inputs only (the image channels are always
+    /// observed in training, `train_mix_image` 0 by default). 1, the
+    /// default and left out of `config.json`: targets like every channel.
+    /// The recorded sequences keep theirs.
+    #[serde(default = "unit", skip_serializing_if = "is_unit")]
+    pub image_loss: f64,
 }
 
 /// The demonstrator's motion that a rollout of the second round is
@@ -290,6 +301,7 @@ impl Default for AggregateConfig {
             max_joint_step: 0.1,
             shift: 0.0,
             relabel: Relabel::Nominal,
+            image_loss: 1.0,
         }
     }
 }
@@ -856,6 +868,7 @@ impl MtrnnStage {
                 false,
             )?;
             check_real("mtrnn.aggregate.shift", a.shift, 0.0, 0.005, true)?;
+            check_real("mtrnn.aggregate.image_loss", a.image_loss, 0.0, 1.0, true)?;
         }
         if let Some(start) = m.weight_average {
             if !(start.is_finite() && (0.0..1.0).contains(&start)) {
@@ -1144,6 +1157,7 @@ mod tests {
         let json = serde_json::to_string(&agg.mtrnn).unwrap();
         assert!(!json.contains("shift"), "{json}");
         assert!(!json.contains("relabel"), "{json}");
+        assert!(!json.contains("image_loss"), "{json}");
         let mut actual = agg.clone();
         actual.mtrnn.aggregate.as_mut().unwrap().relabel = Relabel::Actual;
         let json = serde_json::to_string(&actual.mtrnn).unwrap();
@@ -1156,8 +1170,9 @@ mod tests {
         let back: MtrnnStage =
             serde_json::from_str(&serde_json::to_string(&shifted.mtrnn).unwrap()).unwrap();
         assert_eq!(back, shifted.mtrnn);
-        let bad: [(&str, Spoil); 5] = [
+        let bad: [(&str, Spoil); 6] = [
             ("mtrnn.aggregate.epochs = 0", |a| a.epochs = 0),
+            ("mtrnn.aggregate.image_loss = 2", |a| a.image_loss = 2.0),
             ("mtrnn.aggregate.shift = 0.01", |a| a.shift = 0.01),
             ("mtrnn.aggregate.lr = 0", |a| a.lr = 0.0),
             ("mtrnn.aggregate.mix_image = 1.5", |a| a.mix_image = 1.5),

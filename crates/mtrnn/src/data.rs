@@ -15,6 +15,9 @@ pub struct Sequence<T> {
     width: usize,
     /// Per-step loss weights ([`Sequence::with_step_weights`]); `None`: 1.
     step_weights: Option<Vec<T>>,
+    /// Per-channel loss weights of this sequence alone
+    /// ([`Sequence::with_channel_weights`]); `None`: 1.
+    channel_weights: Option<Vec<T>>,
 }
 
 impl<T: Float> Sequence<T> {
@@ -40,6 +43,7 @@ impl<T: Float> Sequence<T> {
             data,
             width,
             step_weights: None,
+            channel_weights: None,
         })
     }
 
@@ -82,6 +86,62 @@ impl<T: Float> Sequence<T> {
         Ok(self)
     }
 
+    /// The sequence with a loss weight per channel, for this sequence
+    /// alone: the trainer weighs its squared prediction errors on channel
+    /// `k` by `weights[k]` (times the step's and the channel group's
+    /// weights). A weight of 0 leaves the channel an input only, with no
+    /// target: for example the observations of a rollout whose labels say
+    /// what to do, not what will be seen. One finite, non-negative weight
+    /// per channel.
+    ///
+    /// ```
+    /// use mtrnn::Sequence;
+    /// let s = Sequence::from_rows(&[[0.2f32, 0.4], [0.5, 0.1]])?;
+    /// let s = s.with_channel_weights(vec![1.0, 0.0])?;
+    /// assert_eq!((s.channel_weight(0), s.channel_weight(1)), (1.0, 0.0));
+    /// assert!(s.clone().with_channel_weights(vec![1.0]).is_err());
+    /// # Ok::<(), mtrnn::MtrnnError>(())
+    /// ```
+    ///
+    /// # Errors
+    /// When there is not one weight per channel, or one is negative or
+    /// not finite.
+    pub fn with_channel_weights(mut self, weights: Vec<T>) -> Result<Self> {
+        if weights.len() != self.width {
+            return Err(MtrnnError::Shape {
+                what: "channel weights".into(),
+                expected: format!("one per channel ({})", self.width),
+                got: format!("{}", weights.len()),
+            });
+        }
+        if let Some(i) = weights
+            .iter()
+            .position(|w| !(w.is_finite() && *w >= T::ZERO))
+        {
+            return Err(MtrnnError::NonFinite {
+                what: format!("channel weight {i} (weights must be finite and >= 0)"),
+                index: i,
+                value: format!("{:?}", weights[i]),
+            });
+        }
+        self.channel_weights = Some(weights);
+        Ok(self)
+    }
+
+    /// The loss weight of channel `k` in this sequence (1 without channel
+    /// weights).
+    pub fn channel_weight(&self, k: usize) -> T {
+        self.channel_weights
+            .as_ref()
+            .and_then(|w| w.get(k).copied())
+            .unwrap_or(T::ONE)
+    }
+
+    /// The per-channel loss weights, if any.
+    pub fn channel_weights(&self) -> Option<&[T]> {
+        self.channel_weights.as_deref()
+    }
+
     /// The loss weight of step `t` (1 without step weights).
     pub fn step_weight(&self, t: usize) -> T {
         self.step_weights
@@ -121,6 +181,10 @@ impl<T: Float> Sequence<T> {
                 .step_weights
                 .as_ref()
                 .map(|w| w.iter().map(|x| T::from_f64(x.to_f64())).collect()),
+            channel_weights: other
+                .channel_weights
+                .as_ref()
+                .map(|w| w.iter().map(|x| T::from_f64(x.to_f64())).collect()),
         }
     }
 
@@ -152,19 +216,22 @@ impl<T: Float> Sequence<T> {
         &self.data
     }
 
-    /// The first `len` steps as a new sequence (`len` is clamped to at least
-    /// 1 and at most `self.len()`).
+    /// The first `len` steps as a new sequence, with their step weights and
+    /// the channel weights (`len` is clamped to at least 1 and at most
+    /// `self.len()`).
     pub fn prefix(&self, len: usize) -> Self {
         let len = len.clamp(1, self.len());
         Self {
             data: self.data[..len * self.width].to_vec(),
             width: self.width,
             step_weights: self.step_weights.as_ref().map(|w| w[..len].to_vec()),
+            channel_weights: self.channel_weights.clone(),
         }
     }
 
     /// The steps from `start` on as a new sequence, with their step weights
-    /// (`start` is clamped to at most `self.len() - 1`).
+    /// and the channel weights (`start` is clamped to at most
+    /// `self.len() - 1`).
     ///
     /// ```
     /// use mtrnn::Sequence;
@@ -179,6 +246,7 @@ impl<T: Float> Sequence<T> {
             data: self.data[start * self.width..].to_vec(),
             width: self.width,
             step_weights: self.step_weights.as_ref().map(|w| w[start..].to_vec()),
+            channel_weights: self.channel_weights.clone(),
         }
     }
 }

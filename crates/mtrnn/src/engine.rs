@@ -205,13 +205,15 @@ fn advance<T: Float>(model: &Mtrnn<T>, ws: &mut Workspace<T>, s: usize, bc: usiz
 }
 
 /// Adds the weighted squared error of the IO outputs `y` at step `s` of
-/// `seq` to `sse`, channel by channel in order.
+/// `seq` to `sse`, channel by channel in order (the group's, the
+/// sequence's channel and the step's weights multiplied).
 fn add_error<T: Float>(sse: &mut f64, seq: &Sequence<T>, s: usize, y: &[T], loss_w: Option<&[T]>) {
     let o = seq.row(s);
     let ws_t = seq.step_weight(s).to_f64();
+    let cw = seq.channel_weights();
     for (k, (&yk, &ok)) in y.iter().zip(o).enumerate() {
         let e = (yk - ok).to_f64();
-        let w = loss_w.map_or(1.0, |w| w[k].to_f64()) * ws_t;
+        let w = loss_w.map_or(1.0, |w| w[k].to_f64()) * cw.map_or(1.0, |c| c[k].to_f64()) * ws_t;
         *sse += w * e * e;
     }
 }
@@ -341,11 +343,12 @@ fn output_grad<T: Float>(
 ) {
     let valid = s < seq.len();
     let w_s = seq.step_weight(s);
+    let cw = seq.channel_weights();
     for k in 0..n_io {
         // Loss term: y(s) is compared with o(s) while s < len.
         let mut g_loss = T::ZERO;
         if valid {
-            let w = loss.weights.map_or(T::ONE, |w| w[k]) * w_s;
+            let w = loss.weights.map_or(T::ONE, |w| w[k]) * cw.map_or(T::ONE, |c| c[k]) * w_s;
             g_loss = loss.two_scale * w * (yb[k] - seq.row(s)[k]);
         }
         let mut gk = g_loss;

@@ -138,6 +138,9 @@ fn check(
                 if let Some(w) = s.step_weights() {
                     p = p.with_step_weights(w.to_vec()).unwrap();
                 }
+                if let Some(w) = s.channel_weights() {
+                    p = p.with_channel_weights(w.to_vec()).unwrap();
+                }
                 all[i] = p;
                 loss(&model, &all, &tc)
             };
@@ -253,5 +256,88 @@ fn step_weights_match_finite_differences_and_weigh_each_step() {
     assert!(data[0]
         .clone()
         .with_step_weights(vec![f64::NAN; data[0].len()])
+        .is_err());
+}
+
+#[test]
+fn channel_weights_match_finite_differences_and_leave_unweighted_targets_out() {
+    // Per-sequence channel weights (zeros included, one sequence without)
+    // on top of step weights, group weights and a partly closed loop: the
+    // gradient still matches finite differences, and all-ones weights
+    // change no bit.
+    let data = wave_data::<f64>(3, &[9, 7, 5], 3);
+    let width = data[0].width();
+    let weighted: Vec<Sequence<f64>> = data
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let steps = (0..s.len()).map(|t| [1.0, 2.0][(t + i) % 2]).collect();
+            let s = s.clone().with_step_weights(steps).unwrap();
+            if i == 1 {
+                return s;
+            }
+            let w = (0..width).map(|k| [1.0, 0.0, 3.0][(k + i) % 3]).collect();
+            s.with_channel_weights(w).unwrap()
+        })
+        .collect();
+    let tc = TrainConfig {
+        mix: MixSchedule::constant(0.3, &[]).with_external(&["instr"]),
+        loss_weights: vec![("motor".into(), 1.5), ("instr".into(), 0.4)],
+        chunks: 2,
+        ..Default::default()
+    };
+    let (err, what) = check(small_config(3), weighted, tc.clone(), 7);
+    assert!(err < 1e-6, "worst relative error {err:e} at {what}");
+
+    let mut model = Mtrnn::<f64>::new(small_config(3), 7).unwrap();
+    randomise(&mut model, 8);
+    let ones: Vec<Sequence<f64>> = data
+        .iter()
+        .map(|s| s.clone().with_channel_weights(vec![1.0; width]).unwrap())
+        .collect();
+    let grads = |d: &[Sequence<f64>], tc: &TrainConfig| {
+        let mut t = Trainer::new(model.clone(), tc.clone()).unwrap();
+        let g = t.gradients(d).unwrap();
+        (
+            g.loss.to_bits(),
+            g.weights.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        )
+    };
+    assert_eq!(
+        grads(&ones, &tc),
+        grads(&data, &tc),
+        "weights of 1 are no weights"
+    );
+    // In closed loop the observations after step 0 are targets only: with
+    // channel 0 weighted 0, what it holds after step 0 changes nothing.
+    let closed = TrainConfig {
+        mix: MixSchedule::constant(1.0, &[]),
+        ..Default::default()
+    };
+    let mut cw = vec![1.0; width];
+    cw[0] = 0.0;
+    let zeroed: Vec<Sequence<f64>> = data
+        .iter()
+        .map(|s| s.clone().with_channel_weights(cw.clone()).unwrap())
+        .collect();
+    let moved: Vec<Sequence<f64>> = zeroed
+        .iter()
+        .map(|s| {
+            let mut v = s.as_slice().to_vec();
+            for t in 1..s.len() {
+                v[t * width] = 1.0 - v[t * width];
+            }
+            Sequence::new(v, width)
+                .unwrap()
+                .with_channel_weights(cw.clone())
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(grads(&zeroed, &closed), grads(&moved, &closed));
+    assert_ne!(grads(&data, &closed).0, grads(&zeroed, &closed).0);
+    assert!(data[0].clone().with_channel_weights(vec![1.0; 2]).is_err());
+    assert!(data[0]
+        .clone()
+        .with_channel_weights(vec![-1.0; width])
         .is_err());
 }
