@@ -12,8 +12,9 @@
 //! whose joints and grippers are the demonstrator's ([`Relabel`]): the
 //! nominal demonstration from the same start, what the rollout should have
 //! done step for step, or each subtask planned from the cloth as the
-//! rollout left it. Only training patterns at training positions are
-//! rolled out.
+//! rollout left it. The image channels are inputs, and targets only as
+//! much as [`AggregateConfig::image_loss`] says. Only training patterns at
+//! training positions are rolled out.
 //!
 //! [`MtrnnStage::aggregate`]: super::MtrnnStage::aggregate
 
