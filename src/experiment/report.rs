@@ -92,7 +92,16 @@ pub struct PlacementSummary {
     /// unshifted. `None` without shifted trials (or with no spread of the
     /// shift along an axis).
     pub follow_slope: Option<[f64; 2]>,
+    /// The bootstrap standard error of [`PlacementSummary::follow_slope`]
+    /// on each axis: the standard deviation of the slope over
+    /// [`FOLLOW_RESAMPLES`] resamples of the shifted trials (drawn with
+    /// replacement, each with all its grasps and releases, from a fixed
+    /// seed). A difference of slopes well under it says nothing.
+    pub follow_slope_se: Option<[f64; 2]>,
 }
+
+/// Resamples behind [`PlacementSummary::follow_slope_se`].
+pub const FOLLOW_RESAMPLES: usize = 500;
 
 /// Where each trial position's shirt lies unshifted, by label (`p1`, `p12`,
 /// `p1b`, ...): a trial at `p1#2` lies at `p1` plus its shift.
@@ -113,8 +122,16 @@ impl PlacementSummary {
             r.extend(p.release_error_cm.as_ref().map(dist));
         }
         let n = (g.len() + r.len()) as f64;
+        let shifted = shifted_pairs(
+            trials
+                .clone()
+                .into_iter()
+                .map(|t| (&t.spec.position, t.placements.as_slice())),
+            nominal,
+        );
         PlacementSummary {
-            follow_slope: follow_slope(trials, nominal),
+            follow_slope: slope_over(shifted.iter()),
+            follow_slope_se: bootstrap_se(&shifted),
             planned,
             grasped: g.len(),
             grasp_error_cm: mean(g.iter().copied()),
@@ -128,27 +145,17 @@ impl PlacementSummary {
     }
 }
 
-/// [`PlacementSummary::follow_slope`] of `trials`: for each axis, the
-/// (shift, error) pairs of every grasp and release of the trials whose
-/// shirt lay off its nominal place, in centimetres, fitted by a line.
-fn follow_slope<'a>(
-    trials: impl IntoIterator<Item = &'a TrialRun>,
-    nominal: &NominalPositions,
-) -> Option<[f64; 2]> {
-    follow_slope_of(
-        trials
-            .into_iter()
-            .map(|t| (&t.spec.position, t.placements.as_slice())),
-        nominal,
-    )
-}
+/// One shifted trial's (shift, error) pairs on each axis (cm): every
+/// grasp and release of the trial against its shirt's shift.
+type TrialPairs = [Vec<(f64, f64)>; 2];
 
-/// [`follow_slope`] over (where the shirt lay, the placements there).
-fn follow_slope_of<'a>(
+/// The [`TrialPairs`] of every trial whose shirt lay off its nominal
+/// place, over (where the shirt lay, the placements there).
+fn shifted_pairs<'a>(
     trials: impl IntoIterator<Item = (&'a ShirtPosition, &'a [Placement])>,
     nominal: &NominalPositions,
-) -> Option<[f64; 2]> {
-    let mut pairs: [Vec<(f64, f64)>; 2] = [Vec::new(), Vec::new()];
+) -> Vec<TrialPairs> {
+    let mut out = Vec::new();
     for (at, placements) in trials {
         let base = at.label.split('#').next().unwrap_or(&at.label);
         let Some(n) = nominal.get(base) else {
@@ -158,6 +165,7 @@ fn follow_slope_of<'a>(
         if shift == [0.0, 0.0] {
             continue;
         }
+        let mut pairs = TrialPairs::default();
         let errors = placements
             .iter()
             .flat_map(|p| [p.grasp_error_cm, p.release_error_cm])
@@ -167,8 +175,56 @@ fn follow_slope_of<'a>(
                 v.push((shift[axis], e[axis]));
             }
         }
+        out.push(pairs);
     }
-    Some([slope(&pairs[0])?, slope(&pairs[1])?])
+    out
+}
+
+/// [`PlacementSummary::follow_slope`] of the trials' pairs: on each axis
+/// a line fitted to all of them.
+fn slope_over<'a>(trials: impl Iterator<Item = &'a TrialPairs> + Clone) -> Option<[f64; 2]> {
+    let axis = |a: usize| -> Vec<(f64, f64)> {
+        trials.clone().flat_map(|t| t[a].iter().copied()).collect()
+    };
+    Some([slope(&axis(0))?, slope(&axis(1))?])
+}
+
+/// [`PlacementSummary::follow_slope_se`] of the trials' pairs; `None`
+/// for fewer than two shifted trials or when too few resamples have a
+/// slope.
+fn bootstrap_se(trials: &[TrialPairs]) -> Option<[f64; 2]> {
+    use rand::{Rng, SeedableRng};
+    if trials.len() < 2 {
+        return None;
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0xf011_0e5e);
+    let mut slopes: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
+    for _ in 0..FOLLOW_RESAMPLES {
+        let draw: Vec<usize> = (0..trials.len())
+            .map(|_| rng.random_range(0..trials.len()))
+            .collect();
+        if let Some(s) = slope_over(draw.iter().map(|&i| &trials[i])) {
+            slopes[0].push(s[0]);
+            slopes[1].push(s[1]);
+        }
+    }
+    let sd = |v: &[f64]| -> Option<f64> {
+        (v.len() >= FOLLOW_RESAMPLES / 2).then(|| {
+            let m = v.iter().sum::<f64>() / v.len() as f64;
+            (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt()
+        })
+    };
+    Some([sd(&slopes[0])?, sd(&slopes[1])?])
+}
+
+/// [`PlacementSummary::follow_slope`] over (where the shirt lay, the
+/// placements there).
+#[cfg(test)]
+fn follow_slope_of<'a>(
+    trials: impl IntoIterator<Item = (&'a ShirtPosition, &'a [Placement])>,
+    nominal: &NominalPositions,
+) -> Option<[f64; 2]> {
+    slope_over(shifted_pairs(trials, nominal).iter())
 }
 
 /// The least-squares slope of `y` on `x` over `(x, y)` pairs; `None` for
@@ -587,11 +643,18 @@ fn summary_table(s: &mut String, r: &Report) {
         f(pl.train.release_error_cm, 2)
     );
     if let Some([x, y]) = pl.train.follow_slope {
+        let se = |a: usize| {
+            pl.train
+                .follow_slope_se
+                .map_or_else(String::new, |e| format!(" ± {}", f(e[a], 2)))
+        };
         let _ = writeln!(
             s,
-            "| follow slope x / y, training patterns (0: the folds follow the shirt's shift, -1: they ignore it) | {} / {} | - |",
+            "| follow slope x / y, training patterns (0: the folds follow the shirt's shift, -1: they ignore it; ± its bootstrap standard error) | {}{} / {}{} | - |",
             f(x, 2),
-            f(y, 2)
+            se(0),
+            f(y, 2),
+            se(1)
         );
     }
     let _ = writeln!(
@@ -1006,6 +1069,57 @@ mod tests {
             follow_slope_of(still.iter().map(|p| (p, &one[..])), &nominal),
             None
         );
+    }
+
+    #[test]
+    fn the_follow_slopes_standard_error_is_0_for_exact_folds_and_grows_with_scatter() {
+        let nominal: NominalPositions = [("p2".to_string(), [0.285, 0.02])].into();
+        let shifts = [
+            [0.3, -0.1],
+            [-0.2, 0.4],
+            [0.1, 0.25],
+            [-0.35, -0.3],
+            [0.2, 0.1],
+        ];
+        let places: Vec<ShirtPosition> = shifts
+            .iter()
+            .enumerate()
+            .map(|(i, d)| {
+                at(
+                    &format!("p2#{}", i + 1),
+                    0.285 + d[0] / 100.0,
+                    0.02 + d[1] / 100.0,
+                )
+            })
+            .collect();
+        let pairs = |scatter: f64| {
+            let placements: Vec<Vec<Placement>> = shifts
+                .iter()
+                .enumerate()
+                .map(|(i, d)| {
+                    let n = scatter * [1.0, -1.0, 0.5, -0.5, 0.0][i];
+                    vec![placed([-d[0] + n, -d[1] + n], [-d[0], -d[1] + n])]
+                })
+                .collect();
+            shifted_pairs(
+                places.iter().zip(placements.iter().map(Vec::as_slice)),
+                &nominal,
+            )
+        };
+        // Folds that ignore the shirt exactly: every resample's slope is -1.
+        let exact = bootstrap_se(&pairs(0.0)).unwrap();
+        assert!(exact[0] < 1e-9 && exact[1] < 1e-9, "{exact:?}");
+        // Scatter about the line: an error that grows with it, the same
+        // on every call (a fixed seed).
+        let some = bootstrap_se(&pairs(0.2)).unwrap();
+        let more = bootstrap_se(&pairs(0.6)).unwrap();
+        assert!(
+            some[1] > 0.01 && more[1] > 2.0 * some[1],
+            "{some:?} {more:?}"
+        );
+        assert_eq!(bootstrap_se(&pairs(0.2)), Some(some));
+        // One shifted trial gives no error.
+        assert_eq!(bootstrap_se(&pairs(0.2)[..1]), None);
     }
 
     #[test]
