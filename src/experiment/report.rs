@@ -1021,11 +1021,9 @@ mod tests {
         }
     }
 
-    #[test]
-    fn the_follow_slope_is_0_for_folds_that_follow_and_minus_1_for_folds_that_do_not() {
-        let nominal: NominalPositions = [("p2".to_string(), [0.285, 0.02])].into();
-        let shifts = [[0.3, -0.1], [-0.2, 0.4], [0.1, 0.25], [-0.35, -0.3]];
-        let places: Vec<ShirtPosition> = shifts
+    /// Trials `p2#1`, `p2#2`, ... at p2 (0.285, 0.02) moved by `shifts` (cm).
+    fn shifted_p2(shifts: &[[f64; 2]]) -> Vec<ShirtPosition> {
+        shifts
             .iter()
             .enumerate()
             .map(|(i, d)| {
@@ -1035,7 +1033,14 @@ mod tests {
                     0.02 + d[1] / 100.0,
                 )
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn the_follow_slope_is_0_for_folds_that_follow_and_minus_1_for_folds_that_do_not() {
+        let nominal: NominalPositions = [("p2".to_string(), [0.285, 0.02])].into();
+        let shifts = [[0.3, -0.1], [-0.2, 0.4], [0.1, 0.25], [-0.35, -0.3]];
+        let places = shifted_p2(&shifts);
         // Folds placed where the shirt lay unshifted: the error is minus the shift.
         let ignore: Vec<Vec<Placement>> = shifts
             .iter()
@@ -1081,17 +1086,7 @@ mod tests {
             [-0.35, -0.3],
             [0.2, 0.1],
         ];
-        let places: Vec<ShirtPosition> = shifts
-            .iter()
-            .enumerate()
-            .map(|(i, d)| {
-                at(
-                    &format!("p2#{}", i + 1),
-                    0.285 + d[0] / 100.0,
-                    0.02 + d[1] / 100.0,
-                )
-            })
-            .collect();
+        let places = shifted_p2(&shifts);
         let pairs = |scatter: f64| {
             let placements: Vec<Vec<Placement>> = shifts
                 .iter()

@@ -65,23 +65,7 @@ impl<T: Float> Sequence<T> {
     /// When there is not one weight per step, or one is negative or not
     /// finite.
     pub fn with_step_weights(mut self, weights: Vec<T>) -> Result<Self> {
-        if weights.len() != self.len() {
-            return Err(MtrnnError::Shape {
-                what: "step weights".into(),
-                expected: format!("one per step ({})", self.len()),
-                got: format!("{}", weights.len()),
-            });
-        }
-        if let Some(i) = weights
-            .iter()
-            .position(|w| !(w.is_finite() && *w >= T::ZERO))
-        {
-            return Err(MtrnnError::NonFinite {
-                what: format!("step weight {i} (weights must be finite and >= 0)"),
-                index: i,
-                value: format!("{:?}", weights[i]),
-            });
-        }
+        check_weights(&weights, self.len(), "step")?;
         self.step_weights = Some(weights);
         Ok(self)
     }
@@ -107,23 +91,7 @@ impl<T: Float> Sequence<T> {
     /// When there is not one weight per channel, or one is negative or
     /// not finite.
     pub fn with_channel_weights(mut self, weights: Vec<T>) -> Result<Self> {
-        if weights.len() != self.width {
-            return Err(MtrnnError::Shape {
-                what: "channel weights".into(),
-                expected: format!("one per channel ({})", self.width),
-                got: format!("{}", weights.len()),
-            });
-        }
-        if let Some(i) = weights
-            .iter()
-            .position(|w| !(w.is_finite() && *w >= T::ZERO))
-        {
-            return Err(MtrnnError::NonFinite {
-                what: format!("channel weight {i} (weights must be finite and >= 0)"),
-                index: i,
-                value: format!("{:?}", weights[i]),
-            });
-        }
+        check_weights(&weights, self.width, "channel")?;
         self.channel_weights = Some(weights);
         Ok(self)
     }
@@ -249,6 +217,29 @@ impl<T: Float> Sequence<T> {
             channel_weights: self.channel_weights.clone(),
         }
     }
+}
+
+/// Checks loss weights of a sequence: one per `per` (`"step"` or
+/// `"channel"`), `expected` of them, each finite and non-negative.
+fn check_weights<T: Float>(weights: &[T], expected: usize, per: &str) -> Result<()> {
+    if weights.len() != expected {
+        return Err(MtrnnError::Shape {
+            what: format!("{per} weights"),
+            expected: format!("one per {per} ({expected})"),
+            got: format!("{}", weights.len()),
+        });
+    }
+    if let Some(i) = weights
+        .iter()
+        .position(|w| !(w.is_finite() && *w >= T::ZERO))
+    {
+        return Err(MtrnnError::NonFinite {
+            what: format!("{per} weight {i} (weights must be finite and >= 0)"),
+            index: i,
+            value: format!("{:?}", weights[i]),
+        });
+    }
+    Ok(())
 }
 
 /// One piece of a [`MixSchedule`]: from step `from_step` on, channel group

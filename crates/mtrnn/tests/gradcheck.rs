@@ -206,6 +206,17 @@ proptest! {
     }
 }
 
+/// Group loss weights, an external instruction group and a partly closed
+/// loop over two chunks: the set-up the weight tests check gradients in.
+fn weighted_config() -> TrainConfig {
+    TrainConfig {
+        mix: MixSchedule::constant(0.3, &[]).with_external(&["instr"]),
+        loss_weights: vec![("motor".into(), 1.5), ("instr".into(), 0.4)],
+        chunks: 2,
+        ..Default::default()
+    }
+}
+
 #[test]
 fn step_weights_match_finite_differences_and_weigh_each_step() {
     // Per-step loss weights (one sequence weighted, zeros included) on top of
@@ -221,12 +232,7 @@ fn step_weights_match_finite_differences_and_weigh_each_step() {
             s.clone().with_step_weights(w).unwrap()
         })
         .collect();
-    let tc = TrainConfig {
-        mix: MixSchedule::constant(0.3, &[]).with_external(&["instr"]),
-        loss_weights: vec![("motor".into(), 1.5), ("instr".into(), 0.4)],
-        chunks: 2,
-        ..Default::default()
-    };
+    let tc = weighted_config();
     let (err, what) = check(small_config(3), weighted.clone(), tc.clone(), 5);
     assert!(err < 1e-6, "worst relative error {err:e} at {what}");
 
@@ -280,12 +286,7 @@ fn channel_weights_match_finite_differences_and_leave_unweighted_targets_out() {
             s.with_channel_weights(w).unwrap()
         })
         .collect();
-    let tc = TrainConfig {
-        mix: MixSchedule::constant(0.3, &[]).with_external(&["instr"]),
-        loss_weights: vec![("motor".into(), 1.5), ("instr".into(), 0.4)],
-        chunks: 2,
-        ..Default::default()
-    };
+    let tc = weighted_config();
     let (err, what) = check(small_config(3), weighted, tc.clone(), 7);
     assert!(err < 1e-6, "worst relative error {err:e} at {what}");
 
