@@ -434,3 +434,116 @@ mod fuzz {
         }
     }
 }
+
+/// A quick run on `config`, written to a file in `out`'s parent.
+fn run_config(out: &Path, config: &ExperimentConfig, extra: &[&str]) -> Report {
+    let file = out.with_extension("config.json");
+    std::fs::write(&file, serde_json::to_string(config).unwrap()).unwrap();
+    let mut args = vec![
+        "fold_shirt",
+        "--quiet",
+        "--no-figures",
+        "--out",
+        out.to_str().unwrap(),
+        "--config",
+        file.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    main_with_args(args).unwrap().unwrap()
+}
+
+/// The CAE's loss logs in `out` other than `cae_loss.csv` (a fresh start's
+/// log that was not settled).
+fn stray_cae_logs(out: &Path) -> Vec<String> {
+    std::fs::read_dir(out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("cae_loss") && n != "cae_loss.csv")
+        .collect()
+}
+
+#[test]
+fn a_cae_that_stalls_is_started_afresh_from_the_next_seed() {
+    let (_d, out) = tmp_run();
+    let fast = ["--mtrnn-epochs", "2", "--aggregate", "0"];
+    let mut config = ExperimentConfig::quick();
+    config.cae.restarts = 2;
+    // Every run leaves more than this unexplained: all three run, all stall.
+    config.cae.stall_fraction = 1e-9;
+    let all = run_config(&out, &config, &fast).cae;
+    assert!(all.stalled);
+    let seeds: Vec<u64> = all.runs.iter().map(|r| r.seed).collect();
+    assert_eq!(seeds, [1, 1001, 2001]);
+    let u: Vec<f64> = all.runs.iter().map(|r| r.unexplained.unwrap()).collect();
+    let baseline = all.val_baseline.unwrap();
+    for r in &all.runs {
+        let l = r.best_val_loss.unwrap();
+        assert!((r.unexplained.unwrap() - l / baseline).abs() < 1e-12);
+    }
+    // The kept run: the lowest held-out loss of the three, and its log.
+    let best = (0..3).min_by(|&a, &b| u[a].total_cmp(&u[b])).unwrap();
+    assert_eq!(all.seed, Some(seeds[best]));
+    assert_eq!(all.best_val_loss, all.runs[best].best_val_loss);
+    let log = std::fs::read_to_string(out.join("cae_loss.csv")).unwrap();
+    let val: f64 = log
+        .lines()
+        .nth(1)
+        .unwrap()
+        .split(',')
+        .nth(3)
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(
+        (val - all.runs[best].best_val_loss.unwrap()).abs() < 1e-7,
+        "{log}"
+    );
+    assert_eq!(stray_cae_logs(&out), Vec::<String>::new());
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("Every training run of the CAE stalled"), "{md}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(json["cae"]["runs"].as_array().unwrap().len(), 3);
+    assert_eq!(json["cae"]["stalled"], true);
+
+    // A threshold just under the first run's share: it stalls, and the
+    // first run after it at or under the threshold is kept (training is
+    // deterministic, so each seed's share is the one measured above).
+    config.cae.stall_fraction = u[0] * (1.0 - 1e-9);
+    let expect = (1..3).find(|&k| u[k] <= config.cae.stall_fraction);
+    // (Seed 1001 leaves less than seed 1 in the smoke run, 7.0 against
+    // 8.6: the run kept is a fresh start, not a fallback.)
+    assert!(
+        expect.is_some(),
+        "no fresh start left less than the first: {u:?}"
+    );
+    let some = run_config(&out, &config, &fast).cae;
+    let ran = expect.map_or(3, |k| k + 1);
+    assert_eq!(some.runs.len(), ran);
+    let key = |r: &motion_switching::experiment::models::CaeRun| (r.seed, r.best_val_loss);
+    assert_eq!(
+        some.runs.iter().map(key).collect::<Vec<_>>(),
+        all.runs[..ran].iter().map(key).collect::<Vec<_>>(),
+        "the runs differ from the same seeds'"
+    );
+    assert_eq!(some.stalled, expect.is_none());
+    assert_eq!(some.seed, Some(seeds[expect.unwrap_or(best)]));
+    assert_eq!(stray_cae_logs(&out), Vec::<String>::new());
+
+    // No fresh start asked for: the first run, whatever it reaches.
+    config.cae.restarts = 0;
+    let one = run_config(&out, &config, &fast).cae;
+    assert_eq!((one.runs.len(), one.seed), (1, Some(1)));
+    assert!(one.stalled);
+}
+
+#[test]
+fn a_cae_outcome_written_before_the_fresh_starts_still_reads() {
+    let old = r#"{"train_frames": 29184, "epochs_run": 12, "stopped_early": false,
+        "best_val_loss": 0.00617, "seconds": 290.5}"#;
+    let o: motion_switching::experiment::models::CaeOutcome = serde_json::from_str(old).unwrap();
+    assert_eq!(
+        (o.seed, o.val_baseline, o.runs.len(), o.stalled),
+        (None, None, 0, false)
+    );
+}

@@ -132,6 +132,11 @@ pub struct Args {
     /// paper's set-up, the CAE sees the MTRNN's training frames only).
     #[arg(long)]
     pub cae_positions: Option<usize>,
+    /// Fresh starts of the CAE from another seed when a training run
+    /// stalls (its held-out demonstrations' loss above `cae.stall_fraction`
+    /// of their variance); 0 keeps the first run whatever it reaches.
+    #[arg(long)]
+    pub cae_restarts: Option<usize>,
     /// Trials run side by side (default: one per core). The results do
     /// not depend on it; the control-step times do: 1 gives the timing of a
     /// loop that has the machine to itself.
@@ -286,6 +291,7 @@ impl Args {
             c.cae.epochs => self.cae_epochs,
             c.cae.steps_per_epoch => self.cae_steps,
             c.cae.extra_positions => self.cae_positions,
+            c.cae.restarts => self.cae_restarts,
             c.mtrnn.ensemble => self.ensemble,
             c.trials.mix_image => self.image_mix,
         }

@@ -86,6 +86,36 @@ pub struct CaeStage {
     /// stages (see `docs/experiment.md`).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub extra_positions: usize,
+    /// Fresh starts allowed when a training run stalls: a run that leaves
+    /// more than [`CaeStage::stall_fraction`] of its held-out frames'
+    /// variance unexplained is trained again from the next seed of
+    /// [`CaeStage::attempt_seed`], up to this many times, and the first run
+    /// that does not stall is kept (the one with the lowest held-out loss
+    /// when all stall). The held-out frames are of demonstrations of the
+    /// training patterns at the training positions, so nothing is chosen on
+    /// the test pattern or the test positions. 0 keeps the first run
+    /// whatever it reaches.
+    #[serde(default = "default_cae_restarts")]
+    pub restarts: usize,
+    /// A run has stalled when its best held-out loss is above this fraction
+    /// of the held-out frames' loss about their own mean frame
+    /// ([`cae::Frames::mean_frame_mse`]). A CAE that trains leaves about a
+    /// fifth (0.15 to 0.35 in every run of `docs/experiment.md`); the one
+    /// that stalled left 0.78. Above 1, only runs worse than the mean frame
+    /// count as stalled.
+    #[serde(default = "default_stall_fraction")]
+    pub stall_fraction: f64,
+}
+
+/// [`CaeStage::restarts`]' default (settings written before it existed read
+/// with it; their stages' keys differ, so those stages are made again).
+fn default_cae_restarts() -> usize {
+    2
+}
+
+/// [`CaeStage::stall_fraction`]'s default.
+fn default_stall_fraction() -> f64 {
+    0.5
 }
 
 /// Whether `n` is 0 (settings written without a field that is 0 read the
@@ -415,6 +445,8 @@ impl ExperimentConfig {
                 features: 10,
                 seed: 1,
                 extra_positions: 12,
+                restarts: default_cae_restarts(),
+                stall_fraction: default_stall_fraction(),
             },
             mtrnn: MtrnnStage {
                 cf: 80,
@@ -741,6 +773,9 @@ impl ExperimentConfig {
         c.cae.steps_per_epoch = 4;
         c.cae.batch_size = 16;
         c.cae.extra_positions = 1;
+        // One epoch of four batches explains too little to judge a stall
+        // by: no fresh starts in the smoke run.
+        c.cae.restarts = 0;
         c.mtrnn.cf = 20;
         c.mtrnn.cs = 6;
         c.mtrnn.epochs = 20;
@@ -814,7 +849,16 @@ impl CaeStage {
         check_count("cae.patience", c.patience, 1, 100_000)?;
         check_count("cae.features", c.features, 1, 4096)?;
         check_count("cae.extra_positions", c.extra_positions, 0, MAX_TRIALS)?;
+        check_count("cae.restarts", c.restarts, 0, 100)?;
+        check_real("cae.stall_fraction", c.stall_fraction, 0.0, 100.0, false)?;
         Ok(())
+    }
+
+    /// The seed of training run `k` (0 the first, then each restart):
+    /// [`CaeStage::seed`], then that plus 1000, 2000, ... (apart from the
+    /// neighbouring seeds a sweep names).
+    pub fn attempt_seed(&self, k: usize) -> u64 {
+        self.seed.wrapping_add(1000 * k as u64)
     }
 }
 

@@ -523,12 +523,17 @@ impl Experiment {
         rd.write(files[1], serde_json::to_string_pretty(&outcome)?.as_bytes())?;
         rd.finish("cae", &c.cae, &["data"], &files)?;
         println!(
-            "cae: {} epochs in {:.1} s, best held-out loss {}",
+            "cae: {} epochs in {:.1} s, best held-out loss {}{}",
             outcome.epochs_run,
             outcome.seconds,
             outcome
                 .best_val_loss
-                .map_or_else(|| "- (no epoch ran)".to_string(), |l| format!("{l:.5}"))
+                .map_or_else(|| "- (no epoch ran)".to_string(), |l| format!("{l:.5}")),
+            match (outcome.runs.len(), outcome.seed, outcome.stalled) {
+                (0 | 1, ..) | (_, None, _) => String::new(),
+                (n, Some(seed), false) => format!(" (seed {seed}, after {} stalled)", n - 1),
+                (n, Some(seed), true) => format!(" (seed {seed}; all {n} runs stalled)"),
+            }
         );
         Ok((cae, outcome))
     }

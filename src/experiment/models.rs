@@ -15,16 +15,57 @@ pub struct CaeOutcome {
     /// ones).
     #[serde(default)]
     pub train_frames: usize,
-    /// Epochs run.
+    /// Epochs run (by the training run kept).
     pub epochs_run: usize,
     /// Whether early stopping ended it.
     pub stopped_early: bool,
     /// Best validation loss (MSE on the held-out demonstrations' frames at
-    /// the training positions); `None` when no epoch ran.
+    /// the training positions) of the run kept; `None` when no epoch ran.
     #[serde(default)]
     pub best_val_loss: Option<f64>,
-    /// Training wall time (s).
+    /// Training wall time (s), of every run together.
     pub seconds: f64,
+    /// The seed of the run kept ([`CaeStage::attempt_seed`]).
+    #[serde(default)]
+    pub seed: Option<u64>,
+    /// The held-out frames' loss about their own mean frame, the yardstick
+    /// of a stall ([`cae::Frames::mean_frame_mse`]).
+    #[serde(default)]
+    pub val_baseline: Option<f64>,
+    /// Every training run, in order: one when the first did not stall,
+    /// each fresh start after it (the kept one is that of [`CaeOutcome::seed`]).
+    #[serde(default)]
+    pub runs: Vec<CaeRun>,
+    /// True when every run stalled (the kept one has the lowest held-out
+    /// loss of them).
+    #[serde(default)]
+    pub stalled: bool,
+}
+
+/// One training run of the CAE stage.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CaeRun {
+    /// Its seed.
+    pub seed: u64,
+    /// Epochs run.
+    pub epochs_run: usize,
+    /// Whether early stopping ended it.
+    pub stopped_early: bool,
+    /// Best held-out loss (`None` when no epoch ran).
+    pub best_val_loss: Option<f64>,
+    /// That loss over [`CaeOutcome::val_baseline`]: the share of the
+    /// held-out frames' variance left unexplained.
+    pub unexplained: Option<f64>,
+    /// Wall time (s).
+    pub seconds: f64,
+}
+
+impl CaeRun {
+    /// Whether the run stalled: it left more than `fraction` of the
+    /// held-out variance unexplained (a run without an epoch cannot tell).
+    pub fn stalled(&self, fraction: f64) -> bool {
+        self.unexplained.is_some_and(|u| u > fraction)
+    }
 }
 
 /// Trains the CAE on the training frames (and those of `extra`, the
@@ -32,7 +73,10 @@ pub struct CaeOutcome {
 /// epoch kept) on the frames `vi`, from held-out demonstrations of the
 /// training patterns at the training positions
 /// ([`super::data::cae_validation_demonstrations`]): nothing is chosen on
-/// the test pattern or the test positions.
+/// the test pattern or the test positions. A run that stalls is started
+/// afresh from the next seed, up to [`CaeStage::restarts`] times
+/// ([`CaeStage::stall_fraction`]); the loss log `log_csv` is the kept
+/// run's.
 ///
 /// # Errors
 /// When the datasets have no frames, their frame sizes differ, or training
@@ -76,14 +120,92 @@ pub fn train_cae(
     let val: Vec<usize> = (n_train..n_train + vi.count()).collect();
     let frames = Frames::from_parts(&parts, h, w, 3)?;
     let split = Split::new((0..n_train).collect(), val);
+    let baseline = (!split.val().is_empty())
+        .then(|| frames.mean_frame_mse(Some(split.val())))
+        .transpose()?
+        .filter(|b| *b > 0.0);
+    let t = std::time::Instant::now();
+    let mut runs: Vec<(Cae, CaeRun)> = Vec::new();
+    for k in 0..=stage.restarts {
+        let seed = stage.attempt_seed(k);
+        let log = log_csv.as_ref().map(|p| run_log(p, k));
+        let (cae, run) = train_cae_once(stage, seed, &frames, &split, log, progress)?;
+        let run = CaeRun {
+            unexplained: run.best_val_loss.zip(baseline).map(|(l, b)| l / b),
+            ..run
+        };
+        let stalled = run.stalled(stage.stall_fraction);
+        if stalled && k < stage.restarts {
+            println!(
+                "cae: seed {seed} stalled (best held-out loss {:.5}, {:.0}% of the held-out frames' variance left, more than {:.0}%): starting afresh from seed {}",
+                run.best_val_loss.unwrap_or(f64::NAN),
+                100.0 * run.unexplained.unwrap_or(f64::NAN),
+                100.0 * stage.stall_fraction,
+                stage.attempt_seed(k + 1)
+            );
+        }
+        runs.push((cae, run));
+        if !stalled {
+            break;
+        }
+    }
+    let stalled = runs.iter().all(|(_, r)| r.stalled(stage.stall_fraction));
+    // The run kept: the last (the first that did not stall), or, when all
+    // stalled, the one with the lowest held-out loss.
+    let keep = if stalled {
+        let loss = |r: &CaeRun| r.best_val_loss.unwrap_or(f64::INFINITY);
+        (0..runs.len())
+            .min_by(|&a, &b| loss(&runs[a].1).total_cmp(&loss(&runs[b].1)))
+            .unwrap_or(0)
+    } else {
+        runs.len() - 1
+    };
+    if let Some(p) = &log_csv {
+        keep_run_log(p, keep, runs.len())?;
+    }
+    let all: Vec<CaeRun> = runs.iter().map(|r| r.1.clone()).collect();
+    let (cae, run) = runs.swap_remove(keep);
+    if stalled && stage.restarts > 0 {
+        eprintln!(
+            "cae: warning: all {} runs stalled; keeping seed {}, best held-out loss {:.5}",
+            stage.restarts + 1,
+            run.seed,
+            run.best_val_loss.unwrap_or(f64::NAN)
+        );
+    }
+    Ok((
+        cae,
+        CaeOutcome {
+            train_frames: n_train,
+            epochs_run: run.epochs_run,
+            stopped_early: run.stopped_early,
+            best_val_loss: run.best_val_loss,
+            seconds: t.elapsed().as_secs_f64(),
+            seed: Some(run.seed),
+            val_baseline: baseline,
+            runs: all,
+            stalled,
+        },
+    ))
+}
+
+/// One training run of the CAE from `seed`, logging to `log`.
+fn train_cae_once(
+    stage: &CaeStage,
+    seed: u64,
+    frames: &Frames<'_>,
+    split: &Split,
+    log: Option<std::path::PathBuf>,
+    progress: bool,
+) -> Result<(Cae, CaeRun)> {
     let config = CaeConfig {
-        height: h,
-        width: w,
+        height: frames.height(),
+        width: frames.width(),
         batch_norm: stage.batch_norm,
         features: stage.features,
         ..CaeConfig::default()
     };
-    let cae = Cae::new(config, stage.seed)?;
+    let cae = Cae::new(config, seed)?;
     let tc = cae::TrainConfig {
         epochs: stage.epochs,
         batch_size: stage.batch_size,
@@ -92,25 +214,55 @@ pub fn train_cae(
             ..Default::default()
         },
         patience: Some(stage.patience),
-        seed: stage.seed,
+        seed,
         progress,
-        log_csv,
+        log_csv: log,
         steps_per_epoch: Some(stage.steps_per_epoch),
         ..cae::TrainConfig::default()
     };
     let mut trainer = cae::Trainer::new(&cae, tc)?;
     let t = std::time::Instant::now();
-    let report = trainer.fit(&cae, &frames, &split)?;
-    Ok((
-        cae,
-        CaeOutcome {
-            train_frames: n_train,
-            epochs_run: report.epochs_run,
-            stopped_early: report.stopped_early,
-            best_val_loss: Some(report.best_loss).filter(|l| l.is_finite()),
-            seconds: t.elapsed().as_secs_f64(),
-        },
-    ))
+    let report = trainer.fit(&cae, frames, split)?;
+    let run = CaeRun {
+        seed,
+        epochs_run: report.epochs_run,
+        stopped_early: report.stopped_early,
+        best_val_loss: Some(report.best_loss).filter(|l| l.is_finite()),
+        unexplained: None,
+        seconds: t.elapsed().as_secs_f64(),
+    };
+    Ok((cae, run))
+}
+
+/// The loss log of training run `k`: `log` itself for the first, a
+/// sibling `*.run{k}.csv` for each restart until [`keep_run_log`] settles
+/// which one stays.
+fn run_log(log: &std::path::Path, k: usize) -> std::path::PathBuf {
+    if k == 0 {
+        return log.to_path_buf();
+    }
+    let stem = log
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .unwrap_or("cae_loss");
+    log.with_file_name(format!("{stem}.run{k}.csv"))
+}
+
+/// Leaves the kept run's log at `log` (renamed over it, atomically) and
+/// removes the other runs' logs.
+fn keep_run_log(log: &std::path::Path, keep: usize, runs: usize) -> Result<()> {
+    if keep > 0 {
+        let from = run_log(log, keep);
+        std::fs::rename(&from, log)
+            .with_context(|| format!("moving {} to {}", from.display(), log.display()))?;
+    }
+    for k in (1..runs).filter(|&k| k != keep) {
+        let p = run_log(log, k);
+        if p.exists() {
+            std::fs::remove_file(&p).with_context(|| format!("removing {}", p.display()))?;
+        }
+    }
+    Ok(())
 }
 
 /// The CAE's features of every frame of `dataset`, `[N, T, features]`.

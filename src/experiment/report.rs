@@ -749,6 +749,30 @@ fn recovery_section(s: &mut String, r: &Report) {
     );
 }
 
+/// The CAE stage's fresh starts, if it made any: which seeds stalled and
+/// which was kept.
+fn cae_restarts_line(cae: &CaeOutcome) -> Option<String> {
+    if cae.runs.len() < 2 && !cae.stalled {
+        return None;
+    }
+    let pct = |u: Option<f64>| u.map_or_else(|| "-".into(), |u| format!("{:.0}%", 100.0 * u));
+    let runs: Vec<String> = cae
+        .runs
+        .iter()
+        .map(|r| format!("seed {} {}", r.seed, pct(r.unexplained)))
+        .collect();
+    let kept = cae.seed.map_or_else(|| "-".into(), |s| s.to_string());
+    Some(format!(
+        "{} (the share of the held-out frames' variance each training run left unexplained: {}). Kept: seed {kept}.",
+        if cae.stalled {
+            "**Every training run of the CAE stalled**: its features may not tell the fold stages or the shirt's place apart"
+        } else {
+            "The CAE stalled and was started afresh from another seed"
+        },
+        runs.join(", ")
+    ))
+}
+
 /// The CAE's training, reconstruction and fold-stage confusion.
 fn cae_section(s: &mut String, r: &Report, i: &Inputs<'_>) {
     let _ = writeln!(s, "\n## CAE\n");
@@ -766,6 +790,9 @@ fn cae_section(s: &mut String, r: &Report, i: &Inputs<'_>) {
         f(100.0 * r.cae_stage_accuracy, 1),
         i.stage_frames
     );
+    if let Some(line) = cae_restarts_line(&r.cae) {
+        let _ = writeln!(s, "\n{line}");
+    }
     let _ = writeln!(s, "\nConfusion (rows: true stage, columns: seen):\n");
     let names = super::trial::STAGE_NAMES;
     let _ = writeln!(s, "| | {} |", names.join(" | "));

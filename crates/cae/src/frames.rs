@@ -201,6 +201,62 @@ impl<'a> Frames<'a> {
         })
     }
 
+    /// The mean squared error per value (pixels in `[0, 1]`) of the frames
+    /// at `indices` (all frames when `None`) about their own mean frame: the
+    /// reconstruction loss of a model that has learned the mean frame and
+    /// nothing else, and so the yardstick of
+    /// [`crate::Cae::reconstruction_mse`] on the same frames. A trained
+    /// CAE's loss as a fraction of it is the share of the frames' variance
+    /// the CAE leaves unexplained.
+    ///
+    /// ```
+    /// use cae::Frames;
+    /// // Two 1x1 grey frames, 0 and 255: each lies 0.5 from their mean.
+    /// let data = [0u8, 0, 0, 255, 255, 255];
+    /// let frames = Frames::new(&data, 1, 1, 3)?;
+    /// assert!((frames.mean_frame_mse(None)? - 0.25).abs() < 1e-12);
+    /// # Ok::<(), cae::Error>(())
+    /// ```
+    ///
+    /// # Errors
+    /// [`Error::FrameIndex`] for an index out of range, [`Error::Empty`]
+    /// when there is no frame to measure.
+    pub fn mean_frame_mse(&self, indices: Option<&[usize]>) -> Result<f64> {
+        let all: Vec<usize>;
+        let idx = match indices {
+            Some(i) => i,
+            None => {
+                all = (0..self.len).collect();
+                &all
+            }
+        };
+        self.check(idx)?;
+        if idx.is_empty() || self.frame_len() == 0 {
+            return Err(Error::Empty("no frames to measure".into()));
+        }
+        // Per value: the sum and the sum of squares over the frames, in
+        // integer units (exact), then var = E[x^2] - E[x]^2 in f64.
+        let n = self.frame_len();
+        let (mut sum, mut sq) = (vec![0u64; n], vec![0u64; n]);
+        for &i in idx {
+            for ((s, q), &v) in sum.iter_mut().zip(sq.iter_mut()).zip(self.at(i)) {
+                let v = u64::from(v);
+                *s += v;
+                *q += v * v;
+            }
+        }
+        let k = idx.len() as f64;
+        let total: f64 = sum
+            .iter()
+            .zip(&sq)
+            .map(|(&s, &q)| {
+                let mean = s as f64 / k;
+                (q as f64 / k - mean * mean).max(0.0)
+            })
+            .sum();
+        Ok(total / n as f64 / (255.0 * 255.0))
+    }
+
     /// Frame `i`, known to be in range.
     fn at(&self, i: usize) -> &'a [u8] {
         self.frame(i).unwrap_or(&[])

@@ -565,3 +565,46 @@ fn the_validation_loss_through_the_frame_encoder_matches_the_batched_one() {
         Err(Error::FrameIndex { index, len }) if index == n && len == n
     ));
 }
+
+#[test]
+fn the_mean_frame_loss_is_the_frames_variance_about_their_mean() {
+    let (n, h, w) = (7, 3, 4);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let data: Vec<u8> = (0..n * h * w * 3).map(|_| rng.random()).collect();
+    let (a, b) = data.split_at(3 * h * w * 3);
+    let parts = [a, b];
+    let frames = Frames::from_parts(&parts, h, w, 3).unwrap();
+    let naive = |idx: &[usize]| {
+        let len = h * w * 3;
+        let mut total = 0f64;
+        for v in 0..len {
+            let xs: Vec<f64> = idx
+                .iter()
+                .map(|&i| f64::from(data[i * len + v]) / 255.0)
+                .collect();
+            let mean = xs.iter().sum::<f64>() / xs.len() as f64;
+            total += xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / xs.len() as f64;
+        }
+        total / len as f64
+    };
+    let all: Vec<usize> = (0..n).collect();
+    let got = frames.mean_frame_mse(None).unwrap();
+    assert!(
+        (got - naive(&all)).abs() < 1e-12,
+        "{got} against {}",
+        naive(&all)
+    );
+    let some = [1, 4, 6];
+    let got = frames.mean_frame_mse(Some(&some)).unwrap();
+    assert!((got - naive(&some)).abs() < 1e-12);
+    // One frame is its own mean.
+    assert_eq!(frames.mean_frame_mse(Some(&[2])).unwrap(), 0.0);
+    assert!(matches!(
+        frames.mean_frame_mse(Some(&[7])),
+        Err(Error::FrameIndex { index: 7, len: 7 })
+    ));
+    assert!(matches!(
+        frames.mean_frame_mse(Some(&[])),
+        Err(Error::Empty(_))
+    ));
+}
