@@ -125,11 +125,55 @@ pub fn train_cae(
         .transpose()?
         .filter(|b| *b > 0.0);
     let t = std::time::Instant::now();
+    let (cae, runs, keep, stalled) = fit_until_trained(
+        stage,
+        &frames,
+        &split,
+        baseline,
+        log_csv.as_deref(),
+        progress,
+    )?;
+    let run = &runs[keep];
+    Ok((
+        cae,
+        CaeOutcome {
+            train_frames: n_train,
+            epochs_run: run.epochs_run,
+            stopped_early: run.stopped_early,
+            best_val_loss: run.best_val_loss,
+            seconds: t.elapsed().as_secs_f64(),
+            seed: Some(run.seed),
+            val_baseline: baseline,
+            stalled,
+            runs,
+        },
+    ))
+}
+
+/// Trains the CAE from [`CaeStage::attempt_seed`] 0, 1, ... until a run
+/// does not stall against `baseline` or the restarts are spent. Returns
+/// the model kept, every run, the kept run's index (the first that did not
+/// stall, or the lowest held-out loss when all did) and whether all
+/// stalled; `log` ends as the kept run's loss log.
+fn fit_until_trained(
+    stage: &CaeStage,
+    frames: &Frames<'_>,
+    split: &Split,
+    baseline: Option<f64>,
+    log: Option<&std::path::Path>,
+    progress: bool,
+) -> Result<(Cae, Vec<CaeRun>, usize, bool)> {
     let mut runs: Vec<(Cae, CaeRun)> = Vec::new();
     for k in 0..=stage.restarts {
         let seed = stage.attempt_seed(k);
-        let log = log_csv.as_ref().map(|p| run_log(p, k));
-        let (cae, run) = train_cae_once(stage, seed, &frames, &split, log, progress)?;
+        let (cae, run) = train_cae_once(
+            stage,
+            seed,
+            frames,
+            split,
+            log.map(|p| run_log(p, k)),
+            progress,
+        )?;
         let run = CaeRun {
             unexplained: run.best_val_loss.zip(baseline).map(|(l, b)| l / b),
             ..run
@@ -150,8 +194,6 @@ pub fn train_cae(
         }
     }
     let stalled = runs.iter().all(|(_, r)| r.stalled(stage.stall_fraction));
-    // The run kept: the last (the first that did not stall), or, when all
-    // stalled, the one with the lowest held-out loss.
     let keep = if stalled {
         let loss = |r: &CaeRun| r.best_val_loss.unwrap_or(f64::INFINITY);
         (0..runs.len())
@@ -160,7 +202,7 @@ pub fn train_cae(
     } else {
         runs.len() - 1
     };
-    if let Some(p) = &log_csv {
+    if let Some(p) = log {
         keep_run_log(p, keep, runs.len())?;
     }
     let all: Vec<CaeRun> = runs.iter().map(|r| r.1.clone()).collect();
@@ -168,25 +210,12 @@ pub fn train_cae(
     if stalled && stage.restarts > 0 {
         eprintln!(
             "cae: warning: all {} runs stalled; keeping seed {}, best held-out loss {:.5}",
-            stage.restarts + 1,
+            all.len(),
             run.seed,
             run.best_val_loss.unwrap_or(f64::NAN)
         );
     }
-    Ok((
-        cae,
-        CaeOutcome {
-            train_frames: n_train,
-            epochs_run: run.epochs_run,
-            stopped_early: run.stopped_early,
-            best_val_loss: run.best_val_loss,
-            seconds: t.elapsed().as_secs_f64(),
-            seed: Some(run.seed),
-            val_baseline: baseline,
-            runs: all,
-            stalled,
-        },
-    ))
+    Ok((cae, all, keep, stalled))
 }
 
 /// One training run of the CAE from `seed`, logging to `log`.
