@@ -150,6 +150,10 @@ pub struct Args {
     /// trials (0: the camera alone; 1: blind).
     #[arg(long)]
     pub image_mix: Option<f32>,
+    /// The same share during the instruction phases only (0: the camera
+    /// alone while the next subtask is chosen); the image mix elsewhere.
+    #[arg(long)]
+    pub image_mix_instructed: Option<f32>,
     /// Mask the robot's arms out of the camera frames or not (`off`): from
     /// the joint angles, the kinematic model and the head camera's
     /// calibration, every pixel an arm may cover shows what the camera
@@ -320,6 +324,9 @@ impl Args {
             // A margin alone turns a mask that a config left off on as the
             // default is.
             c.data.arm_mask.get_or_insert(DEFAULT_MASK).margin_px = margin_px;
+        }
+        if let Some(m) = self.image_mix_instructed {
+            c.trials.mix_image_instructed = Some(m);
         }
         if let Some(b) = self.mtrnn_batch {
             c.mtrnn.batch_size = (b > 0).then_some(b);

@@ -397,6 +397,13 @@ pub struct TrialConfig {
     pub mix_motor: f32,
     /// Same for the image features (0: the camera's).
     pub mix_image: f32,
+    /// The image features' share during the instruction phases only (the
+    /// arm at its home pose, the next subtask being chosen); `None`:
+    /// [`TrialConfig::mix_image`] at every step. Not used by the blind
+    /// trials (the camera stays cut off) nor by the second round's
+    /// rollouts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mix_image_instructed: Option<f32>,
     /// Cap on each joint's change per control step (rad).
     pub max_joint_step: f64,
     /// Trials with an injected grasp slip for the error-recovery study.
@@ -490,6 +497,7 @@ impl ExperimentConfig {
                 position_jitter: 0.004,
                 mix_motor: 1.0,
                 mix_image: 0.5,
+                mix_image_instructed: None,
                 max_joint_step: 0.1,
                 recovery_trials: 12,
                 blind_ablation: true,
@@ -942,6 +950,9 @@ impl TrialConfig {
         check_real("trials.position_jitter", t.position_jitter, 0.0, 0.05, true)?;
         check_real("trials.mix_motor", t.mix_motor.into(), 0.0, 1.0, true)?;
         check_real("trials.mix_image", t.mix_image.into(), 0.0, 1.0, true)?;
+        if let Some(m) = t.mix_image_instructed {
+            check_real("trials.mix_image_instructed", m.into(), 0.0, 1.0, true)?;
+        }
         check_real("trials.max_joint_step", t.max_joint_step, 0.0, 1.0, false)?;
         Ok(())
     }
@@ -1230,6 +1241,35 @@ mod tests {
             let e = b.validate().unwrap_err().to_string();
             assert!(e.contains(says), "{e}");
         }
+    }
+
+    #[test]
+    fn the_new_cae_and_trial_settings_are_checked_and_kept_out_of_old_keys() {
+        let c = ExperimentConfig::default();
+        let json = serde_json::to_value(&c).unwrap();
+        // Off by default and left out: the report stage's key is as before.
+        assert!(json["trials"].get("mix_image_instructed").is_none());
+        // The CAE's fresh starts are on by default, so its key has them.
+        assert_eq!(json["cae"]["restarts"], 2);
+        assert_eq!(json["cae"]["stall_fraction"], 0.5);
+        let bad: [(&str, fn(&mut ExperimentConfig)); 4] = [
+            ("trials.mix_image_instructed = 1.5", |c| {
+                c.trials.mix_image_instructed = Some(1.5)
+            }),
+            ("cae.stall_fraction = 0", |c| c.cae.stall_fraction = 0.0),
+            ("cae.stall_fraction = NaN", |c| c.cae.stall_fraction = f64::NAN),
+            ("cae.restarts = 101", |c| c.cae.restarts = 101),
+        ];
+        for (says, spoil) in bad {
+            let mut b = c.clone();
+            spoil(&mut b);
+            let e = b.validate().unwrap_err().to_string();
+            assert!(e.contains(says), "{e}");
+        }
+        let mut ok = c.clone();
+        ok.trials.mix_image_instructed = Some(0.0);
+        ok.validate().unwrap();
+        assert_eq!(ok.cae.attempt_seed(2), 2001);
     }
 
     #[test]

@@ -807,7 +807,9 @@ impl Experiment {
             monitor: Some(&p.monitor),
         };
         let t = &c.trials;
-        self.runner_of(models, t.mix_motor, t.mix_image, t.max_joint_step)
+        let mut runner = self.runner_of(models, t.mix_motor, t.mix_image, t.max_joint_step)?;
+        runner.mix_image_instructed = t.mix_image_instructed;
+        Ok(runner)
     }
 
     /// A trial runner of `models` in the settings' cell, with these mixes
@@ -830,6 +832,7 @@ impl Experiment {
             robot: nextage::Nextage::bundled()?,
             mix_motor,
             mix_image,
+            mix_image_instructed: None,
             max_joint_step,
             max_repeats: 2,
             single_threaded: false,

@@ -268,6 +268,10 @@ pub struct Report {
     /// An `f32` like the setting, so that it is written as set (0.8, not
     /// 0.800000011920929).
     pub image_mix: f32,
+    /// The image mix during the instruction phases, where it differs
+    /// (`trials.mix_image_instructed`); absent: `image_mix` throughout.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_mix_instructed: Option<f32>,
     /// Where the trials' robot and camera were: `in-process` (the simulated
     /// cell in this process) or `ros` (a cell served over ROS 1, driven
     /// through `nextage-ros`).
@@ -430,6 +434,7 @@ pub fn build(i: &Inputs<'_>) -> Result<Report> {
             .map_or("custom", |b| b.name())
             .to_string(),
         image_mix: i.config.trials.mix_image,
+        image_mix_instructed: i.config.trials.mix_image_instructed,
         robot: "in-process".into(),
         trials: test.len(),
         successes,

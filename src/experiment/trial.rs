@@ -437,6 +437,9 @@ pub struct TrialRunner<'a> {
     pub mix_motor: f32,
     /// Same for the image features.
     pub mix_image: f32,
+    /// Same during the instruction phases only
+    /// ([`controller::ControllerConfig::mix_image_instructed`]).
+    pub mix_image_instructed: Option<f32>,
     /// Cap on each joint's change per step (rad).
     pub max_joint_step: f64,
     /// Most repeats of one subtask in a recovering trial.
@@ -530,6 +533,7 @@ impl TrialRunner<'_> {
     pub fn blind(&self) -> Self {
         TrialRunner {
             mix_image: 1.0,
+            mix_image_instructed: None,
             robot: self.robot.clone(),
             ..*self
         }
@@ -567,6 +571,7 @@ impl TrialRunner<'_> {
             mix_joints: self.mix_motor,
             mix_grippers: self.mix_motor,
             mix_image: self.mix_image,
+            mix_image_instructed: self.mix_image_instructed,
             timing: Timing::AsFastAsPossible,
             ..ControllerConfig::default()
         };

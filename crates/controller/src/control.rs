@@ -122,6 +122,12 @@ pub struct ControllerConfig {
     pub mix_grippers: f32,
     /// Same for the image features (0: the camera's features).
     pub mix_image: f32,
+    /// The image features' share while an instruction is given (any
+    /// instruction value above 0.5: the instruction phases, where the arm
+    /// holds its home pose and the network chooses the next subtask);
+    /// `None`: [`ControllerConfig::mix_image`] at every step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mix_image_instructed: Option<f32>,
     /// Timing mode.
     pub timing: Timing,
     /// Frames that may be missing in a row before the run stops; the last
@@ -140,6 +146,7 @@ impl Default for ControllerConfig {
             mix_joints: 1.0,
             mix_grippers: 1.0,
             mix_image: 0.0,
+            mix_image_instructed: None,
             timing: Timing::AsFastAsPossible,
             max_frame_reuse: 3,
             on_source_end: OnSourceEnd::Stop,
@@ -199,6 +206,8 @@ pub struct Controller<C, E, P, R, I, K> {
     missing: usize,
     last_command: Option<Command>,
     mix: Vec<f32>,
+    /// Whether the last assembled row carried an instruction.
+    instructed: bool,
     features: Vec<f32>,
     faults: Faults,
     telemetry: Telemetry,
@@ -255,6 +264,10 @@ where
             ("joints", config.mix_joints),
             ("grippers", config.mix_grippers),
             ("image", config.mix_image),
+            (
+                "image while instructed",
+                config.mix_image_instructed.unwrap_or(0.0),
+            ),
         ] {
             if !(0.0..=1.0).contains(&m) {
                 return setup(format!("mix ratio for {name} is {m}, outside [0, 1]"));
@@ -287,6 +300,7 @@ where
             missing: 0,
             last_command: None,
             mix,
+            instructed: false,
             features,
             faults: Faults::default(),
             telemetry: Telemetry::default(),
@@ -343,6 +357,15 @@ where
         let row = self.assemble(t, &state)?;
 
         // 4. policy step
+        if let Some(m) = self.config.mix_image_instructed {
+            let share = if self.instructed {
+                m
+            } else {
+                self.config.mix_image
+            };
+            let image = self.config.layout.image.clone();
+            self.mix[image].iter_mut().for_each(|v| *v = share);
+        }
         let output = self
             .policy
             .step(&row, &self.mix)
@@ -453,6 +476,7 @@ where
             });
         }
         row[l.instruction.clone()].copy_from_slice(&instruction);
+        self.instructed = instruction.iter().any(|&v| v > 0.5);
         self.scaling
             .normalise(t, &mut row)
             .map_err(|message| ControlError::Device {

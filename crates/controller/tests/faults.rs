@@ -547,3 +547,95 @@ fn a_frame_filter_sees_each_new_frame_with_the_state_read_beside_it() {
     assert_eq!(seen[1], commanded[0]);
     assert_eq!(seen[2], commanded[2]);
 }
+
+/// A policy that echoes its input and records the mix of every step.
+struct MixLog(usize, Rc<RefCell<Vec<Vec<f32>>>>);
+
+impl Policy for MixLog {
+    fn width(&self) -> usize {
+        self.0
+    }
+    fn reset(&mut self) -> Result<(), DeviceError> {
+        Ok(())
+    }
+    fn step(&mut self, x: &[f32], mix: &[f32]) -> Result<Vec<f32>, DeviceError> {
+        self.1.borrow_mut().push(mix.to_vec());
+        Ok(x.to_vec())
+    }
+    fn snapshot(&self) -> Vec<f64> {
+        Vec::new()
+    }
+    fn restore(&mut self, _: &[f64]) -> Result<(), DeviceError> {
+        Ok(())
+    }
+    fn probes(&self) -> Vec<(String, Vec<f32>)> {
+        Vec::new()
+    }
+}
+
+/// `Right` on steps 2 to 4, nothing on the others.
+struct Phase;
+
+impl InstructionSource for Phase {
+    fn width(&self) -> usize {
+        3
+    }
+    fn instruction(&mut self, t: usize) -> Result<Vec<f32>, SourceError> {
+        Ok(if (2..5).contains(&t) {
+            vec![1.0, 0.0, 0.0]
+        } else {
+            vec![0.0; 3]
+        })
+    }
+}
+
+#[test]
+fn the_image_mix_while_instructed_applies_on_the_instructed_steps_only() {
+    let run = |instructed: Option<f32>| {
+        let mixes = Rc::new(RefCell::new(Vec::new()));
+        let log = Rc::new(RefCell::new(Log::default()));
+        let mut c = Controller::new(
+            camera(),
+            MeanEncoder(10),
+            MixLog(27, mixes.clone()),
+            FakeRobot::new(12, log),
+            Phase,
+            ManualClock::new(),
+            Box::new(Identity),
+            nextage_safety(0.05),
+            ControllerConfig {
+                mix_image: 0.5,
+                mix_image_instructed: instructed,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        c.run(7).unwrap();
+        let image = RowLayout::nextage().image;
+        let out: Vec<f32> = mixes.borrow().iter().map(|m| m[image.start]).collect();
+        // The other channels keep their shares.
+        for m in mixes.borrow().iter() {
+            assert!(m[image.clone()].iter().all(|&v| v == m[image.start]));
+            assert_eq!(m[0], 1.0, "the joints' share moved");
+        }
+        out
+    };
+    assert_eq!(run(None), [0.5; 7]);
+    assert_eq!(run(Some(0.0)), [0.5, 0.5, 0.0, 0.0, 0.0, 0.5, 0.5]);
+    let bad = Controller::new(
+        camera(),
+        MeanEncoder(10),
+        MixLog(27, Rc::default()),
+        FakeRobot::new(12, Rc::default()),
+        Phase,
+        ManualClock::new(),
+        Box::new(Identity),
+        nextage_safety(0.05),
+        ControllerConfig {
+            mix_image_instructed: Some(1.5),
+            ..Default::default()
+        },
+    );
+    let e = bad.err().expect("a share of 1.5 is refused").to_string();
+    assert!(e.contains("image while instructed"), "{e}");
+}
