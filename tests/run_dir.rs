@@ -530,11 +530,14 @@ fn a_cae_that_stalls_is_started_afresh_from_the_next_seed() {
     assert_eq!(some.seed, Some(seeds[expect.unwrap_or(best)]));
     assert_eq!(stray_cae_logs(&out), Vec::<String>::new());
 
-    // No fresh start asked for: the first run, whatever it reaches.
+    // No fresh start asked for: the first run, whatever it reaches. A
+    // fresh start's log that a killed run left goes with the next run.
+    std::fs::write(out.join("cae_loss.run7.csv"), "epoch\n").unwrap();
     config.cae.restarts = 0;
     let one = run_config(&out, &config, &fast).cae;
     assert_eq!((one.runs.len(), one.seed), (1, Some(1)));
     assert!(one.stalled);
+    assert_eq!(stray_cae_logs(&out), Vec::<String>::new());
 }
 
 #[test]

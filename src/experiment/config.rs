@@ -1252,12 +1252,15 @@ mod tests {
         // The CAE's fresh starts are on by default, so its key has them.
         assert_eq!(json["cae"]["restarts"], 2);
         assert_eq!(json["cae"]["stall_fraction"], 0.5);
-        let bad: [(&str, fn(&mut ExperimentConfig)); 4] = [
+        type Spoil = fn(&mut ExperimentConfig);
+        let bad: [(&str, Spoil); 4] = [
             ("trials.mix_image_instructed = 1.5", |c| {
                 c.trials.mix_image_instructed = Some(1.5)
             }),
             ("cae.stall_fraction = 0", |c| c.cae.stall_fraction = 0.0),
-            ("cae.stall_fraction = NaN", |c| c.cae.stall_fraction = f64::NAN),
+            ("cae.stall_fraction = NaN", |c| {
+                c.cae.stall_fraction = f64::NAN
+            }),
             ("cae.restarts = 101", |c| c.cae.restarts = 101),
         ];
         for (says, spoil) in bad {

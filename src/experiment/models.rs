@@ -203,7 +203,7 @@ fn fit_until_trained(
         runs.len() - 1
     };
     if let Some(p) = log {
-        keep_run_log(p, keep, runs.len())?;
+        keep_run_log(p, keep)?;
     }
     let all: Vec<CaeRun> = runs.iter().map(|r| r.1.clone()).collect();
     let (cae, run) = runs.swap_remove(keep);
@@ -278,17 +278,34 @@ fn run_log(log: &std::path::Path, k: usize) -> std::path::PathBuf {
 }
 
 /// Leaves the kept run's log at `log` (renamed over it, atomically) and
-/// removes the other runs' logs.
-fn keep_run_log(log: &std::path::Path, keep: usize, runs: usize) -> Result<()> {
+/// removes every other run's log, also those a killed run left.
+fn keep_run_log(log: &std::path::Path, keep: usize) -> Result<()> {
     if keep > 0 {
         let from = run_log(log, keep);
         std::fs::rename(&from, log)
             .with_context(|| format!("moving {} to {}", from.display(), log.display()))?;
     }
-    for k in (1..runs).filter(|&k| k != keep) {
-        let p = run_log(log, k);
-        if p.exists() {
-            std::fs::remove_file(&p).with_context(|| format!("removing {}", p.display()))?;
+    let stem = run_log(log, 1);
+    let prefix = stem
+        .file_name()
+        .and_then(|n| n.to_str())
+        .and_then(|n| n.strip_suffix("1.csv"))
+        .unwrap_or_default()
+        .to_string();
+    let dir = log.parent().filter(|d| !d.as_os_str().is_empty());
+    let dir = dir.unwrap_or(std::path::Path::new("."));
+    for entry in std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))? {
+        let path = entry?.path();
+        let name = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or_default();
+        let is_run_log = name
+            .strip_prefix(prefix.as_str())
+            .and_then(|rest| rest.strip_suffix(".csv"))
+            .is_some_and(|k| !k.is_empty() && k.bytes().all(|b| b.is_ascii_digit()));
+        if !prefix.is_empty() && is_run_log {
+            std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
         }
     }
     Ok(())
