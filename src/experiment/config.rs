@@ -100,8 +100,8 @@ pub struct CaeStage {
     /// A run has stalled when its best held-out loss is above this fraction
     /// of the held-out frames' loss about their own mean frame
     /// ([`cae::Frames::mean_frame_mse`]). A CAE that trains leaves about a
-    /// fifth (0.15 to 0.35 in every run of `docs/experiment.md`); the one
-    /// that stalled left 0.78. Above 1, only runs worse than the mean frame
+    /// fifth (0.16 to 0.23 in the runs measured, `docs/experiment.md`, *A
+    /// CAE that stalls, started afresh*); the one that stalled left 0.78. Above 1, only runs worse than the mean frame
     /// count as stalled.
     #[serde(default = "default_stall_fraction")]
     pub stall_fraction: f64,
