@@ -225,6 +225,11 @@ pub fn run_dir_name(cae_seed: u64, mtrnn_seed: u64) -> String {
 pub struct SweepRow {
     /// The run's CAE seed.
     pub cae_seed: u64,
+    /// The seed of the CAE training run kept, where the first stalled and
+    /// the stage started afresh (`cae.seed` in `report.json`); `None` when
+    /// it is `cae_seed` or the report predates fresh starts.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cae_seed_kept: Option<u64>,
     /// The run's MTRNN seed.
     pub mtrnn_seed: u64,
     /// Successful test-pattern trials (`successes` in `report.json`).
@@ -285,6 +290,10 @@ impl SweepRow {
         };
         Ok(SweepRow {
             cae_seed,
+            cae_seed_kept: field("cae.seed")
+                .ok()
+                .and_then(Value::as_u64)
+                .filter(|&k| k != cae_seed),
             mtrnn_seed,
             test_successes: count("successes")?,
             test_trials: count("trials")?,
@@ -737,9 +746,12 @@ fn markdown(plan: &SweepPlan, machine: &Machine, rows: &[SweepRow]) -> Result<St
          |---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
+        let cae = match r.cae_seed_kept {
+            Some(k) => format!("{} (stalled; {k} kept)", r.cae_seed),
+            None => r.cae_seed.to_string(),
+        };
         md.push_str(&format!(
-            "| {} | {} | {} | `{}` |\n",
-            r.cae_seed,
+            "| {cae} | {} | {} | `{}` |\n",
             r.mtrnn_seed,
             cells(r).join(" | "),
             r.dir
@@ -954,6 +966,7 @@ mod tests {
     ) -> SweepRow {
         SweepRow {
             cae_seed: cae,
+            cae_seed_kept: None,
             mtrnn_seed: mtrnn,
             test_successes: test,
             test_trials: 4,
@@ -1017,5 +1030,39 @@ mod tests {
         let png = d.path().join("sweep_successes.png");
         figure(&png, &plan, &rows).unwrap();
         assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
+    }
+
+    #[test]
+    fn a_row_names_the_cae_seed_kept_after_a_stall() {
+        let mut report = serde_json::to_value(row(1, 7, 4, 6, 0.001, (3, 3))).unwrap();
+        // A report's own names for the row's fields.
+        let o = report.as_object_mut().unwrap();
+        for (from, to) in [("test_successes", "successes"), ("test_trials", "trials")] {
+            let v = o.remove(from).unwrap();
+            o.insert(to.into(), v);
+        }
+        o.insert(
+            "recovery".into(),
+            serde_json::json!({"recovered": 3, "slipped": 3}),
+        );
+        let plain = SweepRow::from_report(1, 7, &report).unwrap();
+        assert_eq!(plain.cae_seed_kept, None);
+        report["cae"] = serde_json::json!({"seed": 1});
+        assert_eq!(
+            SweepRow::from_report(1, 7, &report).unwrap().cae_seed_kept,
+            None
+        );
+        report["cae"] = serde_json::json!({"seed": 1001});
+        let kept = SweepRow::from_report(1, 7, &report).unwrap();
+        assert_eq!(kept.cae_seed_kept, Some(1001));
+        let json = serde_json::to_value(&kept).unwrap();
+        assert_eq!(json["cae_seed_kept"], 1001);
+        assert!(serde_json::to_value(&plain)
+            .unwrap()
+            .get("cae_seed_kept")
+            .is_none());
+        let plan = SweepPlan::new(ExperimentConfig::quick(), vec![1], vec![7]).unwrap();
+        let md = markdown(&plan, &Machine::this(), &[kept]).unwrap();
+        assert!(md.contains("| 1 (stalled; 1001 kept) | 7 | 4/4 |"), "{md}");
     }
 }
