@@ -529,6 +529,12 @@ pub enum Budget {
     /// rather than four places it can remember. The test-only positions
     /// play no part in the draw.
     Scattered,
+    /// Four: the named position and three copies shifted by three of
+    /// [`Budget::SECOND_OFFSETS`]' four directions (`p1b`, `p1c`, `p1d`;
+    /// `b` is the double budget's), so that every position's neighbourhood
+    /// is demonstrated in both axes, 3 to 4 mm around it and never nearer
+    /// the test-only positions.
+    Quad,
 }
 
 impl Budget {
@@ -552,7 +558,12 @@ impl Budget {
     pub const SCATTER_SEED: u64 = 0x5ca7_7e2d;
 
     /// Every budget, the smallest first.
-    pub const ALL: [Budget; 3] = [Budget::Paper, Budget::Double, Budget::Scattered];
+    pub const ALL: [Budget; 4] = [
+        Budget::Paper,
+        Budget::Double,
+        Budget::Scattered,
+        Budget::Quad,
+    ];
 
     /// The name used on the command line.
     pub fn name(self) -> &'static str {
@@ -560,6 +571,7 @@ impl Budget {
             Budget::Paper => "paper",
             Budget::Double => "double",
             Budget::Scattered => "scattered",
+            Budget::Quad => "quad",
         }
     }
 
@@ -580,6 +592,16 @@ impl Budget {
                     ShirtPosition::new(format!("{}b", p.label), um(p.x + d[0]), um(p.y + d[1]))
                 }));
             }
+            Budget::Quad => {
+                for (j, suffix) in ["b", "c", "d"].into_iter().enumerate() {
+                    all.extend(named.iter().enumerate().map(|(i, p)| {
+                        let n = Budget::SECOND_OFFSETS.len();
+                        let d = Budget::SECOND_OFFSETS[(i + j) % n];
+                        let label = format!("{}{suffix}", p.label);
+                        ShirtPosition::new(label, um(p.x + d[0]), um(p.y + d[1]))
+                    }));
+                }
+            }
             Budget::Scattered => {
                 let (x, y) = super::data::span(&named);
                 let drawn = super::data::scatter(Budget::SCATTERED, x, y, Budget::SCATTER_SEED);
@@ -598,6 +620,7 @@ impl Budget {
             Budget::Paper => 1,
             Budget::Double => 2,
             Budget::Scattered => 1 + Budget::SCATTERED / 4,
+            Budget::Quad => 4,
         }
     }
 
@@ -623,7 +646,7 @@ impl Budget {
         c.data.train_positions = self.positions(layout);
         c.trials.train_trial_positions = match self {
             Budget::Paper => None,
-            Budget::Double | Budget::Scattered => Some(
+            Budget::Double | Budget::Scattered | Budget::Quad => Some(
                 layout
                     .training_positions()
                     .into_iter()
@@ -1028,6 +1051,44 @@ mod tests {
             Budget::Paper.positions(Layout::Wide),
             Layout::Wide.training_positions()
         );
+    }
+
+    #[test]
+    fn the_quad_budget_shifts_each_position_three_ways_and_holds_the_double() {
+        for layout in [Layout::Default, Layout::Wide] {
+            let p = Budget::Quad.positions(layout);
+            let named = layout.training_positions();
+            assert_eq!(p.len(), 16);
+            assert_eq!(p[..4], named[..]);
+            // The double budget's second demonstrations are among them.
+            for q in Budget::Double.positions(layout) {
+                assert!(p.contains(&q), "{} is missing", q.label);
+            }
+            for n in &named {
+                let copies: Vec<&ShirtPosition> = p
+                    .iter()
+                    .filter(|q| q.label.len() == 3 && q.label.starts_with(&n.label))
+                    .collect();
+                assert_eq!(copies.len(), 3, "{}", n.label);
+                let mut dirs = Vec::new();
+                for q in copies {
+                    let (dx, dy) = (q.x - n.x, q.y - n.y);
+                    assert!((0.0035..0.0037).contains(&dx.hypot(dy)), "{}", q.label);
+                    dirs.push(((dx * 1e4).round() as i64, (dy * 1e4).round() as i64));
+                }
+                dirs.sort();
+                dirs.dedup();
+                assert_eq!(dirs.len(), 3, "{}: {dirs:?}", n.label);
+            }
+            let mut c = ExperimentConfig::with_layout(layout);
+            Budget::Quad.apply(layout, &mut c);
+            assert_eq!(Budget::of(&c, layout), Some(Budget::Quad));
+            // Half the double budget's epochs: the same optimizer steps.
+            assert_eq!(c.mtrnn.epochs, 1250);
+            assert_eq!(c.mtrnn.aggregate.as_ref().unwrap().epochs, 250);
+            let labels: Vec<String> = named.iter().map(|n| n.label.clone()).collect();
+            assert_eq!(c.trials.train_trial_positions, Some(labels));
+        }
     }
 
     #[test]
