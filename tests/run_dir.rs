@@ -65,14 +65,19 @@ fn run_killed_after(args: &[&str], event: &str) {
 }
 
 fn quick(out: &Path, extra: &[&str]) -> Report {
+    run_cli(out, &["--quick"], extra)
+}
+
+/// The CLI, quiet and without figures, into `out`, on `base` then `extra`.
+fn run_cli(out: &Path, base: &[&str], extra: &[&str]) -> Report {
     let mut args = vec![
         "fold_shirt",
-        "--quick",
         "--quiet",
         "--no-figures",
         "--out",
         out.to_str().unwrap(),
     ];
+    args.extend_from_slice(base);
     args.extend_from_slice(extra);
     main_with_args(args).unwrap().unwrap()
 }
@@ -439,17 +444,7 @@ mod fuzz {
 fn run_config(out: &Path, config: &ExperimentConfig, extra: &[&str]) -> Report {
     let file = out.with_extension("config.json");
     std::fs::write(&file, serde_json::to_string(config).unwrap()).unwrap();
-    let mut args = vec![
-        "fold_shirt",
-        "--quiet",
-        "--no-figures",
-        "--out",
-        out.to_str().unwrap(),
-        "--config",
-        file.to_str().unwrap(),
-    ];
-    args.extend_from_slice(extra);
-    main_with_args(args).unwrap().unwrap()
+    run_cli(out, &["--config", file.to_str().unwrap()], extra)
 }
 
 /// The CAE's loss logs in `out` other than `cae_loss.csv` (a fresh start's

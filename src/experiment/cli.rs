@@ -325,9 +325,7 @@ impl Args {
             // default is.
             c.data.arm_mask.get_or_insert(DEFAULT_MASK).margin_px = margin_px;
         }
-        if let Some(m) = self.image_mix_instructed {
-            c.trials.mix_image_instructed = Some(m);
-        }
+        c.trials.mix_image_instructed = self.image_mix_instructed.or(c.trials.mix_image_instructed);
         if let Some(b) = self.mtrnn_batch {
             c.mtrnn.batch_size = (b > 0).then_some(b);
         }

@@ -264,17 +264,19 @@ fn train_cae_once(
 }
 
 /// The loss log of training run `k`: `log` itself for the first, a
-/// sibling `*.run{k}.csv` for each restart until [`keep_run_log`] settles
-/// which one stays.
+/// sibling `{stem}.run{k}.csv` for each restart until [`keep_run_log`]
+/// settles which one stays.
 fn run_log(log: &std::path::Path, k: usize) -> std::path::PathBuf {
     if k == 0 {
         return log.to_path_buf();
     }
-    let stem = log
-        .file_stem()
-        .and_then(|s| s.to_str())
-        .unwrap_or("cae_loss");
-    log.with_file_name(format!("{stem}.run{k}.csv"))
+    log.with_file_name(format!("{}{k}.csv", run_log_prefix(log)))
+}
+
+/// The file-name prefix of the restarts' logs beside `log`: `{stem}.run`.
+fn run_log_prefix(log: &std::path::Path) -> String {
+    let stem = log.file_stem().and_then(|s| s.to_str());
+    format!("{}.run", stem.unwrap_or("cae_loss"))
 }
 
 /// Leaves the kept run's log at `log` (renamed over it, atomically) and
@@ -285,13 +287,7 @@ fn keep_run_log(log: &std::path::Path, keep: usize) -> Result<()> {
         std::fs::rename(&from, log)
             .with_context(|| format!("moving {} to {}", from.display(), log.display()))?;
     }
-    let stem = run_log(log, 1);
-    let prefix = stem
-        .file_name()
-        .and_then(|n| n.to_str())
-        .and_then(|n| n.strip_suffix("1.csv"))
-        .unwrap_or_default()
-        .to_string();
+    let prefix = run_log_prefix(log);
     let dir = log.parent().filter(|d| !d.as_os_str().is_empty());
     let dir = dir.unwrap_or(std::path::Path::new("."));
     for entry in std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))? {
@@ -304,7 +300,7 @@ fn keep_run_log(log: &std::path::Path, keep: usize) -> Result<()> {
             .strip_prefix(prefix.as_str())
             .and_then(|rest| rest.strip_suffix(".csv"))
             .is_some_and(|k| !k.is_empty() && k.bytes().all(|b| b.is_ascii_digit()));
-        if !prefix.is_empty() && is_run_log {
+        if is_run_log {
             std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
         }
     }
