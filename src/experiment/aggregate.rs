@@ -415,11 +415,18 @@ impl Experiment {
                 .context("a training sequence without segments")?
                 .instruction_steps;
             let world = &self.config.data.world;
-            let Some(motion) = relabel_motion(run, world, steps, a.relabel)? else {
+            let Some(mut motion) = relabel_motion(run, world, steps, a.relabel)? else {
                 unplanned += 1;
                 relabelled_seqs.push(seq.clone());
                 continue;
             };
+            if let Some(s) = self.shirt_frame()? {
+                // The demonstrator's joints, like the recorded ones, into
+                // the shirt's frame.
+                let p = &run.spec.position;
+                let to = super::frame::shift([p.x, p.y], s.reference);
+                super::frame::move_rows(&s.robot, &mut motion.0, &to, &run.spec.label)?;
+            }
             let r = relabelled(seq, run, &motion, i.normaliser)?;
             relabelled_seqs.push(match &weights {
                 Some(w) => r.with_channel_weights(w.clone())?,

@@ -154,6 +154,12 @@ pub struct Args {
     /// alone while the next subtask is chosen); the image mix elsewhere.
     #[arg(long)]
     pub image_mix_instructed: Option<f32>,
+    /// Learn and run the folds in the shirt's frame (`mtrnn.shirt_frame`):
+    /// the network's joints are those of a shirt at the mean training
+    /// position, moved by inverse kinematics to where the camera shows the
+    /// shirt (needs the arm mask's `background`, the default).
+    #[arg(long)]
+    pub shirt_frame: bool,
     /// Mask the robot's arms out of the camera frames or not (`off`): from
     /// the joint angles, the kinematic model and the head camera's
     /// calibration, every pixel an arm may cover shows what the camera
@@ -326,6 +332,7 @@ impl Args {
             c.data.arm_mask.get_or_insert(DEFAULT_MASK).margin_px = margin_px;
         }
         c.trials.mix_image_instructed = self.image_mix_instructed.or(c.trials.mix_image_instructed);
+        c.mtrnn.shirt_frame |= self.shirt_frame;
         if let Some(b) = self.mtrnn_batch {
             c.mtrnn.batch_size = (b > 0).then_some(b);
         }

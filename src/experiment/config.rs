@@ -235,6 +235,17 @@ pub struct MtrnnStage {
     /// features min-max scaled as they are.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub image_logit: bool,
+    /// Learn and generate the folds in the shirt's frame
+    /// ([`crate::experiment::frame`]): the training sequences' joints
+    /// moved (by the arms' inverse kinematics) to the folds of a shirt at
+    /// the mean training position, and in the trials the network's folds
+    /// moved to where the camera shows the shirt (located in the frame
+    /// without the arms the arm mask starts from; the blind ablation
+    /// locates nothing and folds at the reference place). Needs
+    /// `data.arm_mask` with `background`. False (the default, left out of
+    /// `config.json`): the robot's own joints, as in the paper.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub shirt_frame: bool,
     /// A second round of training on the trained ensemble's own camera
     /// features, relabelled by the demonstrator (in the spirit of DAgger,
     /// [`AggregateConfig`]). Default: [`AggregateConfig::default`]. Absent
@@ -481,6 +492,7 @@ impl ExperimentConfig {
                 kinematic_weight: 0.0,
                 io_to_io: false,
                 image_logit: false,
+                shirt_frame: false,
                 // A second round on the ensemble's own camera features
                 // (docs/experiment.md, *The policy's own frames in the
                 // data*): 1000 epochs at the paper's budget, which the
@@ -864,6 +876,9 @@ impl ExperimentConfig {
         }
         if let Some(m) = &d.arm_mask {
             check_real("data.arm_mask.margin_px", m.margin_px, 0.0, 50.0, true)?;
+        }
+        if self.mtrnn.shirt_frame && !d.arm_mask.is_some_and(|m| m.background) {
+            bail!("mtrnn.shirt_frame locates the shirt in the frame without the arms: it needs data.arm_mask with background true");
         }
         Ok(())
     }

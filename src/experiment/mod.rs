@@ -18,6 +18,7 @@ pub mod aggregate;
 pub mod cli;
 pub mod config;
 pub mod data;
+pub mod frame;
 pub mod models;
 pub mod report;
 pub mod ros;
@@ -105,6 +106,8 @@ pub struct Experiment {
     config: ExperimentConfig,
     options: RunOptions,
     tasks: TaskSet,
+    /// The shirt's frame, calibrated on first use ([`Experiment::shirt_frame`]).
+    shirt_frame: std::sync::OnceLock<frame::ShirtFrameSetup>,
 }
 
 /// The files of the report stage, besides `config.json`.
@@ -313,7 +316,33 @@ impl Experiment {
             config,
             options,
             tasks: TaskSet::table_one(),
+            shirt_frame: std::sync::OnceLock::new(),
         }
+    }
+
+    /// With [`MtrnnStage::shirt_frame`], the shirt's frame: the locator
+    /// calibrated on the training positions and the reference place;
+    /// `None` without it.
+    ///
+    /// # Errors
+    /// When the calibration fails.
+    pub fn shirt_frame(&self) -> Result<Option<&frame::ShirtFrameSetup>> {
+        if !self.config.mtrnn.shirt_frame {
+            return Ok(None);
+        }
+        if let Some(s) = self.shirt_frame.get() {
+            return Ok(Some(s));
+        }
+        let d = &self.config.data;
+        let setup = frame::ShirtFrameSetup::calibrate(&d.world, &d.train_positions)?;
+        println!(
+            "shirt frame: reference place ({:.4}, {:.4}) m; the locator's calibration error {:.2} mm RMS over the {} training positions",
+            setup.reference[0],
+            setup.reference[1],
+            setup.locator.residual() * 1e3,
+            d.train_positions.len()
+        );
+        Ok(Some(self.shirt_frame.get_or_init(|| setup)))
     }
 
     /// The settings.
@@ -371,6 +400,10 @@ impl Experiment {
         );
         models::add_features(&mut train, dim, &f_train)?;
         models::add_features(&mut test, dim, &f_test)?;
+        if let Some(s) = self.shirt_frame()? {
+            frame::to_shirt_frame(&mut train, &s.robot, s.reference)?;
+            frame::to_shirt_frame(&mut test, &s.robot, s.reference)?;
+        }
         let normaliser = models::fit_normaliser(&train, self.config.mtrnn.image_logit)?;
         normaliser.save(rd.path("normaliser.safetensors"))?;
         rd.wrote("normaliser.safetensors");
@@ -836,6 +869,8 @@ impl Experiment {
             max_joint_step,
             max_repeats: 2,
             single_threaded: false,
+            shirt_frame: self.shirt_frame()?,
+            camera_cut: false,
             arm_mask: c
                 .data
                 .arm_mask

@@ -264,6 +264,10 @@ pub struct TrialRun {
     /// starts; the first is the laid shirt) and after the last.
     #[serde(skip)]
     pub cloth: Vec<Snapshot>,
+    /// Where the camera showed the shirt `[x, y]` (m), when the network
+    /// runs in the shirt's frame with the camera on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub located: Option<[f64; 2]>,
 }
 
 /// The nominal (jitter-free) demonstration of `subtasks` from a fresh shirt
@@ -450,6 +454,11 @@ pub struct TrialRunner<'a> {
     /// Mask the arms out of every frame before it is encoded (the same
     /// mask as the training frames had), or not.
     pub arm_mask: Option<ArmMaskSetup>,
+    /// Run the network in the shirt's frame ([`super::frame`]), or not.
+    pub shirt_frame: Option<&'a super::frame::ShirtFrameSetup>,
+    /// The camera is cut off ([`TrialRunner::blind`]): nothing locates the
+    /// shirt either.
+    pub camera_cut: bool,
 }
 
 /// What a trial's [`controller::ArmMask`] needs besides the robot model:
@@ -534,6 +543,7 @@ impl TrialRunner<'_> {
         TrialRunner {
             mix_image: 1.0,
             mix_image_instructed: None,
+            camera_cut: true,
             robot: self.robot.clone(),
             ..*self
         }
@@ -552,7 +562,13 @@ impl TrialRunner<'_> {
         Ok((tx, Source::Channel(ChannelInstructions(src))))
     }
 
-    fn controller<C: TrialCell>(&self, cell: &C, source: Source) -> Result<CellController<C>> {
+    /// The trial's controller, and where the camera showed the shirt when
+    /// the network runs in the shirt's frame.
+    fn controller<C: TrialCell>(
+        &self,
+        cell: &C,
+        source: Source,
+    ) -> Result<(CellController<C>, Option<[f64; 2]>)> {
         let members = std::iter::once(self.models.mtrnn)
             .chain(self.models.members)
             .map(|m| MtrnnPolicy::new(m.clone(), InitialState::Learned(0)))
@@ -586,10 +602,22 @@ impl TrialRunner<'_> {
             Box::new(NextageSafety::new(self.robot.clone(), self.max_joint_step)),
             config,
         )?;
-        Ok(match self.arm_mask_for(cell)? {
+        let (mask, view) = self.arm_mask_for(cell)?;
+        let mut ctl = match mask {
             Some(mask) => ctl.with_frame_filter(Box::new(mask)),
             None => ctl,
-        })
+        };
+        let mut located = None;
+        if let Some(s) = self.shirt_frame {
+            if !self.camera_cut {
+                let view = view.context(
+                    "the shirt's frame locates the shirt in the view without the arms: data.arm_mask with background",
+                )?;
+                located = Some(s.locate(self.world, &view)?);
+            }
+            ctl = ctl.with_motor_frame(Box::new(s.frame(located)));
+        }
+        Ok((ctl, located))
     }
 
     /// Where the arms go for the view without them: the Nextage's OffPose
@@ -605,18 +633,20 @@ impl TrialRunner<'_> {
     }
 
     /// The trial's arm mask, started from the cell's view without the arms
-    /// when its settings say so; `None` without a mask.
-    fn arm_mask_for<C: TrialCell>(&self, cell: &C) -> Result<Option<ArmMask>> {
+    /// when its settings say so (that view too); `None` without a mask.
+    fn arm_mask_for<C: TrialCell>(&self, cell: &C) -> Result<(Option<ArmMask>, Option<Vec<u8>>)> {
         let Some(m) = &self.arm_mask else {
-            return Ok(None);
+            return Ok((None, None));
         };
         let mut mask = m.mask(&self.robot)?;
+        let mut view = None;
         if m.config.background {
             let mut safety = NextageSafety::new(self.robot.clone(), self.max_joint_step);
             let b = cell.background(&self.clear_view(), &mut mask, &mut safety)?;
             mask.start_from(&b).map_err(|e| anyhow::anyhow!(e.0))?;
+            view = Some(b);
         }
-        Ok(Some(mask))
+        Ok((Some(mask), view))
     }
 
     /// An open-ended run steered cycle by cycle: before each instruction
@@ -645,7 +675,7 @@ impl TrialRunner<'_> {
         let period = seg0.instruction_steps + seg0.behaviour_steps;
         let cell = SimCell::new(World::new(self.world.clone(), position)?);
         let (tx, source) = self.channel(&seg0)?;
-        let mut ctl = self.controller(&cell, source)?;
+        let (mut ctl, _) = self.controller(&cell, source)?;
         let vocabulary = self.tasks.vocabulary().clone();
         let mut run = InteractiveRun {
             cycles: Vec::new(),
@@ -664,7 +694,7 @@ impl TrialRunner<'_> {
                         );
                         let mut image = controller::Image::new(w, h, run.frames[0].clone())
                             .map_err(|e| anyhow::anyhow!(e.0))?;
-                        if let Some(mut mask) = self.arm_mask_for(&cell)? {
+                        if let (Some(mut mask), _) = self.arm_mask_for(&cell)? {
                             let state = controller::Robot::read(&mut cell.robot())
                                 .map_err(|e| anyhow::anyhow!(e.0))?;
                             mask.apply(&mut image.data, &state)
@@ -761,7 +791,7 @@ impl TrialRunner<'_> {
             let scripted = ScriptedInstructions(ScriptedSource::new(schedule.clone()));
             (None, Source::Scripted(scripted))
         };
-        let mut ctl = self.controller(cell, source)?;
+        let (mut ctl, located) = self.controller(cell, source)?;
         // After the controller's set-up, which may have moved the arms out
         // of view and back for the arm mask's background.
         let start = cell.snapshot()?;
@@ -772,7 +802,9 @@ impl TrialRunner<'_> {
             judge_plain(&mut judge, spec, &driven.snapshots)?
         };
         let errors = self.errors(spec, &seg0, ctl.telemetry().records())?;
-        self.assemble::<C>(spec, driven, verdict, errors, &ctl)
+        let mut run = self.assemble::<C>(spec, driven, verdict, errors, &ctl)?;
+        run.located = located;
+        Ok(run)
     }
 
     /// Runs the trial's subtasks one cycle each: decides the subtask (in a
@@ -991,6 +1023,7 @@ impl TrialRunner<'_> {
             segments: driven.segments,
             frames: driven.frames,
             cloth: driven.snapshots,
+            located: None,
         })
     }
 }

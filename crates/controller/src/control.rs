@@ -7,6 +7,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ControlError, DeviceError};
+use crate::frame::MotorFrame;
 use crate::mask::FrameFilter;
 use crate::telemetry::{StepRecord, Telemetry, Timings};
 use crate::traits::{
@@ -213,6 +214,7 @@ pub struct Controller<C, E, P, R, I, K> {
     telemetry: Telemetry,
     ended: bool,
     frame_filter: Option<Box<dyn FrameFilter>>,
+    motor_frame: Option<Box<dyn MotorFrame>>,
 }
 
 impl<C, E, P, R, I, K> Controller<C, E, P, R, I, K>
@@ -306,6 +308,7 @@ where
             telemetry: Telemetry::default(),
             ended: false,
             frame_filter: None,
+            motor_frame: None,
         })
     }
 
@@ -317,6 +320,16 @@ where
     /// into the first frame.
     pub fn with_frame_filter(mut self, filter: Box<dyn FrameFilter>) -> Self {
         self.frame_filter = Some(filter);
+        self
+    }
+
+    /// Runs the policy in another frame ([`MotorFrame`], for example the
+    /// shirt's: [`crate::MovedFrame`]): every measured state's joints go
+    /// through [`MotorFrame::to_policy`] before they enter the row, and
+    /// every proposed command's through [`MotorFrame::to_robot`] before the
+    /// safety filter. The telemetry's commands are the robot's.
+    pub fn with_motor_frame(mut self, frame: Box<dyn MotorFrame>) -> Self {
+        self.motor_frame = Some(frame);
         self
     }
 
@@ -456,7 +469,12 @@ where
     fn assemble(&mut self, t: usize, state: &RobotState) -> Result<Vec<f32>, ControlError> {
         let l = self.config.layout.clone();
         let mut row = vec![0.0f32; l.width()];
-        for (d, s) in row[l.joints.clone()].iter_mut().zip(&state.joints) {
+        let mut joints = state.joints.clone();
+        if let Some(f) = &mut self.motor_frame {
+            f.to_policy(&mut joints)
+                .map_err(Self::device("motor frame", t))?;
+        }
+        for (d, s) in row[l.joints.clone()].iter_mut().zip(&joints) {
             *d = *s as f32;
         }
         for (d, s) in row[l.grippers.clone()].iter_mut().zip(&state.grippers) {
@@ -538,10 +556,16 @@ where
                 step: t,
                 message,
             })?;
-        let proposed = Command {
+        let mut proposed = Command {
             joints: raw[l.joints.clone()].iter().map(|&v| v as f64).collect(),
             grippers: raw[l.grippers.clone()].iter().map(|&v| v as f64).collect(),
         };
+        if let Some(f) = &mut self.motor_frame {
+            if let Err(e) = f.to_robot(&mut proposed.joints) {
+                let _ = self.robot.command(last);
+                return Err(Self::device("motor frame", t)(e));
+            }
+        }
         let filtered = match self.safety.filter(last, &proposed) {
             Ok(f) => f,
             Err(message) => {

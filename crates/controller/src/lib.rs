@@ -96,6 +96,7 @@ mod clear;
 mod control;
 mod ensemble;
 mod error;
+mod frame;
 mod io;
 mod mask;
 pub mod monitor;
@@ -111,6 +112,7 @@ pub use control::{
 };
 pub use ensemble::Ensemble;
 pub use error::{ControlError, DeviceError};
+pub use frame::{ClothLocator, MotorFrame, MovedFrame, Palette};
 pub use io::atomic_write;
 pub use mask::{ArmMask, ArmMaskConfig, FrameFilter, PinholeCamera};
 pub use telemetry::{StepRecord, Telemetry, Timings};

@@ -88,7 +88,7 @@ pub use judge::{Comparison, Judge, OutcomeVerdict, SubtaskVerdict, SuccessCriter
 pub use record::{
     DatasetPlan, RecordOptions, SequenceRecord, SequenceSpec, SubtaskRecord, TABLE_ONE,
 };
-pub use render::{ArmView, CameraConfig, Image};
+pub use render::{scene_colours, ArmView, CameraConfig, Image};
 pub use shirt::{test_positions, training_positions, ShirtPosition, ShirtSpec};
 pub use subtask::Subtask;
 pub use world::{

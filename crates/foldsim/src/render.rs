@@ -484,6 +484,27 @@ fn principal_point(
     Ok((cx, cy))
 }
 
+/// The scene's colours as the head camera renders them: `(cloth, other)`,
+/// the cloth's four colours in every layer shade, and every colour that is
+/// not cloth (table, its edge, floor, wall, the robot's links, joints,
+/// hands and fingers). For telling the cloth apart in a frame
+/// (`controller::Palette`).
+pub fn scene_colours() -> (Vec<[u8; 3]>, Vec<[u8; 3]>) {
+    use colours::*;
+    let other = vec![
+        TABLE,
+        TABLE_EDGE,
+        FLOOR,
+        WALL,
+        LINK,
+        JOINT,
+        HAND,
+        FINGER_OPEN,
+        FINGER_CLOSED,
+    ];
+    (cloth_lut(), other)
+}
+
 /// The cloth's colours shaded by layer count: `MAX_COUNT + 1` shades for
 /// each of the four cloth colours.
 fn cloth_lut() -> Vec<[u8; 3]> {

@@ -55,10 +55,10 @@ pub use gripper::Gripper;
 pub use ik::{IkOptions, IkResult, IkTarget};
 pub use model::{Joint, JointKind, JointLimits, Link, LinkPoses, RobotModel, LIMIT_TOLERANCE};
 pub use nextage::{
-    mirror_arm, Arm, ArmAngles, DualArmAngles, NamedPose, Nextage, NextageFrames, NextageJoints,
-    Reachability, ToolError, ARM_DOF, BUNDLED_URDF, CHEST_JOINT, CHEST_LINK, DUAL_ARM_DOF,
-    FLOOR_BELOW_WAIST, HEAD_CAMERA_LINK, HEAD_CAMERA_OFFSET, HEAD_CAMERA_OPTICAL_RPY, HEAD_JOINTS,
-    HEAD_LINK, SIDE_MARGIN, TOOL_OFFSET, TOOL_RPY, WAIST,
+    mirror_arm, Arm, ArmAngles, DualArmAngles, MovedArms, NamedPose, Nextage, NextageFrames,
+    NextageJoints, Reachability, ToolError, ARM_DOF, BUNDLED_URDF, CHEST_JOINT, CHEST_LINK,
+    DUAL_ARM_DOF, FLOOR_BELOW_WAIST, HEAD_CAMERA_LINK, HEAD_CAMERA_OFFSET, HEAD_CAMERA_OPTICAL_RPY,
+    HEAD_JOINTS, HEAD_LINK, SIDE_MARGIN, TOOL_OFFSET, TOOL_RPY, WAIST,
 };
 pub use shape::{
     capsules_from_frames, finger_half_spacing, ArmPart, Capsule, FINGERTIP_PAST_TOOL,

@@ -374,6 +374,19 @@ impl ToolError {
     }
 }
 
+/// What [`Nextage::move_tools`] found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MovedArms {
+    /// The 12 arm angles, RARM then LARM.
+    pub arms: DualArmAngles,
+    /// The larger of the two arms' tool position errors (m).
+    pub position_error: f64,
+    /// The larger of the two arms' tool orientation errors (rad).
+    pub orientation_error: f64,
+    /// Both arms' IK converged.
+    pub converged: bool,
+}
+
 /// What [`Nextage::reachability`] found for a tool target.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Reachability {
@@ -786,6 +799,46 @@ impl Nextage {
         Ok(self
             .reachability(arm, target, None, 0.0, &IkOptions::default())?
             .reachable)
+    }
+
+    /// The 12 arm angles (chest at 0) that put both tool frames where
+    /// `motion` moves them: each tool pose `T` becomes `motion * T`, a rigid
+    /// motion of the whole workspace (for a shirt moved on the table, a
+    /// translation and a turn about the vertical). Each arm's full 6-D pose
+    /// is solved from `seed` (for a trajectory, the previous step's result,
+    /// so that the solution stays on one branch). Limits are respected; an
+    /// unreachable pose gives the solver's best, with its error in
+    /// [`MovedArms::position_error`] and `converged` false.
+    ///
+    /// # Errors
+    /// When an angle is not finite or the solver's settings are unusable.
+    pub fn move_tools(
+        &self,
+        arms: &DualArmAngles,
+        motion: &Isometry3<f64>,
+        seed: &DualArmAngles,
+    ) -> Result<MovedArms> {
+        let j = NextageJoints::from_arms(arms);
+        let s = NextageJoints::from_arms(seed);
+        let opts = IkOptions::default();
+        let mut out = NextageJoints::from_arms(arms);
+        let mut moved = MovedArms {
+            arms: *arms,
+            position_error: 0.0,
+            orientation_error: 0.0,
+            converged: true,
+        };
+        for arm in [Arm::Right, Arm::Left] {
+            let target = IkTarget::Pose(motion * self.tool_pose(arm, j.arm(arm), 0.0)?);
+            let r = self.solve_ik(arm, &target, s.arm(arm), 0.0, &opts)?;
+            let q = r.q_array::<ARM_DOF>().ok_or(Error::Empty("IK result"))?;
+            *out.arm_mut(arm) = q;
+            moved.position_error = moved.position_error.max(r.position_error);
+            moved.orientation_error = moved.orientation_error.max(r.orientation_error);
+            moved.converged &= r.converged;
+        }
+        moved.arms = out.arms();
+        Ok(moved)
     }
 
     /// Checks every joint against its limits (allowing

@@ -457,3 +457,58 @@ fn joint_error_to_tool_error() {
         Err(Error::NonFiniteAngle { .. })
     ));
 }
+
+#[test]
+fn move_tools_shifts_both_tool_frames_and_back() {
+    let r = robot();
+    let init = NamedPose::Initial.joints();
+    let opts = IkOptions::default();
+    // Both hands pointing down over the table, as in a fold.
+    let mut start = init;
+    for (arm, y) in [(Arm::Right, -0.12), (Arm::Left, 0.14)] {
+        let target = IkTarget::pointing_down(Point3::new(0.31, y, -0.12));
+        let res = r.solve_ik(arm, &target, init.arm(arm), 0.0, &opts).unwrap();
+        *start.arm_mut(arm) = res.q_array::<6>().unwrap();
+    }
+    let q = start.arms();
+    let before = r.tool_points(&q).unwrap();
+    let d = Vector3::new(0.04, -0.02, 0.0);
+    let there = r
+        .move_tools(&q, &Isometry3::translation(d.x, d.y, d.z), &q)
+        .unwrap();
+    assert!(there.converged, "{there:?}");
+    assert!(there.position_error <= 1e-6);
+    let after = r.tool_points(&there.arms).unwrap();
+    for k in 0..2 {
+        assert!(((after[k] - before[k]) - d).norm() < 1e-5, "arm {k}");
+    }
+    // The orientation is kept: a translation moves no axis.
+    for arm in Arm::BOTH {
+        let a = r.tool_pose(arm, q_arm(&q, arm), 0.0).unwrap();
+        let b = r.tool_pose(arm, q_arm(&there.arms, arm), 0.0).unwrap();
+        assert!(a.rotation.angle_to(&b.rotation) < 1e-5);
+    }
+    let back = r
+        .move_tools(
+            &there.arms,
+            &Isometry3::translation(-d.x, -d.y, -d.z),
+            &there.arms,
+        )
+        .unwrap();
+    assert!(back.converged);
+    for (a, b) in back.arms.iter().zip(&q) {
+        assert!((a - b).abs() < 1e-4, "{:?} against {q:?}", back.arms);
+    }
+    // An unreachable motion is reported, not hidden.
+    let far = r
+        .move_tools(&q, &Isometry3::translation(1.0, 0.0, 0.0), &q)
+        .unwrap();
+    assert!(!far.converged && far.position_error > 0.1, "{far:?}");
+    let nan = [f64::NAN; 12];
+    assert!(r.move_tools(&nan, &Isometry3::identity(), &q).is_err());
+}
+
+fn q_arm(q: &[f64; 12], arm: Arm) -> &[f64; 6] {
+    let s = &q[arm.index() * 6..arm.index() * 6 + 6];
+    s.try_into().unwrap()
+}
