@@ -192,6 +192,26 @@ fn the_wide_layout_runs_end_to_end_and_is_named_in_the_report() {
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(json["layout"], "wide");
     assert_eq!(json["blind_trials"], json["trials"]);
+    // The wide layout runs the network in the shirt's frame, unless told not.
+    assert!(config.mtrnn.shirt_frame);
+    assert!(json["shirt_frame"]["located_trials"].as_u64().unwrap() >= 1);
+    assert!(!ExperimentConfig::default().mtrnn.shirt_frame);
+    let off = dir.path().join("wide_off");
+    let args = [
+        "fold_shirt",
+        "--quick",
+        "--layout",
+        "wide",
+        "--no-shirt-frame",
+        "--quiet",
+        "--no-figures",
+        "--out",
+        off.to_str().unwrap(),
+    ];
+    main_with_args(args).unwrap().unwrap();
+    let config: ExperimentConfig =
+        serde_json::from_str(&std::fs::read_to_string(off.join("config.json")).unwrap()).unwrap();
+    assert!(!config.mtrnn.shirt_frame);
 }
 
 /// `--budget double` demonstrates each training position twice (the
@@ -635,4 +655,67 @@ fn relabelled_from_the_cloth_left(
         e.contains(&spec.label) && e.contains("one attempt each"),
         "{e}"
     );
+}
+
+/// `--shirt-frame` keys the MTRNN stage on it (the data and CAE stages
+/// are reused), locates the shirt in every sighted trial and reports how
+/// well, leaves the blind trials unlocated, and needs the arm mask's view
+/// without the arms.
+#[test]
+fn the_shirt_frame_is_keyed_located_and_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("sf");
+    let out_s = out.to_str().unwrap();
+    let base = [
+        "fold_shirt",
+        "--quick",
+        "--quiet",
+        "--no-figures",
+        "--out",
+        out_s,
+    ];
+    main_with_args(base).unwrap().unwrap();
+    let read = |f: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(out.join(f)).unwrap()).unwrap()
+    };
+    assert!(read("report.json").get("shirt_frame").is_none());
+    let cae_key = std::fs::read(out.join("cae.key.json")).unwrap();
+    let args = [&base[..], &["--shirt-frame"]].concat();
+    let report = main_with_args(args).unwrap().unwrap();
+    assert_eq!(
+        std::fs::read(out.join("cae.key.json")).unwrap(),
+        cae_key,
+        "the CAE is reused"
+    );
+    let key = read("mtrnn.key.json");
+    assert_eq!(key["settings"]["shirt_frame"], true, "{key}");
+    let config = read("config.json");
+    assert_eq!(config["mtrnn"]["shirt_frame"], true);
+    let sf = &read("report.json")["shirt_frame"];
+    let sighted = report.trials + report.train_trials;
+    assert!(
+        sf["located_trials"].as_u64().unwrap() as usize >= sighted,
+        "{sf}"
+    );
+    // The smoke configuration calibrates on two training positions only
+    // (ten views); the controller's own test measures the locator properly.
+    let worst = sf["located_max_error_mm"].as_f64().unwrap();
+    assert!(worst.is_finite() && worst < 10.0, "{sf}");
+    let trials = read("trials.json");
+    let mut unlocated = 0;
+    for t in trials.as_array().unwrap() {
+        let Some(l) = t["located"].as_array() else {
+            unlocated += 1;
+            continue;
+        };
+        let p = &t["spec"]["position"];
+        let dx = l[0].as_f64().unwrap() - p["x"].as_f64().unwrap();
+        let dy = l[1].as_f64().unwrap() - p["y"].as_f64().unwrap();
+        assert!(dx.hypot(dy) < 0.01, "{t}");
+    }
+    // The blind trials alone: no camera, no place.
+    assert_eq!(unlocated, report.blind_trials);
+    let e =
+        main_with_args([&base[..], &["--shirt-frame", "--arm-mask", "on"]].concat()).unwrap_err();
+    assert!(format!("{e:#}").contains("background"), "{e:#}");
 }

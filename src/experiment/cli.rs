@@ -158,8 +158,12 @@ pub struct Args {
     /// the network's joints are those of a shirt at the mean training
     /// position, moved by inverse kinematics to where the camera shows the
     /// shirt (needs the arm mask's `background`, the default).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "no_shirt_frame")]
     pub shirt_frame: bool,
+    /// The robot's own joints, as in the paper, also on the wide layout
+    /// (which runs in the shirt's frame by default).
+    #[arg(long)]
+    pub no_shirt_frame: bool,
     /// Mask the robot's arms out of the camera frames or not (`off`): from
     /// the joint angles, the kinematic model and the head camera's
     /// calibration, every pixel an arm may cover shows what the camera
@@ -332,7 +336,7 @@ impl Args {
             c.data.arm_mask.get_or_insert(DEFAULT_MASK).margin_px = margin_px;
         }
         c.trials.mix_image_instructed = self.image_mix_instructed.or(c.trials.mix_image_instructed);
-        c.mtrnn.shirt_frame |= self.shirt_frame;
+        c.mtrnn.shirt_frame = (c.mtrnn.shirt_frame || self.shirt_frame) && !self.no_shirt_frame;
         if let Some(b) = self.mtrnn_batch {
             c.mtrnn.batch_size = (b > 0).then_some(b);
         }

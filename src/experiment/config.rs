@@ -752,7 +752,11 @@ impl Layout {
 
     /// Sets the positions and the reach box of `c` to this layout, keeping
     /// the data budget `c` has ([`Budget::of`]; the paper's if its
-    /// positions are one's own).
+    /// positions are one's own). [`Layout::Wide`] also runs the network in
+    /// the shirt's frame ([`MtrnnStage::shirt_frame`], adopted for it by
+    /// look S of session 29 on the training patterns; `docs/experiment.md`,
+    /// *The fold in the shirt's frame*); the default layout leaves it as
+    /// `c` has it.
     pub fn apply(self, c: &mut ExperimentConfig) {
         let budget = Layout::of(c)
             .and_then(|l| Budget::of(c, l))
@@ -760,6 +764,9 @@ impl Layout {
         budget.apply(self, c);
         c.data.test_positions = self.test_positions();
         c.data.world.cell.reach_x = self.reach_x();
+        if self == Layout::Wide {
+            c.mtrnn.shirt_frame = true;
+        }
     }
 
     /// The layout whose positions `c` uses (every training position one of

@@ -345,6 +345,57 @@ pub struct Report {
     pub stage_times: StageTimes,
     /// Wall time of the whole run (s).
     pub wall_s: f64,
+    /// With the network in the shirt's frame (`mtrnn.shirt_frame`): the
+    /// reference place and how far from the shirt's true place the camera
+    /// located it; absent without.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shirt_frame: Option<ShirtFrameReport>,
+}
+
+/// [`Report::shirt_frame`].
+#[derive(Clone, Debug, Serialize)]
+pub struct ShirtFrameReport {
+    /// The place the network's folds are learnt at `[x, y]` (m).
+    pub reference: [f64; 2],
+    /// Trials in which the camera located the shirt (every sighted one).
+    pub located_trials: usize,
+    /// Mean distance from the located place to the true one (mm).
+    pub located_error_mm: f64,
+    /// The largest (mm).
+    pub located_max_error_mm: f64,
+    /// The largest in depth (x, mm).
+    pub located_max_error_x_mm: f64,
+    /// The largest sideways (y, mm).
+    pub located_max_error_y_mm: f64,
+}
+
+impl ShirtFrameReport {
+    /// From every trial that located the shirt; `None` when the settings
+    /// leave the shirt's frame off.
+    fn of(config: &super::ExperimentConfig, r: &super::Results) -> Option<ShirtFrameReport> {
+        if !config.mtrnn.shirt_frame {
+            return None;
+        }
+        let reference = super::frame::reference_place(&config.data.train_positions).ok()?;
+        let errors: Vec<[f64; 2]> = r
+            .all()
+            .filter_map(|t| {
+                let l = t.located?;
+                let p = &t.spec.position;
+                Some([(l[0] - p.x).abs() * 1e3, (l[1] - p.y).abs() * 1e3])
+            })
+            .collect();
+        let dist = |e: &[f64; 2]| e[0].hypot(e[1]);
+        let max = |f: &dyn Fn(&[f64; 2]) -> f64| errors.iter().map(f).fold(0.0, f64::max);
+        Some(ShirtFrameReport {
+            reference,
+            located_trials: errors.len(),
+            located_error_mm: mean(errors.iter().map(dist)),
+            located_max_error_mm: max(&dist),
+            located_max_error_x_mm: max(&|e| e[0]),
+            located_max_error_y_mm: max(&|e| e[1]),
+        })
+    }
 }
 
 /// What the report is made from.
@@ -485,6 +536,7 @@ pub fn build(i: &Inputs<'_>) -> Result<Report> {
         },
         stage_times: StageTimes::default(),
         wall_s: 0.0,
+        shirt_frame: ShirtFrameReport::of(i.config, r),
     })
 }
 
@@ -634,6 +686,17 @@ fn summary_table(s: &mut String, r: &Report) {
         "| test pattern blind (camera features cut off) | {}/{} | - |",
         r.blind_successes, r.blind_trials
     );
+    if let Some(sf) = &r.shirt_frame {
+        let _ = writeln!(
+            s,
+            "| shirt's frame: shirt located from the camera, mean / largest error (mm), {} trials | {} / {} (depth {}, sideways {}) | - |",
+            sf.located_trials,
+            f(sf.located_error_mm, 2),
+            f(sf.located_max_error_mm, 2),
+            f(sf.located_max_error_x_mm, 2),
+            f(sf.located_max_error_y_mm, 2)
+        );
+    }
     let pl = &r.placement;
     let _ = writeln!(
         s,

@@ -639,3 +639,57 @@ fn the_image_mix_while_instructed_applies_on_the_instructed_steps_only() {
     let e = bad.err().expect("a share of 1.5 is refused").to_string();
     assert!(e.contains("image while instructed"), "{e}");
 }
+
+/// With a motor frame, the policy sees the measured joints moved into its
+/// frame and its proposals are moved back before the safety filter: the
+/// robot's tool points are the policy's shifted by the frame's shift.
+#[test]
+fn a_motor_frame_moves_what_the_policy_sees_and_what_the_robot_is_sent() {
+    use nextage::nalgebra::Point3;
+    use nextage::{Arm, IkOptions, IkTarget, NamedPose, Nextage};
+    let robot = std::sync::Arc::new(Nextage::bundled().unwrap());
+    let mut start = NamedPose::Initial.joints();
+    for (arm, y) in [(Arm::Right, -0.12), (Arm::Left, 0.12)] {
+        let t = IkTarget::pointing_down(Point3::new(0.30, y, -0.12));
+        let r = robot
+            .solve_ik(arm, &t, start.arm(arm), 0.0, &IkOptions::default())
+            .unwrap();
+        *start.arm_mut(arm) = r.q_array::<6>().unwrap();
+    }
+    let q0 = start.arms();
+    let log = Rc::new(RefCell::new(Log::default()));
+    let mut fake = FakeRobot::new(12, log.clone());
+    fake.state.joints = q0.to_vec();
+    let d = [0.02, 0.01];
+    let mut c = build(
+        camera(),
+        drift(),
+        fake,
+        Zeros(3),
+        ManualClock::new(),
+        ControllerConfig::default(),
+    )
+    .with_motor_frame(Box::new(MovedFrame::shifted(robot.clone(), d)));
+    c.run(1).unwrap();
+    let seen: [f64; 12] = std::array::from_fn(|k| f64::from(c.telemetry().records()[0].input[k]));
+    let sent: [f64; 12] = log.borrow().commands[0].joints.clone().try_into().unwrap();
+    let (real, policy) = (
+        robot.tool_points(&q0).unwrap(),
+        robot.tool_points(&seen).unwrap(),
+    );
+    let proposed: [f64; 12] = std::array::from_fn(|k| seen[k] + 0.01);
+    let (out, want) = (
+        robot.tool_points(&sent).unwrap(),
+        robot.tool_points(&proposed).unwrap(),
+    );
+    for k in 0..2 {
+        let a = real[k] - policy[k];
+        let b = out[k] - want[k];
+        for (v, s) in [(a, "seen"), (b, "sent")] {
+            assert!(
+                (v.x - d[0]).abs() < 1e-4 && (v.y - d[1]).abs() < 1e-4 && v.z.abs() < 1e-4,
+                "{s}: arm {k} moved by {v:?}"
+            );
+        }
+    }
+}
