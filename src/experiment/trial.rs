@@ -603,21 +603,36 @@ impl TrialRunner<'_> {
             config,
         )?;
         let (mask, view) = self.arm_mask_for(cell)?;
-        let mut ctl = match mask {
+        let ctl = match mask {
             Some(mask) => ctl.with_frame_filter(Box::new(mask)),
             None => ctl,
         };
-        let mut located = None;
-        if let Some(s) = self.shirt_frame {
-            if !self.camera_cut {
-                let view = view.context(
-                    "the shirt's frame locates the shirt in the view without the arms: data.arm_mask with background",
-                )?;
-                located = Some(s.locate(self.world, &view)?);
-            }
-            ctl = ctl.with_motor_frame(Box::new(s.frame(located)));
-        }
-        Ok((ctl, located))
+        let Some((frame, located)) = self.shirt_frame_for(view.as_deref())? else {
+            return Ok((ctl, None));
+        };
+        Ok((ctl.with_motor_frame(Box::new(frame)), located))
+    }
+
+    /// With the shirt's frame, the trial's motor frame and where the
+    /// camera showed the shirt in `view` (the view without the arms);
+    /// with the camera cut off, the frame at the reference place and no
+    /// location.
+    fn shirt_frame_for(
+        &self,
+        view: Option<&[u8]>,
+    ) -> Result<Option<(controller::MovedFrame, Option<[f64; 2]>)>> {
+        let Some(s) = self.shirt_frame else {
+            return Ok(None);
+        };
+        let located = if self.camera_cut {
+            None
+        } else {
+            let view = view.context(
+                "the shirt's frame locates the shirt in the view without the arms: data.arm_mask with background",
+            )?;
+            Some(s.locate(self.world, view)?)
+        };
+        Ok(Some((s.frame(located), located)))
     }
 
     /// Where the arms go for the view without them: the Nextage's OffPose
