@@ -196,3 +196,88 @@ pub fn to_shirt_frame(dataset: &mut Dataset, robot: &Nextage, reference: [f64; 2
     dataset.set_group(ChannelLayout::JOINTS, &joints)?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nextage::nalgebra::Point3;
+    use nextage::{Arm, IkOptions, IkTarget, NamedPose};
+    use sequencer::{ObjectPosition, SequenceMeta, TaskSet};
+
+    /// Both hands pointing down over the table at `x`.
+    fn over_the_table(robot: &Nextage, x: f64) -> DualArmAngles {
+        let mut j = NamedPose::Initial.joints();
+        for (arm, y) in [(Arm::Right, -0.12), (Arm::Left, 0.12)] {
+            let t = IkTarget::pointing_down(Point3::new(x, y, -0.12));
+            let r = robot
+                .solve_ik(arm, &t, j.arm(arm), 0.0, &IkOptions::default())
+                .unwrap();
+            *j.arm_mut(arm) = r.q_array::<6>().unwrap();
+        }
+        j.arms()
+    }
+
+    fn dataset(position: Option<ObjectPosition>, rows: &[DualArmAngles]) -> Dataset {
+        let tasks = TaskSet::table_one();
+        let schedule = tasks.schedule("pattern1").unwrap();
+        let layout = ChannelLayout::nextage();
+        let (w, n) = (layout.width(), schedule.len());
+        let mut values = vec![0.5f32; n * w];
+        let joints = layout.range(ChannelLayout::JOINTS).unwrap();
+        for t in 0..n {
+            let q = &rows[t % rows.len()];
+            for (k, c) in joints.clone().enumerate() {
+                values[t * w + c] = q[k] as f32;
+            }
+        }
+        let mut seq = SequenceMeta::new(schedule);
+        if let Some(p) = position {
+            seq = seq.with_position(p);
+        }
+        let meta = sequencer::DatasetMeta {
+            layout,
+            sequences: vec![seq],
+            attributes: Default::default(),
+        };
+        Dataset::new(meta, values, None).unwrap()
+    }
+
+    #[test]
+    fn a_sequence_moves_to_the_reference_place_by_its_shirts_offset() {
+        let robot = Nextage::bundled().unwrap();
+        let rows = [over_the_table(&robot, 0.31), over_the_table(&robot, 0.33)];
+        let mut ds = dataset(Some(ObjectPosition::new("p4", 0.33, 0.02)), &rows);
+        let before = ds.group(ChannelLayout::JOINTS).unwrap();
+        to_shirt_frame(&mut ds, &robot, [0.30, 0.0]).unwrap();
+        let after = ds.group(ChannelLayout::JOINTS).unwrap();
+        for t in [0, 1, 100] {
+            let q = |v: &[f32]| -> DualArmAngles {
+                std::array::from_fn(|k| f64::from(v[t * DUAL_ARM_DOF + k]))
+            };
+            let (a, b) = (
+                robot.tool_points(&q(&before)).unwrap(),
+                robot.tool_points(&q(&after)).unwrap(),
+            );
+            for k in 0..2 {
+                let d = b[k] - a[k];
+                assert!(
+                    (d.x + 0.03).abs() < 2e-4 && (d.y + 0.02).abs() < 2e-4 && d.z.abs() < 2e-4,
+                    "step {t} arm {k}: moved by {d:?}"
+                );
+            }
+        }
+        // The other channels stay as they were.
+        assert_eq!(ds.group(ChannelLayout::GRIPPERS).unwrap()[0], 0.5);
+        // Without a shirt position there is nothing to move from.
+        let mut bare = dataset(None, &rows);
+        let e = to_shirt_frame(&mut bare, &robot, [0.30, 0.0]).unwrap_err();
+        assert!(e.to_string().contains("no shirt position"), "{e}");
+        assert!(reference_place(&[]).is_err());
+        let places = calibration_places(&[ShirtPosition::new("p1", 0.27, -0.01)]);
+        assert_eq!(places.len(), 5);
+        assert!(places
+            .iter()
+            .skip(1)
+            .all(|p| (p.x - 0.27).hypot(p.y + 0.01) < 0.0037));
+    }
+}
