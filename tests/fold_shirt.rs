@@ -171,21 +171,25 @@ fn the_wide_layout_runs_end_to_end_and_is_named_in_the_report() {
     ExperimentConfig::with_layout(wide).validate().unwrap();
 
     let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("wide");
-    let args = [
-        "fold_shirt",
-        "--quick",
-        "--layout",
-        "wide",
-        "--quiet",
-        "--no-figures",
-        "--out",
-        out.to_str().unwrap(),
-    ];
-    let report = main_with_args(args).unwrap().unwrap();
+    let run_wide = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let base = [
+            "fold_shirt",
+            "--quick",
+            "--layout",
+            "wide",
+            "--quiet",
+            "--no-figures",
+        ];
+        let args = [&base[..], extra, &["--out", out.to_str().unwrap()]].concat();
+        let report = main_with_args(args).unwrap().unwrap();
+        let config: ExperimentConfig =
+            serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap())
+                .unwrap();
+        (out, report, config)
+    };
+    let (out, report, config) = run_wide("wide", &[]);
     assert_eq!(report.layout, "wide");
-    let config: ExperimentConfig =
-        serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
     assert_eq!(config.data.train_positions, train[..2].to_vec());
     assert_eq!(config.data.world.cell.reach_x, wide.reach_x());
     let json: serde_json::Value =
@@ -196,21 +200,7 @@ fn the_wide_layout_runs_end_to_end_and_is_named_in_the_report() {
     assert!(config.mtrnn.shirt_frame);
     assert!(json["shirt_frame"]["located_trials"].as_u64().unwrap() >= 1);
     assert!(!ExperimentConfig::default().mtrnn.shirt_frame);
-    let off = dir.path().join("wide_off");
-    let args = [
-        "fold_shirt",
-        "--quick",
-        "--layout",
-        "wide",
-        "--no-shirt-frame",
-        "--quiet",
-        "--no-figures",
-        "--out",
-        off.to_str().unwrap(),
-    ];
-    main_with_args(args).unwrap().unwrap();
-    let config: ExperimentConfig =
-        serde_json::from_str(&std::fs::read_to_string(off.join("config.json")).unwrap()).unwrap();
+    let (_, _, config) = run_wide("wide_off", &["--no-shirt-frame"]);
     assert!(!config.mtrnn.shirt_frame);
 }
 

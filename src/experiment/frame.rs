@@ -15,7 +15,7 @@
 use std::sync::Arc;
 
 use anyhow::{ensure, Context, Result};
-use controller::{ClothLocator, Image, MovedFrame, Palette};
+use controller::{ClothLocator, Image, MotorFrame, MovedFrame, Palette};
 use foldsim::{ShirtPosition, World, WorldConfig};
 use nextage::nalgebra::Isometry3;
 use nextage::{DualArmAngles, Nextage, DUAL_ARM_DOF};
@@ -128,26 +128,27 @@ fn clear_view(world: &WorldConfig, robot: Arc<Nextage>, p: &ShirtPosition) -> Re
 }
 
 /// Moves a run of dual-arm joint rows so that both tool frames move by
-/// `motion`, each row's IK started from the previous row's result.
+/// `motion`, row by row through a [`MovedFrame`] (each row's IK started
+/// from the previous row's result, as in the trials).
 ///
 /// # Errors
 /// When a row cannot be moved to within 0.1 mm.
 pub fn move_rows(
-    robot: &Nextage,
+    robot: &Arc<Nextage>,
     rows: &mut [DualArmAngles],
     motion: &Isometry3<f64>,
     what: &str,
 ) -> Result<()> {
-    let mut seed: Option<DualArmAngles> = None;
+    let mut frame = MovedFrame::new(robot.clone(), *motion);
     for (t, q) in rows.iter_mut().enumerate() {
-        let moved = robot.move_tools(q, motion, seed.as_ref().unwrap_or(q))?;
+        frame
+            .to_robot(q)
+            .map_err(|e| anyhow::anyhow!("{what} step {t}: {e}"))?;
         ensure!(
-            moved.converged || moved.position_error <= MAX_MOVE_ERROR,
+            frame.worst_error() <= MAX_MOVE_ERROR,
             "{what} step {t}: the fold cannot be moved to the reference place (tool {:.2} mm off)",
-            moved.position_error * 1e3
+            frame.worst_error() * 1e3
         );
-        *q = moved.arms;
-        seed = Some(moved.arms);
     }
     Ok(())
 }
@@ -163,7 +164,11 @@ pub fn shift(from: [f64; 2], to: [f64; 2]) -> Isometry3<f64> {
 ///
 /// # Errors
 /// When a sequence has no shirt position or a row cannot be moved.
-pub fn to_shirt_frame(dataset: &mut Dataset, robot: &Nextage, reference: [f64; 2]) -> Result<()> {
+pub fn to_shirt_frame(
+    dataset: &mut Dataset,
+    robot: &Arc<Nextage>,
+    reference: [f64; 2],
+) -> Result<()> {
     let mut joints = dataset.group(ChannelLayout::JOINTS)?;
     let steps = dataset.steps();
     let width = joints.len() / (dataset.len() * steps).max(1);
@@ -244,7 +249,7 @@ mod tests {
 
     #[test]
     fn a_sequence_moves_to_the_reference_place_by_its_shirts_offset() {
-        let robot = Nextage::bundled().unwrap();
+        let robot = Arc::new(Nextage::bundled().unwrap());
         let rows = [over_the_table(&robot, 0.31), over_the_table(&robot, 0.33)];
         let mut ds = dataset(Some(ObjectPosition::new("p4", 0.33, 0.02)), &rows);
         let before = ds.group(ChannelLayout::JOINTS).unwrap();

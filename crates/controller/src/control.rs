@@ -469,12 +469,18 @@ where
     fn assemble(&mut self, t: usize, state: &RobotState) -> Result<Vec<f32>, ControlError> {
         let l = self.config.layout.clone();
         let mut row = vec![0.0f32; l.width()];
-        let mut joints = state.joints.clone();
-        if let Some(f) = &mut self.motor_frame {
-            f.to_policy(&mut joints)
-                .map_err(Self::device("motor frame", t))?;
-        }
-        for (d, s) in row[l.joints.clone()].iter_mut().zip(&joints) {
+        let mapped;
+        let joints = match &mut self.motor_frame {
+            Some(f) => {
+                let mut j = state.joints.clone();
+                f.to_policy(&mut j)
+                    .map_err(Self::device("motor frame", t))?;
+                mapped = j;
+                &mapped
+            }
+            None => &state.joints,
+        };
+        for (d, s) in row[l.joints.clone()].iter_mut().zip(joints) {
             *d = *s as f32;
         }
         for (d, s) in row[l.grippers.clone()].iter_mut().zip(&state.grippers) {
