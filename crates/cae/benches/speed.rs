@@ -22,7 +22,9 @@
 //! else detected) last, are `train_step_s=<median> encode_ms=<median>
 //! batch_encode_fps=<median> isa=<set> peak_gflops=<all cores>
 //! train_peak_frac=<train step / all-core peak> encode_peak_frac=<one
-//! frame / the peak of the threads it runs on> peak1_gflops=<1 core>`,
+//! frame / the peak of the threads it runs on> peak1_gflops=<1 core>
+//! portable_fp_ratio=<AVX2 + FMA multiply-add / the portable path's, 1
+//! core>` (the last field only where the CPU has AVX2 + FMA),
 //! `encode_ms` being the `FrameEncoder` figure.
 
 #[path = "../../../benches-common/peak.rs"]
@@ -416,9 +418,10 @@ fn last_line(
     );
     format!(
         "train_step_s={train_step_s:.4} encode_ms={ms:.3} batch_encode_fps={fps:.1} isa={level} \
-         peak_gflops={:.1} train_peak_frac={train_frac:.3} encode_peak_frac={:.3} peak1_gflops={:.1}",
+         peak_gflops={:.1} train_peak_frac={train_frac:.3} encode_peak_frac={:.3} peak1_gflops={:.1}{}",
         peak.all,
         enc_gflops / enc_peak,
-        peak.one
+        peak.one,
+        peak.fp_ratio_field()
     )
 }

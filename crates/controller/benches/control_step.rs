@@ -13,7 +13,9 @@
 //! lines, one per kernel set, the default (`MOTION_SWITCHING_ISA`, else
 //! detected) last, `p50_ms=<median over runs> p99_ms=<median over runs>
 //! isa=<set> peak_gflops=<all cores> peak_frac=<FLOPs per step at p50 /
-//! the peak of the threads the step uses> peak1_gflops=<1 core>`.
+//! the peak of the threads the step uses> peak1_gflops=<1 core>
+//! portable_fp_ratio=<AVX2 + FMA multiply-add / the portable path's, 1
+//! core>` (the last field only where the CPU has AVX2 + FMA).
 
 #[path = "../../../benches-common/peak.rs"]
 mod peak;
@@ -191,12 +193,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             format!("{cae_level}/{mtrnn_level}")
         };
         lines.push(format!(
-            "p50_ms={:.3} p99_ms={:.3} isa={isa} peak_gflops={:.1} peak_frac={:.4} peak1_gflops={:.1}",
+            "p50_ms={:.3} p99_ms={:.3} isa={isa} peak_gflops={:.1} peak_frac={:.4} peak1_gflops={:.1}{}",
             t.p50,
             t.p99,
             peak.all,
             rate / p,
-            peak.one
+            peak.one,
+            peak.fp_ratio_field()
         ));
     }
     if let Ok(l) = std::fs::read_to_string("/proc/loadavg") {

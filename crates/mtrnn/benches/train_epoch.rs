@@ -12,7 +12,9 @@
 //! `hand_ms=<median> candle_ms=<median> ratio=<candle/hand> isa=<set>
 //! peak_gflops=<all cores> peak_frac=<hand, all cores / all-core peak>
 //! peak1_gflops=<1 core> over_default=<time / the default set's>
-//! over_default1=<the same, 1 thread>`. The kernel sets take turns epoch
+//! over_default1=<the same, 1 thread> portable_fp_ratio=<AVX2 + FMA
+//! multiply-add / the portable path's, 1 core>` (the last field only
+//! where the CPU has AVX2 + FMA). The kernel sets take turns epoch
 //! by epoch, and `over_default` is the median over those pairs of
 //! epochs, so that a shared host's slow spells, which last seconds, hit
 //! both sides of each ratio alike.
@@ -234,11 +236,12 @@ fn main() {
                 "hand-written, {level:<8} / {default}: {over:.3} all cores, {over1:.3} 1 thread (median of the paired epochs)"
             );
             format!(
-                "hand_ms={h:.2} candle_ms={candle:.1} ratio={:.1} isa={level} peak_gflops={:.1} peak_frac={:.3} peak1_gflops={:.1} over_default={over:.3} over_default1={over1:.3}",
+                "hand_ms={h:.2} candle_ms={candle:.1} ratio={:.1} isa={level} peak_gflops={:.1} peak_frac={:.3} peak1_gflops={:.1} over_default={over:.3} over_default1={over1:.3}{}",
                 candle / h,
                 all,
                 rate(h) / all,
-                one
+                one,
+                peak.fp_ratio_field()
             )
         })
         .collect();
