@@ -23,7 +23,8 @@
 //! batch_encode_fps=<median> isa=<set> peak_gflops=<all cores>
 //! train_peak_frac=<train step / all-core peak> encode_peak_frac=<one
 //! frame / the peak of the threads it runs on> peak1_gflops=<1 core>
-//! portable_fp_ratio=<AVX2 + FMA multiply-add / the portable path's, 1
+//! encode_over_default=<the set's single-frame encode / the default's,
+//! median of rounds taking turns> portable_fp_ratio=<AVX2 + FMA multiply-add / the portable path's, 1
 //! core>` (the last field only where the CPU has AVX2 + FMA),
 //! `encode_ms` being the `FrameEncoder` figure.
 
@@ -334,10 +335,69 @@ fn main() {
         fast.batch_encode_fps,
     )));
     let train = (fast.train_step_s, train_gflops / train_peak);
-    let lines: Vec<String> = all.map(|r| last_line(&peak, encode, train, r)).collect();
+    let paired = paired_encodes(&fast_model, &frames, scale);
+    let lines: Vec<String> = all
+        .map(|r| {
+            let over = paired.get(&r.0).copied().unwrap_or(f64::NAN);
+            last_line(&peak, encode, train, r, over)
+        })
+        .collect();
     for line in lines {
         println!("{line}");
     }
+}
+
+/// Each kernel set's single-frame encode against the default's, taking
+/// turns: rounds of 20 encodes with each set's `FrameEncoder`, the ratio
+/// of the two rounds' times, the median over 50 rounds (x `scale`). A
+/// shared host's slow spells last seconds, so they hit both sides of each
+/// ratio alike, as the MTRNN bench's paired epochs do.
+fn paired_encodes(
+    cae: &Cae,
+    frames: &Frames<'_>,
+    scale: usize,
+) -> std::collections::BTreeMap<Isa, f64> {
+    let default = cae::set_isa(None);
+    let mut encoders: Vec<(Isa, FrameEncoder)> = Isa::available()
+        .into_iter()
+        .map(|level| {
+            cae::set_isa(Some(level));
+            (level, FrameEncoder::new(cae).expect("frame encoder"))
+        })
+        .collect();
+    cae::set_isa(None);
+    let frame = frames.frame(0).expect("frame");
+    let mut z = vec![0f32; encoders[0].1.dim()];
+    let mut round = |encoder: &mut FrameEncoder| {
+        let t = Instant::now();
+        for _ in 0..20 {
+            encoder.encode_rgb8(frame, &mut z).expect("encode");
+            std::hint::black_box(&z);
+        }
+        t.elapsed().as_secs_f64()
+    };
+    let mut ratios: Vec<Vec<f64>> = vec![Vec::new(); encoders.len()];
+    let at = encoders
+        .iter()
+        .position(|(l, _)| *l == default)
+        .expect("the default set is available");
+    for r in 0..=50 * scale {
+        let times: Vec<f64> = encoders.iter_mut().map(|(_, e)| round(e)).collect();
+        if r > 0 {
+            for (v, t) in ratios.iter_mut().zip(&times) {
+                v.push(t / times[at]);
+            }
+        }
+    }
+    let out: std::collections::BTreeMap<Isa, f64> = encoders
+        .iter()
+        .map(|(l, _)| *l)
+        .zip(ratios.into_iter().map(median))
+        .collect();
+    for (level, over) in &out {
+        println!("{level:<8}: single-frame encode {over:.3} x the {default} time (median of the paired rounds)");
+    }
+    out
 }
 
 /// For reference (not a target): the training step of the paper's
@@ -409,6 +469,7 @@ fn last_line(
     encode: f64,
     (train_step_s, train_frac): (f64, f64),
     (level, (ms, enc_threads), fps): (Isa, (f64, usize), f64),
+    over_default: f64,
 ) -> String {
     let (enc_peak, enc_name) = peak.for_threads(enc_threads);
     let enc_gflops = peak::gflops(encode, ms / 1e3);
@@ -418,7 +479,8 @@ fn last_line(
     );
     format!(
         "train_step_s={train_step_s:.4} encode_ms={ms:.3} batch_encode_fps={fps:.1} isa={level} \
-         peak_gflops={:.1} train_peak_frac={train_frac:.3} encode_peak_frac={:.3} peak1_gflops={:.1}{}",
+         peak_gflops={:.1} train_peak_frac={train_frac:.3} encode_peak_frac={:.3} peak1_gflops={:.1} \
+         encode_over_default={over_default:.3}{}",
         peak.all,
         enc_gflops / enc_peak,
         peak.one,
