@@ -3,9 +3,10 @@
 //!
 //! A `SIZE x SIZE` by `SIZE x SIZE` `f32` product through the `gemm` crate
 //! (its own kernels: AVX-512 where the CPU has it, else AVX2 + FMA),
-//! `2 SIZE^3` floating-point operations, the median of `RUNS` timed runs
-//! after two untimed ones; once on every core
-//! (`Parallelism::Rayon(cores)`) and once on one (`Parallelism::None`).
+//! `2 SIZE^3` floating-point operations, on every core
+//! (`Parallelism::Rayon(cores)`) and on one (`Parallelism::None`): the
+//! median of `RUNS` timed runs at the start and of five more at each
+//! [`Peak::resample`] the bench makes between its workloads.
 //! The `gemm` crate follows its own CPU detection, not
 //! `MOTION_SWITCHING_ISA`: the peak is the machine's, whatever kernels the
 //! bench itself runs.
@@ -24,8 +25,12 @@ const SIZE: usize = 1024;
 /// Timed runs per figure.
 const RUNS: usize = 15;
 
-/// Measured fp32 GEMM peaks.
-#[derive(Clone, Copy, Debug)]
+/// Measured fp32 GEMM peaks: the median of every sample taken so far, at
+/// the start ([`Peak::measure`]) and wherever the bench calls
+/// [`Peak::resample`] between its workloads, so that the yardstick is
+/// sampled over the same stretch of a shared host's ups and downs as the
+/// work it divides.
+#[derive(Clone, Debug)]
 pub struct Peak {
     /// All cores, GFLOP/s.
     pub all: f64,
@@ -33,29 +38,71 @@ pub struct Peak {
     pub one: f64,
     /// [`portable_fp_ratio`], where there is an AVX2 path to compare with.
     pub fp_ratio: Option<f64>,
+    /// Every all-core sample, GFLOP/s.
+    all_samples: Vec<f64>,
+    /// Every one-core sample, GFLOP/s.
+    one_samples: Vec<f64>,
 }
 
 impl Peak {
-    /// Measures both peaks (about a second) and prints them on one line,
-    /// then the [`portable_fp_ratio`] (another second) on the next.
+    /// Measures both peaks ([`RUNS`] samples each, about a second) and
+    /// prints them on one line, then the [`portable_fp_ratio`] (another
+    /// second) on the next.
     pub fn measure() -> Peak {
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let one = gemm_gflops(gemm::Parallelism::None);
-        let all = if cores > 1 {
-            gemm_gflops(gemm::Parallelism::Rayon(cores))
-        } else {
-            one
+        let mut peak = Peak {
+            all: 0.0,
+            one: 0.0,
+            fp_ratio: None,
+            all_samples: Vec::new(),
+            one_samples: Vec::new(),
         };
-        println!(
-            "fp32 GEMM peak (gemm crate, {SIZE}x{SIZE}x{SIZE}, median of {RUNS} [slowest, fastest]): \
-             all {cores} cores {:.1} [{:.1}, {:.1}] GFLOP/s, 1 core {:.1} [{:.1}, {:.1}] GFLOP/s",
-            all[1], all[0], all[2], one[1], one[0], one[2]
-        );
-        Peak {
-            all: all[1],
-            one: one[1],
-            fp_ratio: portable_fp_ratio(),
-        }
+        peak.sample(RUNS);
+        println!("fp32 GEMM peak at the start: {}", peak.describe());
+        peak.fp_ratio = portable_fp_ratio();
+        peak
+    }
+
+    /// Five more samples of each peak (a third of a second), the medians
+    /// updated.
+    pub fn resample(&mut self) {
+        self.sample(5);
+    }
+
+    /// Prints the peaks over every sample, for the figures that follow.
+    pub fn print_final(&self) {
+        println!("fp32 GEMM peak over the run: {}", self.describe());
+    }
+
+    fn sample(&mut self, runs: usize) {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let one = gemm_gflops(gemm::Parallelism::None, runs);
+        let all = if cores > 1 {
+            gemm_gflops(gemm::Parallelism::Rayon(cores), runs)
+        } else {
+            one.clone()
+        };
+        self.one_samples.extend(one);
+        self.all_samples.extend(all);
+        self.one = median_of(&self.one_samples);
+        self.all = median_of(&self.all_samples);
+    }
+
+    fn describe(&self) -> String {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let range = |v: &[f64]| {
+            let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+            let hi = v.iter().copied().fold(0.0, f64::max);
+            format!("[{lo:.1}, {hi:.1}]")
+        };
+        format!(
+            "gemm crate, {SIZE}x{SIZE}x{SIZE}, median of {} samples [slowest, fastest]: \
+             all {cores} cores {:.1} {} GFLOP/s, 1 core {:.1} {} GFLOP/s",
+            self.all_samples.len(),
+            self.all,
+            range(&self.all_samples),
+            self.one,
+            range(&self.one_samples)
+        )
     }
 
     /// ` portable_fp_ratio=<ratio>` for a bench's last line, or nothing
@@ -81,9 +128,21 @@ pub fn gflops(flops: f64, seconds: f64) -> f64 {
     flops / seconds / 1e9
 }
 
-/// GFLOP/s of the product with parallelism `par`: the slowest run, the
-/// median, the fastest.
-fn gemm_gflops(par: gemm::Parallelism) -> [f64; 3] {
+/// The median of `xs` (the mean of the middle two for an even count).
+fn median_of(xs: &[f64]) -> f64 {
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// GFLOP/s of `runs` timed products with parallelism `par`, after one
+/// untimed.
+fn gemm_gflops(par: gemm::Parallelism, runs: usize) -> Vec<f64> {
     let n = SIZE;
     let a: Vec<f32> = (0..n * n)
         .map(|i| ((i * 7 % 97) as f32) / 97.0 - 0.5)
@@ -92,7 +151,8 @@ fn gemm_gflops(par: gemm::Parallelism) -> [f64; 3] {
         .map(|i| ((i * 13 % 89) as f32) / 89.0 - 0.5)
         .collect();
     let mut c = vec![0f32; n * n];
-    let mut times: Vec<f64> = (0..RUNS + 2)
+    let flops = 2.0 * (n * n * n) as f64;
+    (0..runs + 1)
         .map(|_| {
             let t = Instant::now();
             // SAFETY: `a`, `b` and `c` are distinct `n * n` row-major
@@ -123,18 +183,10 @@ fn gemm_gflops(par: gemm::Parallelism) -> [f64; 3] {
                 )
             };
             std::hint::black_box(&mut c);
-            t.elapsed().as_secs_f64()
+            gflops(flops, t.elapsed().as_secs_f64())
         })
-        .skip(2)
-        .collect();
-    times.sort_by(f64::total_cmp);
-    let median = if RUNS % 2 == 1 {
-        times[RUNS / 2]
-    } else {
-        0.5 * (times[RUNS / 2 - 1] + times[RUNS / 2])
-    };
-    let flops = 2.0 * (n * n * n) as f64;
-    [times[RUNS - 1], median, times[0]].map(|t| gflops(flops, t))
+        .skip(1)
+        .collect()
 }
 
 /// Rounds of each multiply-add loop of [`portable_fp_ratio`] per timed run,
@@ -192,7 +244,7 @@ pub fn portable_fp_ratio() -> Option<f64> {
             fused.push(gflops(flops(12 * 8), t.elapsed().as_secs_f64()));
         }
         std::hint::black_box((acc4, acc8));
-        let (plain, fused) = (median(&plain[1..]), median(&fused[1..]));
+        let (plain, fused) = (median_of(&plain[1..]), median_of(&fused[1..]));
         println!(
             "multiply-add, 1 core: the portable path's instructions {plain:.1} GFLOP/s, AVX2 + FMA {fused:.1} GFLOP/s: portable_fp_ratio {:.2}",
             fused / plain
@@ -201,14 +253,6 @@ pub fn portable_fp_ratio() -> Option<f64> {
     }
     #[cfg(not(target_arch = "x86_64"))]
     None
-}
-
-/// The middle value (of an odd count).
-#[cfg(target_arch = "x86_64")]
-fn median(xs: &[f64]) -> f64 {
-    let mut v = xs.to_vec();
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
 }
 
 /// `acc[j] += x[j] * row`, lane by lane, for every row: 6 x 4-lane

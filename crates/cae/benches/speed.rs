@@ -280,7 +280,7 @@ fn main() {
     let scene = Scene::new(112, 112);
     let (pixels, _) = scene.stage_frames(BATCH_FRAMES.div_ceil(6), 1);
     let frames = Frames::new(&pixels, 112, 112, 3).expect("frames");
-    let peak = peak::Peak::measure();
+    let mut peak = peak::Peak::measure();
     let (train_flops, encode) = (train_step_flops(&config, BATCH), encode_flops(&config));
     let fast_model = Cae::new(config.clone(), 0).expect("model");
     // The FrameEncoder kernels under every other kernel set the CPU has,
@@ -294,11 +294,13 @@ fn main() {
             let label = format!("fast ({level})");
             let one = frame_encoder(&fast_model, &frames, scale, &label);
             let fps = batched(&fast_model, &frames, 15 * scale, &label);
+            peak.resample();
             (level, one, fps)
         })
         .collect();
     cae::set_isa(None);
     let fast = measure(&fast_model, &frames, scale, &format!("fast ({default})"));
+    peak.resample();
     batch_norm_step(&frames, scale);
     if with_stock {
         let mut stock_model = Cae::new(config, 0).expect("model");
@@ -317,6 +319,9 @@ fn main() {
         "max |fast - stock| feature difference on 4 frames: {diff:.2e}, |FrameEncoder - fast|: {enc_diff:.2e}; load average now {}",
         loadavg()
     );
+    let paired = paired_encodes(&fast_model, &frames, scale);
+    peak.resample();
+    peak.print_final();
     let threads = rayon::current_num_threads();
     let (train_peak, train_name) = peak.for_threads(threads);
     let train_gflops = peak::gflops(train_flops, fast.train_step_s);
@@ -335,7 +340,6 @@ fn main() {
         fast.batch_encode_fps,
     )));
     let train = (fast.train_step_s, train_gflops / train_peak);
-    let paired = paired_encodes(&fast_model, &frames, scale);
     let lines: Vec<String> = all
         .map(|r| {
             let over = paired.get(&r.0).copied().unwrap_or(f64::NAN);

@@ -136,7 +136,7 @@ fn control_loop(
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let runs = arg("--runs", 7);
     let steps = arg("--steps", 608);
-    let peak = peak::Peak::measure();
+    let mut peak = peak::Peak::measure();
     let world = World::new(WorldConfig::default(), &training_positions()[0])?;
     let cae = cae::Cae::new(cae::CaeConfig::default(), 1)?;
     let mtrnn = Mtrnn::<f32>::new(MtrnnConfig::default(), 1)?;
@@ -154,7 +154,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .filter(|&l| l != default_cae)
         .collect();
     levels.push(default_cae);
-    let mut lines = Vec::new();
+    let (mut lines, mut results) = (Vec::new(), Vec::new());
     for (i, &level) in levels.iter().enumerate() {
         let last = i + 1 == levels.len();
         let (cae_level, mtrnn_level) = if last {
@@ -165,6 +165,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         };
         println!("-- kernels: cae {cae_level}, mtrnn {mtrnn_level}");
         let t = control_loop(runs, steps, &world, (&cae, &mtrnn, &robot), &tasks)?;
+        peak.resample();
         for (name, v) in [
             "capture",
             "encode",
@@ -179,10 +180,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         // The step runs on this thread and, with it, the encoder's helper.
         let threads = cae::FrameEncoder::new(&cae)?.threads();
-        let (p, name) = peak.for_threads(threads);
         let rate = peak::gflops(flops, t.p50 / 1e3);
         println!(
-            "{:.2} MFLOP per step, {rate:.2} GFLOP/s at p50; peak_frac against the {name} peak ({threads} threads)",
+            "{:.2} MFLOP per step, {rate:.2} GFLOP/s at p50 ({threads} threads)",
             flops / 1e6
         );
         // One name when both crates run the same level (always, unless
@@ -192,10 +192,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         } else {
             format!("{cae_level}/{mtrnn_level}")
         };
+        results.push((t.p50, t.p99, isa, threads, rate));
+    }
+    // The fractions against the peak sampled over the whole run.
+    peak.print_final();
+    for (p50, p99, isa, threads, rate) in results {
+        let (p, name) = peak.for_threads(threads);
+        println!("{isa:<8}: peak_frac against the {name} peak ({threads} threads)");
         lines.push(format!(
-            "p50_ms={:.3} p99_ms={:.3} isa={isa} peak_gflops={:.1} peak_frac={:.4} peak1_gflops={:.1}{}",
-            t.p50,
-            t.p99,
+            "p50_ms={p50:.3} p99_ms={p99:.3} isa={isa} peak_gflops={:.1} peak_frac={:.4} peak1_gflops={:.1}{}",
             peak.all,
             rate / p,
             peak.one,

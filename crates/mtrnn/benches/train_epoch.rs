@@ -147,7 +147,7 @@ struct Times {
 /// Five rounds, each of 30 all-core and 10 one-thread epochs per kernel
 /// set (taking turns) and 3 + 3 candle epochs on one and on the default
 /// threads.
-fn measure(data: &[Sequence<f32>], levels: &[Isa]) -> Times {
+fn measure(data: &[Sequence<f32>], levels: &[Isa], peak: &mut peak::Peak) -> Times {
     let rounds = 5;
     let mut hand = vec![Vec::new(); levels.len()];
     let mut hand1 = vec![Vec::new(); levels.len()];
@@ -155,6 +155,7 @@ fn measure(data: &[Sequence<f32>], levels: &[Isa]) -> Times {
     // Interleave the variants so that machine noise hits them alike.
     let prev = std::env::var("RAYON_NUM_THREADS").ok();
     for _ in 0..rounds {
+        peak.resample();
         for (all, t) in hand.iter_mut().zip(time_hand(data, levels, 0, 30)) {
             all.extend(t);
         }
@@ -180,7 +181,7 @@ fn measure(data: &[Sequence<f32>], levels: &[Isa]) -> Times {
 fn main() {
     let data = data();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let peak = peak::Peak::measure();
+    let mut peak = peak::Peak::measure();
     let flops = epoch_flops(
         &Mtrnn::<f32>::new(MtrnnConfig::default(), 1).unwrap(),
         &data,
@@ -202,7 +203,8 @@ fn main() {
         hand1,
         c1,
         cd,
-    } = measure(&data, &levels);
+    } = measure(&data, &levels, &mut peak);
+    peak.print_final();
     let (m1, md) = (median(c1), median(cd));
     println!("candle autograd, 1 thread       : median {m1:.1} ms");
     println!("candle autograd, default threads: median {md:.1} ms");
