@@ -16,9 +16,12 @@
 //! hour, whatever the kernel.
 //!
 //! Included by each bench with
-//! `#[path = "../../../benches-common/peak.rs"] mod peak;`.
+//! `#[path = "../../../benches-common/peak.rs"] mod peak;`, beside
+//! `benches-common/stats.rs` as `mod stats`.
 
 use std::time::Instant;
+
+use super::stats::median;
 
 /// Side of the square matrices.
 const SIZE: usize = 1024;
@@ -83,8 +86,8 @@ impl Peak {
         };
         self.one_samples.extend(one);
         self.all_samples.extend(all);
-        self.one = median_of(&self.one_samples);
-        self.all = median_of(&self.all_samples);
+        self.one = median(self.one_samples.clone());
+        self.all = median(self.all_samples.clone());
     }
 
     fn describe(&self) -> String {
@@ -126,18 +129,6 @@ impl Peak {
 /// GFLOP/s of `flops` operations done in `seconds`.
 pub fn gflops(flops: f64, seconds: f64) -> f64 {
     flops / seconds / 1e9
-}
-
-/// The median of `xs` (the mean of the middle two for an even count).
-fn median_of(xs: &[f64]) -> f64 {
-    let mut v = xs.to_vec();
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
 }
 
 /// GFLOP/s of `runs` timed products with parallelism `par`, after one
@@ -244,7 +235,7 @@ pub fn portable_fp_ratio() -> Option<f64> {
             fused.push(gflops(flops(12 * 8), t.elapsed().as_secs_f64()));
         }
         std::hint::black_box((acc4, acc8));
-        let (plain, fused) = (median_of(&plain[1..]), median_of(&fused[1..]));
+        let (plain, fused) = (median(plain[1..].to_vec()), median(fused[1..].to_vec()));
         println!(
             "multiply-add, 1 core: the portable path's instructions {plain:.1} GFLOP/s, AVX2 + FMA {fused:.1} GFLOP/s: portable_fp_ratio {:.2}",
             fused / plain
