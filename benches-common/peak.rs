@@ -190,14 +190,17 @@ const FP_ROWS: usize = 1024;
 /// path compiles to (the build's baseline target: on x86-64, SSE2's four
 /// lanes, the multiply and the add rounded apart as the portable kernels
 /// do) over AVX2 + FMA's (eight lanes, one fused instruction): the ratio
-/// by which the portable path must trail the AVX2 one on work bound by its
-/// multiplies and adds, however good its loops (work bound elsewhere, by
-/// memory or by bookkeeping both paths share, can come closer). The loops are a GEMM's inner loop at its
-/// simplest: accumulators in registers, operands loaded from rows in L1;
-/// the portable side takes the faster of two forms (a register operand
-/// copied before each multiply, or each multiply's operand loaded fresh).
-/// The median of five runs each, taking turns, after one round to warm up. `None` where the CPU has no AVX2 + FMA (there is
-/// nothing to compare with) or the target is not x86-64.
+/// by which the portable path must trail the AVX2 one on work bound by
+/// its multiplies and adds, however good its loops (work bound elsewhere,
+/// by memory or by bookkeeping both paths share, can come closer).
+///
+/// The loops are a GEMM's inner loop at its simplest: accumulators in
+/// registers, operands loaded from rows in L1; the portable side takes
+/// the faster of two forms (a register operand copied before each
+/// multiply, or each multiply's operand loaded fresh). The median of five
+/// runs each, taking turns, after one round to warm up. `None` where the
+/// CPU has no AVX2 + FMA (there is nothing to compare with) or the target
+/// is not x86-64.
 pub fn portable_fp_ratio() -> Option<f64> {
     #[cfg(target_arch = "x86_64")]
     {

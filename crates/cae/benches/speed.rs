@@ -24,8 +24,9 @@
 //! train_peak_frac=<train step / all-core peak> encode_peak_frac=<one
 //! frame / the peak of the threads it runs on> peak1_gflops=<1 core>
 //! encode_over_default=<the set's single-frame encode / the default's,
-//! median of rounds taking turns> portable_fp_ratio=<AVX2 + FMA multiply-add / the portable path's, 1
-//! core>` (the last field only where the CPU has AVX2 + FMA),
+//! median of rounds taking turns> portable_fp_ratio=<AVX2 + FMA
+//! multiply-add / the portable path's, 1 core>` (the last field only
+//! where the CPU has AVX2 + FMA),
 //! `encode_ms` being the `FrameEncoder` figure.
 
 #[path = "../../../benches-common/peak.rs"]
