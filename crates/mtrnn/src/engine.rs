@@ -135,6 +135,10 @@ pub(crate) fn forward<T: Float>(
         first_inputs(model, ws, seqs, noise);
     }
 
+    let chan64: Vec<Option<Vec<f64>>> = seqs
+        .iter()
+        .map(|seq| channel_weights(loss_w, seq.channel_weights(), |w| w.to_f64()))
+        .collect();
     let mut sse = 0.0f64;
     for s in 1..=steps {
         advance(model, ws, s, bc);
@@ -143,7 +147,8 @@ pub(crate) fn forward<T: Float>(
             let yb = &ws.y[s * row + b * np..s * row + (b + 1) * np];
             let valid = s < seq.len();
             if valid {
-                add_error(&mut sse, seq, s, &yb[..n_io], loss_w);
+                let w_s = seq.step_weight(s).to_f64();
+                add_error(&mut sse, &yb[..n_io], seq.row(s), chan64[b].as_deref(), w_s);
             }
             if s < steps {
                 let xb = &mut ws.x[s * row + b * np..s * row + (b + 1) * np];
@@ -199,22 +204,43 @@ fn advance<T: Float>(model: &Mtrnn<T>, ws: &mut Workspace<T>, s: usize, bc: usiz
         );
         T::leak_row(&d.a, up, &d.beta, uc);
     }
-    let ys = &mut ws.y[s * row..(s + 1) * row];
-    ys.copy_from_slice(&ws.u_cur);
-    T::sigmoid_inplace(ys);
+    T::sigmoid_into(&ws.u_cur, &mut ws.y[s * row..(s + 1) * row]);
 }
 
-/// Adds the weighted squared error of the IO outputs `y` at step `s` of
-/// `seq` to `sse`, channel by channel in order (the group's, the
-/// sequence's channel and the step's weights multiplied).
-fn add_error<T: Float>(sse: &mut f64, seq: &Sequence<T>, s: usize, y: &[T], loss_w: Option<&[T]>) {
-    let o = seq.row(s);
-    let ws_t = seq.step_weight(s).to_f64();
-    let cw = seq.channel_weights();
-    for (k, (&yk, &ok)) in y.iter().zip(o).enumerate() {
-        let e = (yk - ok).to_f64();
-        let w = loss_w.map_or(1.0, |w| w[k].to_f64()) * cw.map_or(1.0, |c| c[k].to_f64()) * ws_t;
-        *sse += w * e * e;
+/// The loss weight of each IO channel of one sequence, in `U`: the
+/// group's weight (`loss_w`) times the sequence's own (`seq_w`), each 1
+/// where absent (`None` when both are absent). The loss at step `s`
+/// weighs channel `k` by this times the step's weight, in that order.
+fn channel_weights<T: Float, U: Copy + std::ops::Mul<Output = U>>(
+    loss_w: Option<&[T]>,
+    seq_w: Option<&[T]>,
+    cast: impl Fn(T) -> U,
+) -> Option<Vec<U>> {
+    match (loss_w, seq_w) {
+        (None, None) => None,
+        (Some(w), None) | (None, Some(w)) => Some(w.iter().map(|&v| cast(v)).collect()),
+        (Some(l), Some(c)) => Some(l.iter().zip(c).map(|(&a, &b)| cast(a) * cast(b)).collect()),
+    }
+}
+
+/// Adds the weighted squared error of the IO outputs `y` against the
+/// observation `o` to `sse`, channel by channel in order: channel `k`
+/// weighs `chan[k] * w_s` ([`channel_weights`] and the step's weight;
+/// `w_s` alone without channel weights).
+fn add_error<T: Float>(sse: &mut f64, y: &[T], o: &[T], chan: Option<&[f64]>, w_s: f64) {
+    match chan {
+        Some(c) => {
+            for ((&yk, &ok), &ck) in y.iter().zip(o).zip(c) {
+                let e = (yk - ok).to_f64();
+                *sse += ck * w_s * e * e;
+            }
+        }
+        None => {
+            for (&yk, &ok) in y.iter().zip(o) {
+                let e = (yk - ok).to_f64();
+                *sse += w_s * e * e;
+            }
+        }
     }
 }
 
@@ -271,10 +297,11 @@ pub(crate) fn backward<T: Float>(
     }
     resize(&mut ws.delta, steps * row);
     ws.gu_next.iter_mut().for_each(|v| *v = T::ZERO);
-    let loss = Loss {
-        weights: loss_w,
-        two_scale: scale + scale,
-    };
+    let chan: Vec<Option<Vec<T>>> = seqs
+        .iter()
+        .map(|seq| channel_weights(loss_w, seq.channel_weights(), |w| w))
+        .collect();
+    let two_scale = scale + scale;
 
     for s in (1..=steps).rev() {
         let has_next = s < steps;
@@ -288,8 +315,16 @@ pub(crate) fn backward<T: Float>(
             let yb = &ws.y[s * row + b * np..s * row + (b + 1) * np];
             let gxb = has_next.then(|| &ws.gx[b * np..(b + 1) * np]);
             let g = &mut ws.g[..np];
-            let input = grads.input.get_mut(b).map(Vec::as_mut_slice);
-            output_grad(g, yb, gxb, (seq, s), r, &loss, input, (n_io, n));
+            let target = (s < seq.len()).then(|| (seq.row(s), seq.step_weight(s)));
+            let input = match (grads.input.get_mut(b), target) {
+                (Some(v), Some(_)) => Some(&mut v[s * n_io..(s + 1) * n_io]),
+                _ => None,
+            };
+            let loss = Loss {
+                chan: chan[b].as_deref(),
+                two_scale,
+            };
+            output_grad(g, yb, gxb, target, r, &loss, input, (n_io, n));
             let db = &mut ws.delta[(s - 1) * row + b * np..(s - 1) * row + (b + 1) * np];
             T::adjoint_row(
                 g,
@@ -307,9 +342,10 @@ pub(crate) fn backward<T: Float>(
     weight_grads(model, ws, grads);
 }
 
-/// The loss's per-channel weights (`None`: all 1) and twice its scale.
+/// One sequence's loss: its channel weights ([`channel_weights`]; `None`:
+/// all 1) and twice the loss's scale.
 struct Loss<'a, T> {
-    weights: Option<&'a [T]>,
+    chan: Option<&'a [T]>,
     two_scale: T,
 }
 
@@ -324,52 +360,69 @@ fn reset_grads<T: Float>(grads: &mut ChunkGrads<T>, n_w: usize, np: usize, row: 
 }
 
 /// The gradient `g` reaching one sequence's `y(s)`, unit by unit: the loss
-/// term while `s` is within the sequence, plus what `x(s)` passes back
-/// from the next step (`gxb`, `None` at the last step), the IO units' a
-/// share `r` of it (the rest went to the observed input). With `input`,
-/// the observed value's gradient at `s` (as target and as input) is
-/// written there too.
+/// term while `s` is within the sequence (`target`: the observation `o(s)`
+/// and the step's weight), plus what `x(s)` passes back from the next step
+/// (`gxb`, `None` at the last step), the IO units' a share `r` of it (the
+/// rest went to the observed input). With `input` (given only while `s` is
+/// within the sequence), the observed value's gradient at `s` (as target
+/// and as input) is written there too. Each loop runs over whole slices
+/// with no branch inside, so that it vectorises; every element is the
+/// expression it always was (`2 scale (c w_s) (y - o) + r gx`, rounded in
+/// that order).
 #[allow(clippy::too_many_arguments)]
 #[inline]
 fn output_grad<T: Float>(
     g: &mut [T],
     yb: &[T],
     gxb: Option<&[T]>,
-    (seq, s): (&Sequence<T>, usize),
+    target: Option<(&[T], T)>,
     r: &[T],
     loss: &Loss<'_, T>,
-    mut input: Option<&mut [T]>,
+    input: Option<&mut [T]>,
     (n_io, n): (usize, usize),
 ) {
-    let valid = s < seq.len();
-    let w_s = seq.step_weight(s);
-    let cw = seq.channel_weights();
-    for k in 0..n_io {
-        // Loss term: y(s) is compared with o(s) while s < len.
-        let mut g_loss = T::ZERO;
-        if valid {
-            let w = loss.weights.map_or(T::ONE, |w| w[k]) * cw.map_or(T::ONE, |c| c[k]) * w_s;
-            g_loss = loss.two_scale * w * (yb[k] - seq.row(s)[k]);
+    let (gi, rest) = g.split_at_mut(n_io);
+    let (gc, pad) = rest.split_at_mut(n - n_io);
+    let (y, r, ts) = (&yb[..n_io], &r[..n_io], loss.two_scale);
+    // The loss term, into `gi`.
+    match (target, loss.chan) {
+        (Some((o, w_s)), Some(c)) => {
+            for (((gk, &yk), &ok), &ck) in gi.iter_mut().zip(y).zip(o).zip(c) {
+                *gk = ts * (ck * w_s) * (yk - ok);
+            }
         }
-        let mut gk = g_loss;
-        if let Some(gxb) = gxb {
-            gk += r[k] * gxb[k];
+        (Some((o, w_s)), None) => {
+            for ((gk, &yk), &ok) in gi.iter_mut().zip(y).zip(o) {
+                *gk = ts * w_s * (yk - ok);
+            }
         }
-        if let (Some(input), true) = (input.as_deref_mut(), valid) {
-            // o(s) is both the target at s and (a share 1-r of) the input at s.
-            let g_in = match gxb {
-                Some(gxb) => (T::ONE - r[k]) * gxb[k],
-                None => T::ZERO,
-            };
-            input[s * n_io + k] = g_in - g_loss;
+        (None, _) => gi.fill(T::ZERO),
+    }
+    if let Some(input) = input {
+        // o(s) is both the target at s and (a share 1-r of) the input at s.
+        match gxb {
+            Some(gx) => {
+                for (((ik, &gl), &rk), &xk) in input.iter_mut().zip(&*gi).zip(r).zip(gx) {
+                    *ik = (T::ONE - rk) * xk - gl;
+                }
+            }
+            None => {
+                for (ik, &gl) in input.iter_mut().zip(&*gi) {
+                    *ik = T::ZERO - gl;
+                }
+            }
         }
-        g[k] = gk;
     }
     match gxb {
-        Some(gxb) => g[n_io..n].copy_from_slice(&gxb[n_io..n]),
-        None => g[n_io..n].fill(T::ZERO),
+        Some(gx) => {
+            for ((gk, &rk), &xk) in gi.iter_mut().zip(r).zip(gx) {
+                *gk += rk * xk;
+            }
+            gc.copy_from_slice(&gx[n_io..n]);
+        }
+        None => gc.fill(T::ZERO),
     }
-    g[n..].fill(T::ZERO);
+    pad.fill(T::ZERO);
 }
 
 /// `dL/dU(0)` (through the leak and, for the context units, through X(0))
