@@ -76,6 +76,13 @@ pub trait Float:
     /// between them, so every [`Isa`] gives bit-identical results.
     fn sigmoid_inplace(xs: &mut [Self]);
 
+    /// The logistic sigmoid of `src` into `dst` (the same length): the
+    /// values of [`Float::sigmoid_inplace`] on a copy, in one pass.
+    fn sigmoid_into(src: &[Self], dst: &mut [Self]) {
+        dst.copy_from_slice(src);
+        Self::sigmoid_inplace(dst);
+    }
+
     /// One row of the leaky integrators' adjoint, element by element:
     /// `gu[k] = g[k] * y[k] * (1 - y[k]) + a[k] * gn[k]` and
     /// `d[k] = beta[k] * gu[k]`, for `k < gu.len()` (every other slice at
@@ -620,6 +627,9 @@ mod x86 {
     }
 
     per_level!(super::sigmoid_f32_portable => sigmoid_avx512, sigmoid_avx2(xs: &mut [f32]));
+    per_level!(super::sigmoid_into_f32_portable => sigmoid_into_avx512, sigmoid_into_avx2(
+        src: &[f32], dst: &mut [f32]
+    ));
     per_level!(super::adjoint_row_portable => adjoint_row_avx512, adjoint_row_avx2(
         g: &[f32], y: &[f32], a: &[f32], gn: &[f32], beta: &[f32], gu: &mut [f32], d: &mut [f32]
     ));
@@ -847,6 +857,18 @@ fn sigmoid_f32_portable(xs: &mut [f32]) {
 }
 
 #[inline(always)]
+fn sigmoid_into_f32_portable(src: &[f32], dst: &mut [f32]) {
+    assert_eq!(
+        src.len(),
+        dst.len(),
+        "sigmoid_into: slices of unequal length"
+    );
+    for (d, &x) in dst.iter_mut().zip(src) {
+        *d = 1.0 / (1.0 + exp_f32(-x));
+    }
+}
+
+#[inline(always)]
 fn adjoint_row_portable<T: Float>(
     g: &[T],
     y: &[T],
@@ -931,6 +953,15 @@ impl Float for f32 {
 
     fn sigmoid_inplace(xs: &mut [Self]) {
         by_level!(sigmoid_f32_portable, sigmoid_avx512, sigmoid_avx2, (xs))
+    }
+
+    fn sigmoid_into(src: &[Self], dst: &mut [Self]) {
+        by_level!(
+            sigmoid_into_f32_portable,
+            sigmoid_into_avx512,
+            sigmoid_into_avx2,
+            (src, dst)
+        )
     }
 
     fn adjoint_row(

@@ -274,8 +274,10 @@ fn the_variable_picks_the_default() {
     }
 }
 
-/// The element-wise row kernels of the adjoint and the leak give the same
-/// bits under every kernel set, at lengths that leave vector remainders.
+/// The element-wise row kernels of the adjoint and the leak, and the
+/// sigmoid in place and into another slice, give the same bits under every
+/// kernel set (the two sigmoids the same as each other), at lengths that
+/// leave vector remainders.
 #[test]
 fn row_kernels_are_bit_identical_across_kernel_sets() {
     use mtrnn::Float;
@@ -290,8 +292,17 @@ fn row_kernels_are_bit_identical_across_kernel_sets() {
             let (mut gu, mut d, mut u) = (vec![0f32; n], vec![0f32; n], u0.clone());
             f32::adjoint_row(&g, &y, &a, &gn, &beta, &mut gu, &mut d);
             f32::leak_row(&a, &prev, &beta, &mut u);
+            let x: Vec<f32> = g.iter().map(|v| v * 60.0).collect();
+            let (mut inplace, mut into) = (x.clone(), vec![0f32; n]);
+            f32::sigmoid_inplace(&mut inplace);
+            f32::sigmoid_into(&x, &mut into);
             let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-            (bits(&gu), bits(&d), bits(&u))
+            assert_eq!(
+                bits(&into),
+                bits(&inplace),
+                "{level}: sigmoid_into, length {n}"
+            );
+            (bits(&gu), bits(&d), bits(&u), bits(&into))
         };
         let want = run(Isa::Portable);
         for level in Isa::available() {
