@@ -1180,11 +1180,16 @@ fn input_noise<T: Float>(
     part.iter()
         .map(|&i| {
             let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(seed, epoch as u64, i as u64));
-            let mut nz = Vec::with_capacity(data[i].len() * mask.len());
-            for _ in 0..data[i].len() {
-                for &on in mask {
+            // One draw per element, step by step, channel by channel (the
+            // masked-out channels' draws are made and dropped, so that the
+            // others' do not depend on the mask's shape).
+            let mut nz = vec![T::ZERO; data[i].len() * mask.len()];
+            for row in nz.chunks_exact_mut(mask.len().max(1)) {
+                for (x, &on) in row.iter_mut().zip(mask) {
                     let z: f64 = normal.sample(&mut rng);
-                    nz.push(if on { T::from_f64(z) } else { T::ZERO });
+                    if on {
+                        *x = T::from_f64(z);
+                    }
                 }
             }
             nz
