@@ -18,6 +18,13 @@
 //! by epoch, and `over_default` is the median over those pairs of
 //! epochs, so that a shared host's slow spells, which last seconds, hit
 //! both sides of each ratio alike.
+//!
+//! Beside it, each kernel set times the folding experiment's epoch of one
+//! ensemble member (`member_data`, `member_trainer`: 24 sequences of 608
+//! steps and 24 last-subtask suffixes of 153, mini-batches of 6, input
+//! noise, the motor channels mixed 0.9, one thread, as the experiment's
+//! members run one per core), printed before `portable_fp_ratio` as
+//! `member_ms=<median> member_peak1_frac=<its rate / the 1-core peak>`.
 
 #[path = "../tests/oracle/mod.rs"]
 mod oracle;
@@ -27,26 +34,99 @@ mod peak;
 
 use std::time::Instant;
 
-use mtrnn::{Isa, MixSchedule, Mtrnn, MtrnnConfig, Optimizer, Sequence, TrainConfig, Trainer};
+use mtrnn::{
+    ChannelGroup, Isa, MixSchedule, Mtrnn, MtrnnConfig, Optimizer, Sequence, TrainConfig, Trainer,
+};
 
 #[path = "../../../benches-common/stats.rs"]
 mod stats;
 use stats::median;
 
 fn data() -> Vec<Sequence<f32>> {
-    (0..12)
-        .map(|s| {
-            let v: Vec<f32> = (0..608)
-                .flat_map(|t| {
-                    (0..27).map(move |c| {
-                        let p = t as f32 * (0.01 + 0.002 * c as f32) + s as f32 * 0.7 + c as f32;
-                        0.5 + 0.35 * p.sin()
-                    })
-                })
-                .collect();
-            Sequence::new(v, 27).unwrap()
+    (0..12).map(|s| smooth(s, 608)).collect()
+}
+
+/// A sequence of `len` steps of smooth values in (0.15, 0.85), `salt`
+/// telling sequences apart.
+fn smooth(salt: usize, len: usize) -> Sequence<f32> {
+    let v: Vec<f32> = (0..len)
+        .flat_map(|t| {
+            (0..27).map(move |c| {
+                let p = t as f32 * (0.01 + 0.002 * c as f32) + salt as f32 * 0.7 + c as f32;
+                0.5 + 0.35 * p.sin()
+            })
         })
+        .collect();
+    Sequence::new(v, 27).unwrap()
+}
+
+/// The folding experiment's training set in shape: 24 whole sequences of
+/// 608 steps and 24 suffixes of 153 (the last subtask alone).
+fn member_data() -> Vec<Sequence<f32>> {
+    (0..24)
+        .map(|s| smooth(s, 608))
+        .chain((0..24).map(|s| smooth(s + 50, 153)))
         .collect()
+}
+
+/// One ensemble member as the experiment trains it (`src/experiment`:
+/// mini-batches of 6, Adam 2e-3, gradient clip 1, input noise 0.01 on the
+/// joints, grippers and image, the motor channels mixed 0.9 and the image
+/// 0 in training, the instruction external and unweighted), on one
+/// thread, warmed up by three epochs.
+fn member_trainer(data: &[Sequence<f32>]) -> Trainer<f32> {
+    let groups = [
+        ("joints", 12),
+        ("grippers", 2),
+        ("image", 10),
+        ("instruction", 3),
+    ];
+    let config = MtrnnConfig::default().with_io_channels(
+        groups
+            .iter()
+            .map(|&(name, size)| ChannelGroup::new(name, size))
+            .collect(),
+    );
+    let model = Mtrnn::<f32>::new(config, 7).unwrap();
+    let cfg = TrainConfig {
+        epochs: usize::MAX,
+        batch_size: Some(6),
+        optimizer: Optimizer::adam(2e-3),
+        clip_grad_norm: Some(1.0),
+        input_noise_std: 0.01,
+        noise_groups: groups[..3].iter().map(|g| g.0.to_string()).collect(),
+        loss_weights: vec![("instruction".into(), 0.0)],
+        mix: MixSchedule::constant(0.9, &[("image", 0.0)]).with_external(&["instruction"]),
+        seed: 7,
+        threads: 1,
+        ..Default::default()
+    };
+    let mut t = Trainer::new(model, cfg).unwrap();
+    for _ in 0..3 {
+        t.train_epoch(data).unwrap();
+    }
+    t
+}
+
+/// `reps` member epochs per kernel set, the sets taking turns epoch by
+/// epoch: `times[level][rep]` in ms.
+fn time_member(
+    trainers: &mut [Trainer<f32>],
+    data: &[Sequence<f32>],
+    levels: &[Isa],
+    reps: usize,
+) -> Vec<Vec<f64>> {
+    let mut times = vec![Vec::with_capacity(reps); levels.len()];
+    for _ in 0..reps {
+        for ((t, &level), out) in trainers.iter_mut().zip(levels).zip(&mut times) {
+            mtrnn::set_isa(Some(level));
+            let s = Instant::now();
+            std::hint::black_box(t.train_epoch(data).unwrap());
+            out.push(s.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    mtrnn::set_isa(None);
+    times
 }
 
 /// A trainer of the paper-sized model on `threads` threads (0: all),
@@ -142,6 +222,8 @@ struct Times {
     hand1: Vec<Vec<f64>>,
     c1: Vec<f64>,
     cd: Vec<f64>,
+    /// The member epochs (`member_trainer`), one thread.
+    member: Vec<Vec<f64>>,
 }
 
 /// Five rounds, each of 30 all-core and 10 one-thread epochs per kernel
@@ -151,6 +233,16 @@ fn measure(data: &[Sequence<f32>], levels: &[Isa], peak: &mut peak::Peak) -> Tim
     let rounds = 5;
     let mut hand = vec![Vec::new(); levels.len()];
     let mut hand1 = vec![Vec::new(); levels.len()];
+    let members = member_data();
+    let mut member_trainers: Vec<Trainer<f32>> = levels
+        .iter()
+        .map(|&l| {
+            mtrnn::set_isa(Some(l));
+            member_trainer(&members)
+        })
+        .collect();
+    mtrnn::set_isa(None);
+    let mut member = vec![Vec::new(); levels.len()];
     let (mut c1, mut cd) = (Vec::new(), Vec::new());
     // Interleave the variants so that machine noise hits them alike.
     let prev = std::env::var("RAYON_NUM_THREADS").ok();
@@ -161,6 +253,12 @@ fn measure(data: &[Sequence<f32>], levels: &[Isa], peak: &mut peak::Peak) -> Tim
         }
         for (one, t) in hand1.iter_mut().zip(time_hand(data, levels, 1, 10)) {
             one.extend(t);
+        }
+        for (m, t) in member
+            .iter_mut()
+            .zip(time_member(&mut member_trainers, &members, levels, 8))
+        {
+            m.extend(t);
         }
         std::env::set_var("RAYON_NUM_THREADS", "1");
         c1.extend(time_candle(data, 3));
@@ -175,6 +273,7 @@ fn measure(data: &[Sequence<f32>], levels: &[Isa], peak: &mut peak::Peak) -> Tim
         hand1,
         c1,
         cd,
+        member,
     }
 }
 
@@ -186,6 +285,10 @@ fn main() {
         &Mtrnn::<f32>::new(MtrnnConfig::default(), 1).unwrap(),
         &data,
     );
+    let member_flops = epoch_flops(
+        &Mtrnn::<f32>::new(MtrnnConfig::default(), 1).unwrap(),
+        &member_data(),
+    );
     let default = mtrnn::set_isa(None);
     // Every kernel set the CPU has, the default last.
     let mut levels: Vec<Isa> = Isa::available()
@@ -194,15 +297,17 @@ fn main() {
         .collect();
     levels.push(default);
     println!(
-        "mtrnn train_epoch: 27/80/20, 12 x 608 steps, BPTT + Adam; {cores} cores; f32 kernel sets {}, default {default}; {:.3} GFLOP per epoch",
+        "mtrnn train_epoch: 27/80/20, 12 x 608 steps, BPTT + Adam; {cores} cores; f32 kernel sets {}, default {default}; {:.3} GFLOP per epoch; member epoch (24 x 608 + 24 x 153 steps, batches of 6, noise, 1 thread) {:.3} GFLOP",
         levels.iter().map(|l| l.to_string()).collect::<Vec<_>>().join(", "),
-        flops / 1e9
+        flops / 1e9,
+        member_flops / 1e9
     );
     let Times {
         hand,
         hand1,
         c1,
         cd,
+        member,
     } = measure(&data, &levels, &mut peak);
     peak.print_final();
     let (m1, md) = (median(c1), median(cd));
@@ -221,9 +326,10 @@ fn main() {
     let lines: Vec<String> = levels
         .iter()
         .zip(hand.into_iter().zip(hand1))
-        .zip(overs)
-        .map(|((level, (h, h1)), (over, over1))| {
-            let (h, h1) = (median(h), median(h1));
+        .zip(overs.into_iter().zip(member))
+        .map(|((level, (h, h1)), ((over, over1), mem))| {
+            let (h, h1, mem) = (median(h), median(h1), median(mem));
+            let mem_frac = peak::gflops(member_flops, mem / 1e3) / one;
             println!(
                 "hand-written, {level:<8} all cores : median {h:.2} ms, {:.1} GFLOP/s = {:.3} of the {all_name} peak",
                 rate(h),
@@ -237,8 +343,12 @@ fn main() {
             println!(
                 "hand-written, {level:<8} / {default}: {over:.3} all cores, {over1:.3} 1 thread (median of the paired epochs)"
             );
+            println!(
+                "member epoch, {level:<8} 1 thread  : median {mem:.2} ms, {:.1} GFLOP/s = {mem_frac:.3} of the {one_name} peak",
+                peak::gflops(member_flops, mem / 1e3)
+            );
             format!(
-                "hand_ms={h:.2} candle_ms={candle:.1} ratio={:.1} isa={level} peak_gflops={:.1} peak_frac={:.3} peak1_gflops={:.1} over_default={over:.3} over_default1={over1:.3}{}",
+                "hand_ms={h:.2} candle_ms={candle:.1} ratio={:.1} isa={level} peak_gflops={:.1} peak_frac={:.3} peak1_gflops={:.1} over_default={over:.3} over_default1={over1:.3} member_ms={mem:.2} member_peak1_frac={mem_frac:.3}{}",
                 candle / h,
                 all,
                 rate(h) / all,
