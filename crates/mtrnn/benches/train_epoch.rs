@@ -108,9 +108,10 @@ fn member_trainer(data: &[Sequence<f32>]) -> Trainer<f32> {
     t
 }
 
-/// `reps` member epochs per kernel set, the sets taking turns epoch by
-/// epoch: `times[level][rep]` in ms.
-fn time_member(
+/// `reps` epochs of each of `trainers` (one per kernel set of `levels`),
+/// the sets taking turns epoch by epoch (so that the host's ups and downs
+/// hit them alike): `times[level][rep]` in ms.
+fn time_turns(
     trainers: &mut [Trainer<f32>],
     data: &[Sequence<f32>],
     levels: &[Isa],
@@ -146,9 +147,8 @@ fn trainer(data: &[Sequence<f32>], threads: usize) -> Trainer<f32> {
     t
 }
 
-/// `reps` epochs of one trainer per kernel set, the sets taking turns
-/// epoch by epoch (so that the host's ups and downs hit them alike):
-/// `times[level][rep]` in ms.
+/// `reps` epochs of a fresh trainer per kernel set, taking turns
+/// ([`time_turns`]): `times[level][rep]` in ms.
 fn time_hand(data: &[Sequence<f32>], levels: &[Isa], threads: usize, reps: usize) -> Vec<Vec<f64>> {
     let mut trainers: Vec<Trainer<f32>> = levels
         .iter()
@@ -157,17 +157,7 @@ fn time_hand(data: &[Sequence<f32>], levels: &[Isa], threads: usize, reps: usize
             trainer(data, threads)
         })
         .collect();
-    let mut times = vec![Vec::with_capacity(reps); levels.len()];
-    for _ in 0..reps {
-        for ((t, &level), out) in trainers.iter_mut().zip(levels).zip(&mut times) {
-            mtrnn::set_isa(Some(level));
-            let s = Instant::now();
-            std::hint::black_box(t.train_epoch(data).unwrap());
-            out.push(s.elapsed().as_secs_f64() * 1e3);
-        }
-    }
-    mtrnn::set_isa(None);
-    times
+    time_turns(&mut trainers, data, levels, reps)
 }
 
 /// The median over the paired epochs of `times[i] / base[i]`.
@@ -256,7 +246,7 @@ fn measure(data: &[Sequence<f32>], levels: &[Isa], peak: &mut peak::Peak) -> Tim
         }
         for (m, t) in member
             .iter_mut()
-            .zip(time_member(&mut member_trainers, &members, levels, 8))
+            .zip(time_turns(&mut member_trainers, &members, levels, 8))
         {
             m.extend(t);
         }
