@@ -72,8 +72,8 @@ fn member_data() -> Vec<Sequence<f32>> {
 /// One ensemble member as the experiment trains it (`src/experiment`:
 /// mini-batches of 6, Adam 2e-3, gradient clip 1, input noise 0.01 on the
 /// joints, grippers and image, the motor channels mixed 0.9 and the image
-/// 0 in training, the instruction external and unweighted), on one
-/// thread, warmed up by three epochs.
+/// 0 in training, the instruction external and weighing 0 in the loss), on
+/// one thread, warmed up by three epochs.
 fn member_trainer(data: &[Sequence<f32>]) -> Trainer<f32> {
     let groups = [
         ("joints", 12),
