@@ -325,6 +325,15 @@ impl Phase {
     /// Space-to-depth: fills the phase image `xp` from `img` (zero padding).
     pub fn s2d(&self, img: &[f32], xp: &mut [f32]) {
         assert!(img.len() >= self.image_len() && xp.len() >= self.phase_len());
+        match self.column_pair(&self.col_map()) {
+            Some(pair) => self.s2d_pairs(img, xp, pair),
+            None => self.s2d_any(img, xp),
+        }
+    }
+
+    /// [`Phase::s2d`] for any stride and padding: a zero-fill of the
+    /// padding, then one strided gather per image row and column phase.
+    fn s2d_any(&self, img: &[f32], xp: &mut [f32]) {
         let (s, pl, wp) = (self.s, self.plane(), self.wp);
         let rows = self.row_map();
         let cols = self.col_map();
@@ -370,6 +379,15 @@ impl Phase {
     /// The adjoint of [`Phase::s2d`]: adds the phase image into `img`.
     pub fn d2s_add(&self, xp: &[f32], img: &mut [f32]) {
         assert!(img.len() >= self.image_len() && xp.len() >= self.phase_len());
+        match self.column_pair(&self.col_map()) {
+            Some(pair) => self.d2s_add_pairs(xp, img, pair),
+            None => self.d2s_add_any(xp, img),
+        }
+    }
+
+    /// [`Phase::d2s_add`] for any stride and padding: one strided
+    /// scatter-add per image row and column phase.
+    fn d2s_add_any(&self, xp: &[f32], img: &mut [f32]) {
         let (s, pl, wp) = (self.s, self.plane(), self.wp);
         let rows = self.row_map();
         let cols = self.col_map();
@@ -385,6 +403,97 @@ impl Phase {
                             &mut dst[base..base + (x1 - x0 - 1) * s + 1],
                         );
                     }
+                }
+            }
+        }
+    }
+
+    /// For stride 2 when the two column phases start at image columns 0
+    /// and 1 (padding 0 or 1, as in every layer of Table II): the column
+    /// ranges `(x0, x1)` of the phase taking the even image columns and of
+    /// the one taking the odd, and which `rj` each is.
+    fn column_pair(&self, cols: &[(usize, usize, usize)]) -> Option<ColumnPair> {
+        if self.s != 2 || cols.len() != 2 {
+            return None;
+        }
+        let (even, odd) = match (cols[0].2, cols[1].2) {
+            (0, 1) => (0, 1),
+            (1, 0) => (1, 0),
+            _ => return None,
+        };
+        Some(ColumnPair {
+            even: (even, cols[even].0, cols[even].1),
+            odd: (odd, cols[odd].0, cols[odd].1),
+        })
+    }
+
+    /// The planes `(rj = even, rj = odd)` of row phase `ri` and channel
+    /// `ci`, as offsets into the phase image.
+    fn pair_planes(&self, pair: &ColumnPair, ci: usize, ri: usize) -> (usize, usize) {
+        let plane = |rj: usize| ((ri * 2 + rj) * self.c + ci) * self.plane();
+        (plane(pair.even.0), plane(pair.odd.0))
+    }
+
+    /// [`Phase::s2d`] for a [`ColumnPair`]: each image row is read once and
+    /// split into its even and odd columns, and each phase row is written
+    /// once in full, padding included (the same values as the general path).
+    fn s2d_pairs(&self, img: &[f32], xp: &mut [f32], pair: ColumnPair) {
+        let (w, wp, pl) = (self.w, self.wp, self.plane());
+        let ((_, e0, e1), (_, o0, o1)) = (pair.even, pair.odd);
+        for ci in 0..self.c {
+            let chan = &img[ci * self.h * w..(ci + 1) * self.h * w];
+            for ri in 0..2 {
+                let (a, b) = self.pair_planes(&pair, ci, ri);
+                let (pe, po) = two_rows(xp, a, b, pl);
+                let rows = pe.chunks_exact_mut(wp).zip(po.chunks_exact_mut(wp));
+                for (yy, (re, ro)) in rows.enumerate() {
+                    let y = (2 * yy + ri).checked_sub(self.p).filter(|&y| y < self.h);
+                    let Some(y) = y else {
+                        re.fill(0.0);
+                        ro.fill(0.0);
+                        continue;
+                    };
+                    let src = &chan[y * w..(y + 1) * w];
+                    zero_outside(re, e0, e1);
+                    zero_outside(ro, o0, o1);
+                    let (de, dodd) = (&mut re[e0..e1], &mut ro[o0..o1]);
+                    let both = de.len().min(dodd.len()).min(w / 2);
+                    split_pairs(src, &mut de[..both], &mut dodd[..both]);
+                    for (j, x) in de.iter_mut().enumerate().skip(both) {
+                        *x = src[2 * j];
+                    }
+                    for (j, z) in dodd.iter_mut().enumerate().skip(both) {
+                        *z = src[2 * j + 1];
+                    }
+                }
+            }
+        }
+        xp[4 * self.c * pl..self.phase_len()].fill(0.0);
+    }
+
+    /// [`Phase::d2s_add`] for a [`ColumnPair`]: each image row is added to
+    /// once from its two phase rows, even and odd columns in one pass (one
+    /// add per element, as in the general path).
+    fn d2s_add_pairs(&self, xp: &[f32], img: &mut [f32], pair: ColumnPair) {
+        let (w, wp) = (self.w, self.wp);
+        let ((_, e0, e1), (_, o0, o1)) = (pair.even, pair.odd);
+        for ci in 0..self.c {
+            for y in 0..self.h {
+                let (yy, ri) = ((y + self.p) / 2, (y + self.p) % 2);
+                if yy >= self.hp {
+                    continue;
+                }
+                let (a, b) = self.pair_planes(&pair, ci, ri);
+                let (a, b) = (a + yy * wp, b + yy * wp);
+                let (se, so) = (&xp[a + e0..a + e1], &xp[b + o0..b + o1]);
+                let dst = &mut img[(ci * self.h + y) * w..(ci * self.h + y + 1) * w];
+                let both = se.len().min(so.len()).min(w / 2);
+                add_pairs(&se[..both], &so[..both], dst);
+                for (j, x) in se.iter().enumerate().skip(both) {
+                    dst[2 * j] += *x;
+                }
+                for (j, z) in so.iter().enumerate().skip(both) {
+                    dst[2 * j + 1] += *z;
                 }
             }
         }
@@ -763,6 +872,91 @@ impl<'a> ConvCore<'a> {
             }
         }
         out
+    }
+}
+
+/// The two column phases of a stride-2 [`Phase`] whose first columns are
+/// image columns 0 and 1: `(rj, x0, x1)` of each.
+#[derive(Clone, Copy, Debug)]
+struct ColumnPair {
+    even: (usize, usize, usize),
+    odd: (usize, usize, usize),
+}
+
+/// Two disjoint `len`-long rows of `buf`, starting at `a` and `b`.
+fn two_rows(buf: &mut [f32], a: usize, b: usize, len: usize) -> (&mut [f32], &mut [f32]) {
+    assert!(a + len <= b || b + len <= a, "rows overlap");
+    if a < b {
+        let (lo, hi) = buf.split_at_mut(b);
+        (&mut lo[a..a + len], &mut hi[..len])
+    } else {
+        let (lo, hi) = buf.split_at_mut(a);
+        (&mut hi[..len], &mut lo[b..b + len])
+    }
+}
+
+/// Pairs [`split_pairs`] and [`add_pairs`] take at a time (fixed-size
+/// blocks the compiler turns into vector shuffles).
+const PAIR_BLOCK: usize = 8;
+
+/// `even[j] = src[2j]`, `odd[j] = src[2j + 1]` for `j < even.len()`
+/// (`odd` as long, `src` at least twice as long).
+fn split_pairs(src: &[f32], even: &mut [f32], odd: &mut [f32]) {
+    let n = even.len();
+    assert!(odd.len() == n && src.len() >= 2 * n);
+    let blocks = n / PAIR_BLOCK * PAIR_BLOCK;
+    for ((e, o), s) in even[..blocks]
+        .chunks_exact_mut(PAIR_BLOCK)
+        .zip(odd[..blocks].chunks_exact_mut(PAIR_BLOCK))
+        .zip(src.chunks_exact(2 * PAIR_BLOCK))
+    {
+        for j in 0..PAIR_BLOCK {
+            e[j] = s[2 * j];
+            o[j] = s[2 * j + 1];
+        }
+    }
+    for j in blocks..n {
+        even[j] = src[2 * j];
+        odd[j] = src[2 * j + 1];
+    }
+}
+
+/// `dst[2j] += even[j]`, `dst[2j + 1] += odd[j]` for `j < even.len()`: the
+/// adjoint of [`split_pairs`].
+fn add_pairs(even: &[f32], odd: &[f32], dst: &mut [f32]) {
+    let n = even.len();
+    assert!(odd.len() == n && dst.len() >= 2 * n);
+    let blocks = n / PAIR_BLOCK * PAIR_BLOCK;
+    for ((e, o), d) in even[..blocks]
+        .chunks_exact(PAIR_BLOCK)
+        .zip(odd[..blocks].chunks_exact(PAIR_BLOCK))
+        .zip(dst.chunks_exact_mut(2 * PAIR_BLOCK))
+    {
+        for j in 0..PAIR_BLOCK {
+            d[2 * j] += e[j];
+            d[2 * j + 1] += o[j];
+        }
+    }
+    for j in blocks..n {
+        dst[2 * j] += even[j];
+        dst[2 * j + 1] += odd[j];
+    }
+}
+
+/// Zeroes `row` outside `x0..x1`. The margins are a column or none in
+/// practice: single stores rather than a `memset` call each.
+#[inline]
+fn zero_outside(row: &mut [f32], x0: usize, x1: usize) {
+    match x0 {
+        0 => {}
+        1 => row[0] = 0.0,
+        _ => row[..x0].fill(0.0),
+    }
+    let n = row.len();
+    match n - x1 {
+        0 => {}
+        1 => row[n - 1] = 0.0,
+        _ => row[x1..].fill(0.0),
     }
 }
 
@@ -1238,6 +1432,55 @@ mod tests {
                 "{lhs} vs {rhs}"
             );
         }
+    }
+
+    /// The stride-2 paths that split each image row into its even and odd
+    /// columns write what the general ones write, bit for bit: every phase
+    /// element (padding and slack included) and every image element.
+    #[test]
+    fn column_pair_paths_match_the_general_ones_bit_for_bit() {
+        let mut paired = 0;
+        for (c, h, w, k, p) in [
+            (3, 112, 112, 4, 1),
+            (64, 56, 56, 4, 1),
+            (32, 28, 28, 4, 1),
+            (16, 14, 14, 4, 1),
+            (2, 9, 7, 4, 1),
+            (1, 5, 6, 3, 0),
+            (2, 7, 5, 4, 2),
+            (1, 6, 9, 5, 3),
+            (1, 2, 3, 2, 0),
+            (2, 3, 2, 2, 1),
+        ] {
+            let s = 2;
+            let oh = (h + 2 * p - k) / s + 1;
+            let ow = (w + 2 * p - k) / s + 1;
+            let g = Phase::new(c, h, w, k, k, s, p, oh, ow);
+            let Some(pair) = g.column_pair(&g.col_map()) else {
+                continue;
+            };
+            paired += 1;
+            let img: Vec<f32> = (0..g.image_len())
+                .map(|i| (i as f32 * 0.37).sin())
+                .collect();
+            let (mut want, mut got) =
+                (vec![f32::NAN; g.phase_len()], vec![f32::NAN; g.phase_len()]);
+            g.s2d_any(&img, &mut want);
+            g.s2d_pairs(&img, &mut got, pair);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want), "s2d {:?}", (c, h, w, k, p));
+            let xp: Vec<f32> = (0..g.phase_len())
+                .map(|i| (i as f32 * 0.21).cos())
+                .collect();
+            let start: Vec<f32> = (0..g.image_len())
+                .map(|i| (i as f32 * 0.05).sin())
+                .collect();
+            let (mut want, mut got) = (start.clone(), start);
+            g.d2s_add_any(&xp, &mut want);
+            g.d2s_add_pairs(&xp, &mut got, pair);
+            assert_eq!(bits(&got), bits(&want), "d2s_add {:?}", (c, h, w, k, p));
+        }
+        assert!(paired >= 8, "only {paired} geometries took the paired path");
     }
 
     #[test]
