@@ -849,10 +849,17 @@ fn exp_f32(x: f32) -> f32 {
     p * scale
 }
 
+/// The logistic sigmoid of one value, the expression both sigmoid loops
+/// use (so that in place and into another slice give the same bits).
+#[inline(always)]
+fn logistic_f32(x: f32) -> f32 {
+    1.0 / (1.0 + exp_f32(-x))
+}
+
 #[inline(always)]
 fn sigmoid_f32_portable(xs: &mut [f32]) {
     for x in xs.iter_mut() {
-        *x = 1.0 / (1.0 + exp_f32(-*x));
+        *x = logistic_f32(*x);
     }
 }
 
@@ -864,7 +871,7 @@ fn sigmoid_into_f32_portable(src: &[f32], dst: &mut [f32]) {
         "sigmoid_into: slices of unequal length"
     );
     for (d, &x) in dst.iter_mut().zip(src) {
-        *d = 1.0 / (1.0 + exp_f32(-x));
+        *d = logistic_f32(x);
     }
 }
 
